@@ -1,0 +1,34 @@
+# Two commands for a new user: `make run` (a short local training) and `make test`.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup run test lint mdp bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --upgrade pip >/dev/null
+	# The CPU build first: a plain torch requirement would pull a CUDA build of several GB.
+	$(BIN)/pip install torch==2.13.0
+	$(BIN)/pip install -e '.[test]'
+	touch $(STAMP)
+
+run: setup
+	$(BIN)/hdqn mdp
+
+test: setup
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+mdp: setup
+	$(BIN)/hdqn mdp
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -1,0 +1,61 @@
+"""The `hdqn` command: one entry point, one subcommand per role or tool.
+
+Subcommands are imported only when chosen, so `hdqn mdp` never loads torch or Zenoh. Each
+subcommand module exposes `add_arguments(parser)` and `run(args) -> int`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from hdqn.common.config import Config, ConfigError, load_config
+
+# name -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "mdp": ("hdqn.common.mdp_experiment", "the paper's six-state experiment, h-DQN vs Q-learning"),
+    "entities": ("hdqn.common.entities_cmd", "draw and list the detected entities of room 1"),
+    "router": ("hdqn.common.router", "a Zenoh router for single-host runs"),
+    "replay": ("hdqn.replay_server.server", "the replay server holding D1 and D2"),
+}
+
+
+def add_config_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options every config-driven subcommand takes."""
+    parser.add_argument("--config", metavar="FILE", help="a TOML file of overrides")
+    parser.add_argument("--profile", default="paper", help="named defaults: paper (default), test")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="SECTION.NAME=VALUE", help="override one value (repeatable)")
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    return load_config(args.config, args.overrides, args.profile)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="hdqn", description="h-DQN: hierarchical deep RL")
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    chosen = next((a for a in argv if not a.startswith("-")), None)
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        sub = commands.add_parser(name, help=help_text, description=help_text)
+        sub.set_defaults(module=module_name)
+        if name == chosen:
+            importlib.import_module(module_name).add_arguments(sub)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
+    try:
+        return int(importlib.import_module(args.module).run(args) or 0)
+    except ConfigError as error:
+        print(f"hdqn {args.command}: config error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

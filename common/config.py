@@ -1,0 +1,327 @@
+"""Every hyper-parameter in one place, with the paper's values as defaults.
+
+A config is a tree of dataclasses. It is built from the defaults, then an optional named
+profile, then an optional TOML file, then `--set section.key=value` overrides, in that order.
+Each field may carry bounds or choices in its metadata; anything that does not fit is a
+`ConfigError` naming the key and what was expected, never a silent coercion.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import types
+import typing
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+class ConfigError(ValueError):
+    """A config key, type or value that cannot be accepted."""
+
+
+def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
+       choices: tuple[Any, ...] | None = None, doc: str = "") -> Any:
+    """A dataclass field with validation metadata (bounds are inclusive)."""
+    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class RunConfig:
+    name: str = _f("default", doc="run name: every Zenoh key lives under hdqn/<name>/")
+    run_dir: str = _f("", doc="where checkpoints, snapshots and metrics go; '' means runs/<name>")
+    seed: int = _f(0, lo=0)
+
+    def directory(self) -> Path:
+        return Path(self.run_dir) if self.run_dir else Path("runs") / self.name
+
+
+@dataclass
+class ZenohConfig:
+    connect: list = _f(["tcp/127.0.0.1:7447"], doc="endpoints to connect to")
+    listen: list = _f([], doc="endpoints to listen on")
+    config_file: str = _f("", doc="a Zenoh JSON5 config (TLS, access control); '' for none")
+    multicast_scouting: bool = _f(False)
+
+
+@dataclass
+class MontezumaConfig:
+    env_id: str = _f("ALE/MontezumaRevenge-v5")
+    frameskip: int = _f(4, lo=1, hi=16)
+    repeat_action_probability: float = _f(0.0, lo=0.0, hi=1.0, doc="sticky actions; off")
+    frame_stack: int = _f(4, lo=1, hi=8)
+    max_episode_steps: int = _f(5000, lo=1)
+    end_on_life_loss: bool = _f(True, doc="losing a life ends the episode for learning")
+    end_on_room_exit: bool = _f(True, doc="the goals belong to the first room")
+    goal_radius_px: float = _f(9.0, lo=0.0, hi=200.0, doc="critic: reached within this distance")
+    goal_reward: float = _f(1.0)
+    death_penalty: float = _f(-1.0, doc="intrinsic reward when a life is lost")
+    include_rope: bool = _f(False, doc="the rope as a seventh goal")
+
+
+@dataclass
+class ExplorationConfig:
+    epsilon_start: float = _f(1.0, lo=0.0, hi=1.0)
+    epsilon_end: float = _f(0.1, lo=0.0, hi=1.0)
+    phase1_steps: int = _f(2_300_000, lo=0, doc="controller pre-training: epsilon2 held at 1")
+    anneal_steps: int = _f(2_000_000, lo=1, doc="phase 2: epsilon2 annealed over these steps")
+    epsilon1_mode: str = _f("adaptive", choices=("adaptive", "anneal"))
+    success_window: int = _f(100, lo=1, doc="adaptive epsilon1: attempts remembered per goal")
+    epsilon1_floor: float = _f(0.1, lo=0.0, hi=1.0, doc="adaptive: 1 - min(1 - floor, rate)")
+
+
+@dataclass
+class ReplayConfig:
+    d1_capacity: int = _f(1_000_000, lo=16)
+    d2_capacity: int = _f(50_000, lo=16)
+    d1_min_size: int = _f(50_000, lo=1, doc="rate limiter MinSize for D1")
+    d2_min_size: int = _f(1_000, lo=1, doc="rate limiter MinSize for D2")
+    samples_per_insert: float = _f(8.0, lo=0.0, doc="sampled transitions per inserted one")
+    error_buffer: float = _f(100_000.0, lo=0.0, doc="slack of the SampleToInsertRatio limiter")
+    sampler: str = _f("uniform", choices=("uniform", "prioritized"))
+    priority_alpha: float = _f(0.6, lo=0.0, hi=1.0)
+    priority_beta: float = _f(0.4, lo=0.0, hi=1.0)
+    snapshot_interval_s: float = _f(300.0, lo=0.0, doc="0 disables periodic snapshots")
+    ingest_queue: int = _f(256, lo=1, doc="messages waiting to be inserted, at most")
+    max_actors: int = _f(256, lo=1)
+
+
+@dataclass
+class LearnerConfig:
+    controller_lr: float = _f(2.5e-4, lo=0.0, hi=1.0)
+    meta_lr: float = _f(2.5e-4, lo=0.0, hi=1.0)
+    gamma: float = _f(0.99, lo=0.0, hi=1.0)
+    batch_size: int = _f(32, lo=1, hi=4096)
+    updates_per_env_step: float = _f(0.25, lo=0.0, doc="one update per 4 env steps per network")
+    target_update_every: int = _f(10_000, lo=1, doc="hard target copy every C updates")
+    soft_target_tau: float = _f(0.0, lo=0.0, hi=1.0, doc="> 0: soft updates instead")
+    double_dqn: bool = _f(False)
+    optimizer: str = _f("rmsprop", choices=("rmsprop", "adam"))
+    huber_delta: float = _f(1.0, lo=0.0)
+    grad_clip: float = _f(10.0, lo=0.0, doc="0 disables gradient-norm clipping")
+    broadcast_every: int = _f(100, lo=1, doc="parameters sent every K updates")
+    broadcast_dtype: str = _f("float32", choices=("float32", "float16"))
+    checkpoint_every_s: float = _f(300.0, lo=0.0)
+    prefetch: int = _f(4, lo=1, hi=64, doc="sample queries in flight")
+    device: str = _f("cpu", choices=("cpu", "cuda", "auto"))
+    torch_threads: int = _f(1, lo=1, hi=256)
+
+
+@dataclass
+class ActorConfig:
+    envs: int = _f(1, lo=1, hi=256, doc="environments per actor, inference batched")
+    segment_steps: int = _f(100, lo=1, hi=1000, doc="D1 segment length")
+    torch_threads: int = _f(1, lo=1, hi=256)
+    stats_every_episodes: int = _f(1, lo=1)
+
+
+@dataclass
+class MdpConfig:
+    """The paper's first experiment: all epsilons 1 -> 0.1 over 50,000 steps."""
+
+    seeds: int = _f(10, lo=1, hi=1000)
+    episodes: int = _f(20_000, lo=1)
+    learning_rate: float = _f(0.1, lo=0.0, hi=1.0, doc="same for both methods and both levels")
+    gamma: float = _f(0.99, lo=0.0, hi=1.0)
+    epsilon_start: float = _f(1.0, lo=0.0, hi=1.0)
+    epsilon_end: float = _f(0.1, lo=0.0, hi=1.0)
+    anneal_steps: int = _f(50_000, lo=1)
+    eval_window: int = _f(1000, lo=1, doc="episodes averaged for the table")
+    workers: int = _f(2, lo=1, hi=64)
+    results_dir: str = _f("results/mdp")
+
+
+@dataclass
+class Config:
+    run: RunConfig = field(default_factory=RunConfig)
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    montezuma: MontezumaConfig = field(default_factory=MontezumaConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    mdp: MdpConfig = field(default_factory=MdpConfig)
+
+
+# A profile is a set of overrides applied before the TOML file and --set.
+PROFILES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "test": {
+        "replay.d1_capacity": 20_000,
+        "replay.d2_capacity": 2_000,
+        "replay.d1_min_size": 500,
+        "replay.d2_min_size": 20,
+        "replay.error_buffer": 20_000.0,
+        "replay.snapshot_interval_s": 30.0,
+        "exploration.phase1_steps": 2_000,
+        "exploration.anneal_steps": 20_000,
+        "learner.target_update_every": 200,
+        "learner.broadcast_every": 10,
+        "learner.checkpoint_every_s": 30.0,
+        "learner.prefetch": 2,
+        "actor.segment_steps": 50,
+    },
+}
+
+
+def _is_type(value: Any, annotation: Any) -> bool:
+    if annotation is bool:
+        return isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if annotation is str:
+        return isinstance(value, str)
+    if annotation is list:
+        return isinstance(value, list) and all(isinstance(v, str) for v in value)
+    raise TypeError(f"unsupported config annotation {annotation!r}")  # pragma: no cover
+
+
+_TYPE_NAMES = {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+               list: "a list of strings"}
+
+
+def _parse_cli_value(text: str, annotation: Any, key: str) -> Any:
+    """Turn the text after `--set key=` into the field's type."""
+    if annotation is str:
+        return text
+    if annotation is list:
+        return [part.strip() for part in text.split(",") if part.strip()]
+    if annotation is bool:
+        lowered = text.strip().lower()
+        if lowered in ("1", "true", "yes", "on"):
+            return True
+        if lowered in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{key}: expected a boolean (true/false), got {text!r}")
+    try:
+        if annotation is int:
+            number = float(text.replace("_", ""))
+            if not number.is_integer():
+                raise ValueError
+            return int(number)
+        return float(text.replace("_", ""))
+    except ValueError:
+        raise ConfigError(f"{key}: expected {_TYPE_NAMES[annotation]}, got {text!r}") from None
+
+
+def _field_map(section: Any) -> dict[str, dataclasses.Field]:
+    return {f.name: f for f in dataclasses.fields(section)}
+
+
+def _annotation(section: Any, name: str) -> Any:
+    hints = typing.get_type_hints(type(section))
+    annotation = hints[name]
+    if isinstance(annotation, types.GenericAlias):  # pragma: no cover
+        annotation = typing.get_origin(annotation)
+    return annotation
+
+
+def set_value(config: Config, key: str, value: Any, *, from_text: bool = False) -> None:
+    """Set `section.name` on config, validating type, bounds and choices."""
+    section_name, _, name = key.partition(".")
+    sections = _field_map(config)
+    if not name or section_name not in sections:
+        raise ConfigError(
+            f"unknown config key {key!r}: expected SECTION.NAME with SECTION one of "
+            f"{', '.join(sorted(sections))}")
+    section = getattr(config, section_name)
+    fields = _field_map(section)
+    if name not in fields:
+        raise ConfigError(
+            f"unknown config key {key!r}: {section_name} has {', '.join(sorted(fields))}")
+    annotation = _annotation(section, name)
+    if from_text:
+        value = _parse_cli_value(value, annotation, key)
+    if not _is_type(value, annotation):
+        raise ConfigError(f"{key}: expected {_TYPE_NAMES[annotation]}, got {value!r}")
+    if annotation is float:
+        value = float(value)
+    meta = fields[name].metadata
+    if meta.get("choices") is not None and value not in meta["choices"]:
+        raise ConfigError(f"{key}: expected one of {', '.join(map(str, meta['choices']))}, "
+                          f"got {value!r}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if (lo is not None and value < lo) or (hi is not None and value > hi):
+        bounds = f"[{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]"
+        raise ConfigError(f"{key}: expected a value in {bounds}, got {value!r}")
+    setattr(section, name, value)
+
+
+def _flatten(table: Mapping[str, Any], prefix: str = "") -> Iterable[tuple[str, Any]]:
+    for name, value in table.items():
+        key = f"{prefix}{name}"
+        if isinstance(value, Mapping):
+            if prefix:
+                raise ConfigError(f"unknown config key {key!r}: sections do not nest")
+            yield from _flatten(value, f"{key}.")
+        else:
+            if not prefix:
+                raise ConfigError(f"config key {key!r} is outside a [section]")
+            yield key, value
+
+
+def check_consistency(config: Config) -> None:
+    """Rules that span fields."""
+    ex = config.exploration
+    if ex.epsilon_end > ex.epsilon_start:
+        raise ConfigError("exploration.epsilon_end: expected at most exploration.epsilon_start "
+                          f"({ex.epsilon_start}), got {ex.epsilon_end}")
+    rp = config.replay
+    for table in ("d1", "d2"):
+        cap, low = getattr(rp, f"{table}_capacity"), getattr(rp, f"{table}_min_size")
+        if low > cap:
+            raise ConfigError(f"replay.{table}_min_size: expected at most replay.{table}_capacity "
+                              f"({cap}), got {low}")
+
+
+def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),
+                profile: str = "paper") -> Config:
+    """Defaults, then the profile, then the TOML file, then `key=value` overrides."""
+    if profile not in PROFILES:
+        raise ConfigError(f"unknown profile {profile!r}: expected one of {', '.join(PROFILES)}")
+    config = Config()
+    for key, value in PROFILES[profile].items():
+        set_value(config, key, value)
+    if path is not None:
+        try:
+            with open(path, "rb") as handle:
+                table = tomllib.load(handle)
+        except OSError as error:
+            raise ConfigError(f"cannot read config file {path}: {error.strerror}") from None
+        except tomllib.TOMLDecodeError as error:
+            raise ConfigError(f"config file {path} is not valid TOML: {error}") from None
+        for key, value in _flatten(table):
+            set_value(config, key, value)
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected SECTION.NAME=VALUE")
+        set_value(config, key.strip(), text.strip(), from_text=True)
+    check_consistency(config)
+    return config
+
+
+def to_dict(config: Config) -> dict[str, dict[str, Any]]:
+    """Plain nested dict (for checkpoints, TOML dumps and the wire)."""
+    return dataclasses.asdict(config)
+
+
+def from_dict(table: Mapping[str, Any]) -> Config:
+    """Inverse of `to_dict`, validated like a TOML file."""
+    config = Config()
+    for key, value in _flatten(table):
+        set_value(config, key, value)
+    check_consistency(config)
+    return config
