@@ -1,0 +1,295 @@
+"""Algorithm 1 of Kulkarni et al. (2016), written once.
+
+The meta-controller picks a goal epsilon2-greedily over Q2(s, .); the controller acts
+epsilon1,g-greedily over Q1(s, .; g) until the internal critic says the goal is reached or the
+episode ends; every step yields a controller transition (for D1) and every finished option a meta
+transition (s0, g, F, sN) (for D2). Learning is not done here: transitions go to a sink, which
+is a tabular update in the paper's first experiment and an outgoing Zenoh segment in the
+distributed actor.
+
+The loop drives a batch of environments in lock step so that the deep actor can batch its
+network inference across them; the tabular experiment runs a batch of one.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Protocol
+
+import numpy as np
+
+
+class Assessment(NamedTuple):
+    """The internal critic's verdict on one step."""
+
+    reward: float
+    reached: bool
+    events: tuple[str, ...] = ()
+
+
+class Critic(Protocol):
+    def reset(self, info: Mapping[str, Any]) -> None: ...
+
+    def assess(self, goal: int, info: Mapping[str, Any], terminated: bool) -> Assessment: ...
+
+
+class QFunctions(Protocol):
+    """Batched Q-values; only called for the members of a batch that act greedily."""
+
+    def goal_values(self, states: Sequence[Any]) -> np.ndarray:  # (B, n_goals)
+        ...
+
+    def action_values(self, states: Sequence[Any], goals: np.ndarray) -> np.ndarray:  # (B, A)
+        ...
+
+
+@dataclass(frozen=True)
+class ControllerTransition:
+    """(s, g, a, r, s', done) of D1; `done` ends the controller's bootstrap."""
+
+    env_index: int
+    episode: int
+    step: int  # index of the step within its episode, from 0
+    state: Any
+    goal: int
+    action: int
+    reward: float  # intrinsic, from the critic
+    next_state: Any
+    done: bool  # goal reached or terminal
+    extrinsic: float
+    goal_reached: bool
+    terminal: bool
+    truncated: bool
+
+
+@dataclass(frozen=True)
+class MetaTransition:
+    """(s0, g, F, sN, done, N) of D2: one whole option."""
+
+    env_index: int
+    episode: int
+    start_state: Any
+    goal: int
+    extrinsic_return: float  # F: extrinsic reward summed over the option
+    end_state: Any
+    terminal: bool
+    steps: int  # N
+
+
+@dataclass
+class EpisodeSummary:
+    env_index: int
+    episode: int
+    steps: int = 0
+    extrinsic_return: float = 0.0
+    goals_chosen: list[int] = field(default_factory=list)
+    goals_reached: list[int] = field(default_factory=list)
+    events: dict[str, int] = field(default_factory=dict)
+    truncated: bool = False
+
+
+class TransitionSink(Protocol):
+    def controller_transition(self, transition: ControllerTransition) -> None: ...
+
+    def meta_transition(self, transition: MetaTransition) -> None: ...
+
+    def episode_end(self, summary: EpisodeSummary) -> None: ...
+
+
+class LinearSchedule:
+    """`start` for `hold` steps, then linear to `end` over `steps` steps, then `end`."""
+
+    def __init__(self, start: float, end: float, steps: int, hold: int = 0) -> None:
+        if steps < 1:
+            raise ValueError(f"a schedule needs at least one annealing step, got {steps}")
+        self.start, self.end, self.steps, self.hold = start, end, steps, hold
+
+    def __call__(self, step: int) -> float:
+        fraction = min(max(step - self.hold, 0) / self.steps, 1.0)
+        return self.start + fraction * (self.end - self.start)
+
+
+class GoalEpsilon(Protocol):
+    """epsilon1,g: the controller's exploration for goal g."""
+
+    def value(self, goal: int, step: int) -> float: ...
+
+    def record(self, goal: int, reached: bool) -> None: ...
+
+
+class AnnealedGoalEpsilon:
+    """The same schedule for every goal (the paper's first experiment)."""
+
+    def __init__(self, schedule: Callable[[int], float]) -> None:
+        self.schedule = schedule
+
+    def value(self, goal: int, step: int) -> float:
+        return self.schedule(step)
+
+    def record(self, goal: int, reached: bool) -> None:
+        """The schedule ignores outcomes."""
+
+
+class AdaptiveGoalEpsilon:
+    """The authors' rule: epsilon1,g = 1 - min(1 - floor, successes / attempts), over a window.
+
+    A goal not yet attempted explores fully. The window (a bounded deque per goal) lets epsilon
+    rise again for a goal the controller stops reaching.
+    """
+
+    def __init__(self, n_goals: int, window: int, floor: float = 0.1) -> None:
+        self.floor = floor
+        self.outcomes = [deque(maxlen=window) for _ in range(n_goals)]
+
+    def success_rate(self, goal: int) -> float:
+        recent = self.outcomes[goal]
+        return sum(recent) / len(recent) if recent else 0.0
+
+    def value(self, goal: int, step: int) -> float:
+        return 1.0 - min(1.0 - self.floor, self.success_rate(goal))
+
+    def record(self, goal: int, reached: bool) -> None:
+        self.outcomes[goal].append(bool(reached))
+
+
+def epsilon_greedy(rng: np.random.Generator, epsilons: np.ndarray, n_choices: int,
+                   values: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """Algorithm 2 for a batch: random with probability epsilon, else argmax of Q.
+
+    `values(rows)` is asked only for the rows that act greedily, so exploring members cost no
+    inference. Ties in the argmax are broken uniformly at random (a fresh table is all ties).
+    """
+    explore = rng.random(len(epsilons)) < epsilons
+    choices = rng.integers(n_choices, size=len(epsilons))
+    greedy_rows = np.flatnonzero(~explore)
+    if greedy_rows.size:
+        q = np.asarray(values(greedy_rows), dtype=np.float64)
+        if q.shape != (greedy_rows.size, n_choices):
+            raise ValueError(f"Q-values of shape {q.shape}, expected "
+                             f"({greedy_rows.size}, {n_choices})")
+        best = q == q.max(axis=1, keepdims=True)
+        choices[greedy_rows] = np.argmax(best * rng.random(q.shape), axis=1)
+    return choices
+
+
+@dataclass
+class _EnvState:
+    observation: Any = None
+    info: Mapping[str, Any] = field(default_factory=dict)
+    goal: int = -1  # -1: the meta-controller must choose
+    option_start: Any = None
+    option_return: float = 0.0
+    option_steps: int = 0
+    step: int = 0
+    summary: EpisodeSummary | None = None
+
+
+class HierarchicalLoop:
+    """Runs Algorithm 1 over `envs` (gymnasium API), one `step()` at a time."""
+
+    def __init__(self, envs: Sequence[Any], critics: Sequence[Critic], q: QFunctions,
+                 n_goals: int, n_actions: int, epsilon2: Callable[[int], float],
+                 epsilon1: GoalEpsilon, sink: TransitionSink, rng: np.random.Generator,
+                 seed: int | None = None) -> None:
+        if len(envs) != len(critics) or not envs:
+            raise ValueError("one critic per environment, and at least one environment")
+        self.envs, self.critics, self.q, self.sink, self.rng = envs, critics, q, sink, rng
+        self.n_goals, self.n_actions = n_goals, n_actions
+        self.epsilon2, self.epsilon1 = epsilon2, epsilon1
+        self.total_steps = 0
+        self.episodes_started = 0
+        self._seed = seed
+        self._states = [_EnvState() for _ in envs]
+        for index in range(len(envs)):
+            self._begin_episode(index, first=True)
+
+    def _begin_episode(self, index: int, first: bool = False) -> None:
+        # Seed each env once: gymnasium keeps its RNG going across later resets.
+        seed = self._seed + index if first and self._seed is not None else None
+        observation, info = self.envs[index].reset(seed=seed)
+        self.critics[index].reset(info)
+        self._states[index] = _EnvState(
+            observation=observation, info=info,
+            summary=EpisodeSummary(env_index=index, episode=self.episodes_started))
+        self.episodes_started += 1
+
+    def _choose_goals(self) -> None:
+        rows = [i for i, st in enumerate(self._states) if st.goal < 0]
+        if not rows:
+            return
+        eps = np.full(len(rows), self.epsilon2(self.total_steps))
+        goals = epsilon_greedy(
+            self.rng, eps, self.n_goals,
+            lambda greedy: self.q.goal_values([self._states[rows[g]].observation
+                                               for g in greedy]))
+        for row, goal in zip(rows, goals, strict=True):
+            st = self._states[row]
+            st.goal, st.option_start = int(goal), st.observation
+            st.option_return, st.option_steps = 0.0, 0
+            st.summary.goals_chosen.append(int(goal))
+
+    def _choose_actions(self) -> np.ndarray:
+        goals = np.array([st.goal for st in self._states])
+        eps = np.array([self.epsilon1.value(int(g), self.total_steps) for g in goals])
+        return epsilon_greedy(
+            self.rng, eps, self.n_actions,
+            lambda greedy: self.q.action_values([self._states[i].observation for i in greedy],
+                                                goals[greedy]))
+
+    def step(self) -> int:
+        """One environment step in every environment; returns the number of episodes ended."""
+        self._choose_goals()
+        actions = self._choose_actions()
+        ended = 0
+        for index, (env, action) in enumerate(zip(self.envs, actions, strict=True)):
+            ended += self._advance(index, env, int(action))
+        self.total_steps += len(self.envs)
+        return ended
+
+    def _advance(self, index: int, env: Any, action: int) -> int:
+        st = self._states[index]
+        next_observation, extrinsic, terminated, truncated, info = env.step(action)
+        verdict = self.critics[index].assess(st.goal, info, terminated)
+        self.sink.controller_transition(ControllerTransition(
+            env_index=index, episode=st.summary.episode, step=st.step, state=st.observation,
+            goal=st.goal, action=action, reward=float(verdict.reward),
+            next_state=next_observation, done=bool(verdict.reached or terminated),
+            extrinsic=float(extrinsic), goal_reached=bool(verdict.reached),
+            terminal=bool(terminated), truncated=bool(truncated)))
+        st.option_return += float(extrinsic)
+        st.option_steps += 1
+        st.step += 1
+        summary = st.summary
+        summary.steps += 1
+        summary.extrinsic_return += float(extrinsic)
+        for event in verdict.events:
+            summary.events[event] = summary.events.get(event, 0) + 1
+        episode_over = terminated or truncated
+        if verdict.reached or episode_over:
+            self.sink.meta_transition(MetaTransition(
+                env_index=index, episode=summary.episode, start_state=st.option_start,
+                goal=st.goal, extrinsic_return=st.option_return, end_state=next_observation,
+                terminal=bool(terminated), steps=st.option_steps))
+            self.epsilon1.record(st.goal, verdict.reached)
+            if verdict.reached:
+                summary.goals_reached.append(st.goal)
+            st.goal = -1
+        st.observation, st.info = next_observation, info
+        if episode_over:
+            summary.truncated = bool(truncated and not terminated)
+            self.sink.episode_end(summary)
+            self._begin_episode(index)
+            return 1
+        return 0
+
+    def run(self, *, max_steps: int | None = None, max_episodes: int | None = None) -> None:
+        """Step until either bound is met (at least one bound is required)."""
+        if max_steps is None and max_episodes is None:
+            raise ValueError("give max_steps or max_episodes: every loop is bounded")
+        steps = episodes = 0
+        while (max_steps is None or steps < max_steps) and (
+                max_episodes is None or episodes < max_episodes):
+            episodes += self.step()
+            steps += len(self.envs)
