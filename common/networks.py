@@ -1,0 +1,152 @@
+"""The controller Q1(s, a; g) and meta-controller Q2(s, g) of the paper's Figure 4(b).
+
+Both use the DQN convolution stack (32x8x8/4, 64x4x4/2, 64x3x3/1, 512 hidden, ReLU) on 84x84
+inputs. Q1 sees the four frames plus a fifth channel, the binary mask of the goal's box; Q2 sees
+the four frames only. Frames travel and are stored as uint8; they are scaled to [0, 1] inside
+`forward`, so the wire and the replay memory never carry floats. The mask stays 0/1.
+
+`to_arrays` / `load_arrays` turn parameters into named numpy arrays for the wire codec and
+back, validating every name, shape and dtype, so an actor can never load parameters of another
+architecture by accident.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+from torch import nn
+
+FRAME_SIZE = 84
+FRAME_STACK = 4
+N_ACTIONS = 18
+HIDDEN = 512
+WIRE_DTYPES = ("float32", "float16")
+
+
+def dqn_torso(in_channels: int) -> nn.Sequential:
+    """The DQN (Nature 2015) convolution stack and its 512-unit hidden layer."""
+    return nn.Sequential(
+        nn.Conv2d(in_channels, 32, kernel_size=8, stride=4),
+        nn.ReLU(),
+        nn.Conv2d(32, 64, kernel_size=4, stride=2),
+        nn.ReLU(),
+        nn.Conv2d(64, 64, kernel_size=3, stride=1),
+        nn.ReLU(),
+        nn.Flatten(),
+        nn.Linear(64 * 7 * 7, HIDDEN),
+        nn.ReLU(),
+    )
+
+
+def _check_frames(frames: torch.Tensor, frame_stack: int) -> None:
+    if frames.dtype != torch.uint8 or frames.dim() != 4 or tuple(frames.shape[1:]) != (
+            frame_stack, FRAME_SIZE, FRAME_SIZE):
+        raise ValueError(f"frames: expected uint8 (B, {frame_stack}, {FRAME_SIZE}, {FRAME_SIZE}),"
+                         f" got {frames.dtype} {tuple(frames.shape)}")
+
+
+class ControllerQ(nn.Module):
+    """Q1(s, a; g): four frames and the goal mask in, one value per action out."""
+
+    def __init__(self, n_actions: int = N_ACTIONS, frame_stack: int = FRAME_STACK) -> None:
+        super().__init__()
+        if n_actions < 1 or frame_stack < 1:
+            raise ValueError(f"ControllerQ: n_actions and frame_stack must be >= 1, got "
+                             f"{n_actions} and {frame_stack}")
+        self.n_actions = n_actions
+        self.frame_stack = frame_stack
+        self.torso = dqn_torso(frame_stack + 1)
+        self.head = nn.Linear(HIDDEN, n_actions)
+
+    def forward(self, frames: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """frames uint8 (B, 4, 84, 84), mask uint8 0/1 (B, 84, 84) -> Q values (B, n_actions)."""
+        _check_frames(frames, self.frame_stack)
+        if mask.dtype != torch.uint8 or tuple(mask.shape) != (frames.shape[0], FRAME_SIZE,
+                                                              FRAME_SIZE):
+            raise ValueError(f"mask: expected uint8 ({frames.shape[0]}, {FRAME_SIZE}, "
+                             f"{FRAME_SIZE}), got {mask.dtype} {tuple(mask.shape)}")
+        x = torch.cat([frames.float() / 255.0, mask.unsqueeze(1).float()], dim=1)
+        return self.head(self.torso(x))
+
+
+class MetaQ(nn.Module):
+    """Q2(s, g): four frames in, one value per goal out."""
+
+    def __init__(self, n_goals: int, frame_stack: int = FRAME_STACK) -> None:
+        super().__init__()
+        if n_goals < 1 or frame_stack < 1:
+            raise ValueError(f"MetaQ: n_goals and frame_stack must be >= 1, got {n_goals} and "
+                             f"{frame_stack}")
+        self.n_goals = n_goals
+        self.frame_stack = frame_stack
+        self.torso = dqn_torso(frame_stack)
+        self.head = nn.Linear(HIDDEN, n_goals)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """frames uint8 (B, 4, 84, 84) -> Q values (B, n_goals)."""
+        _check_frames(frames, self.frame_stack)
+        return self.head(self.torso(frames.float() / 255.0))
+
+
+def to_arrays(module: nn.Module, dtype: str = "float32") -> dict[str, np.ndarray]:
+    """The module's state as named, contiguous numpy copies in state_dict order.
+
+    The arrays are copies: the learner may keep training while the codec sends them.
+    """
+    if dtype not in WIRE_DTYPES:
+        raise ValueError(f"to_arrays: dtype must be one of {', '.join(WIRE_DTYPES)}, got {dtype!r}")
+    torch_dtype = getattr(torch, dtype)
+    return {
+        name: tensor.detach().to(device="cpu", dtype=torch_dtype, copy=True).contiguous().numpy()
+        for name, tensor in module.state_dict().items()
+    }
+
+
+def load_arrays(module: nn.Module, arrays: Mapping[str, np.ndarray]) -> None:
+    """Load arrays from `to_arrays` into module, or raise ValueError naming the bad tensor.
+
+    Everything is checked before anything is copied, so a rejected message leaves the module as
+    it was. All arrays must share one wire dtype (float32 loads bit for bit; float16 is widened).
+    """
+    state = module.state_dict()
+    missing = [name for name in state if name not in arrays]
+    unexpected = [name for name in arrays if name not in state]
+    if missing or unexpected:
+        raise ValueError(f"parameters do not match {type(module).__name__}: missing "
+                         f"{missing or 'none'}, unexpected {unexpected or 'none'}")
+    dtypes = set()
+    for name, expected in state.items():
+        array = arrays[name]
+        if not isinstance(array, np.ndarray):
+            raise ValueError(f"parameter {name!r}: expected a numpy array, got "
+                             f"{type(array).__name__}")
+        if array.dtype.name not in WIRE_DTYPES:
+            raise ValueError(f"parameter {name!r}: dtype must be one of {', '.join(WIRE_DTYPES)},"
+                             f" got {array.dtype}")
+        if array.shape != tuple(expected.shape):
+            raise ValueError(f"parameter {name!r}: expected shape {tuple(expected.shape)}, got "
+                             f"{array.shape}")
+        if not np.isfinite(array).all():
+            raise ValueError(f"parameter {name!r}: holds NaN or infinite values")
+        dtypes.add(array.dtype.name)
+    if len(dtypes) > 1:
+        raise ValueError(f"parameters mix dtypes {sorted(dtypes)}; expected one wire dtype")
+    with torch.no_grad():
+        for name, tensor in state.items():
+            tensor.copy_(torch.tensor(arrays[name]))  # a copy: wire arrays are read-only
+
+
+def pick_device(name: str) -> torch.device:
+    """'cpu', 'cuda' or 'auto' (cuda when available) as a torch device; cuda must exist."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("device 'cuda' asked for, but torch sees no CUDA device (this torch "
+                             f"build: {torch.__version__}); use 'cpu' or 'auto'")
+        return torch.device("cuda")
+    raise ValueError(f"device must be one of cpu, cuda, auto; got {name!r}")
