@@ -52,6 +52,11 @@ class ZenohConfig:
     listen: list = _f([], doc="endpoints to listen on")
     config_file: str = _f("", doc="a Zenoh JSON5 config (TLS, access control); '' for none")
     multicast_scouting: bool = _f(False)
+    mode: str = _f("client", choices=("client", "peer"),
+                   doc="client: all traffic through the router; peer: direct links once found")
+    max_message_mib: int = _f(64, lo=1, hi=1024, doc="larger messages are refused on receipt")
+    connect_timeout_s: float = _f(10.0, lo=0.0, hi=3600.0, doc="a client waits this long for "
+                                  "its router before giving up")
 
 
 @dataclass
@@ -107,7 +112,11 @@ class LearnerConfig:
     soft_target_tau: float = _f(0.0, lo=0.0, hi=1.0, doc="> 0: soft updates instead")
     double_dqn: bool = _f(False)
     optimizer: str = _f("rmsprop", choices=("rmsprop", "adam"))
-    huber_delta: float = _f(1.0, lo=0.0)
+    rmsprop_alpha: float = _f(0.95, lo=0.0, hi=1.0, doc="RMSprop squared-gradient decay (DQN)")
+    rmsprop_eps: float = _f(0.01, lo=0.0, hi=1.0, doc="RMSprop epsilon (DQN); centered RMSprop")
+    adam_eps: float = _f(1.5e-4, lo=0.0, hi=1.0, doc="Adam epsilon (Dopamine's Rainbow scale)")
+    huber_delta: float = _f(1.0, lo=0.0, doc="Huber loss threshold; 0: the squared error")
+    meta_discount_by_steps: bool = _f(False, doc="Q2 target discounted by gamma**N, not gamma")
     grad_clip: float = _f(10.0, lo=0.0, doc="0 disables gradient-norm clipping")
     broadcast_every: int = _f(100, lo=1, doc="parameters sent every K updates")
     broadcast_dtype: str = _f("float32", choices=("float32", "float16"))
@@ -131,7 +140,7 @@ class MdpConfig:
 
     seeds: int = _f(10, lo=1, hi=1000)
     episodes: int = _f(20_000, lo=1)
-    learning_rate: float = _f(0.1, lo=0.0, hi=1.0, doc="same for both methods and both levels")
+    learning_rate: float = _f(0.01, lo=0.0, hi=1.0, doc="same for both methods and both levels")
     gamma: float = _f(0.99, lo=0.0, hi=1.0)
     epsilon_start: float = _f(1.0, lo=0.0, hi=1.0)
     epsilon_end: float = _f(0.1, lo=0.0, hi=1.0)
