@@ -1,0 +1,232 @@
+"""Zenoh for every hdqn process: options, sessions, keys, data publishers, liveliness.
+
+Every Zenoh subcommand takes the same options (`add_zenoh_arguments`), resolved against the
+config by `zenoh_settings`. Precedence, highest first: the command line, then a `--zenoh-config`
+JSON5 file where it sets a value, then the `zenoh` config section. Multicast scouting is off
+unless asked for, a peer listens on loopback unless told otherwise, and a client waits a bounded
+time for its router, so that start order does not matter within that time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+from hdqn.common.config import Config, ConfigError, set_value
+
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+PEER_LISTEN = "tcp/127.0.0.1:0"
+MODES = ("client", "peer", "router")
+_CHUNK = re.compile(r"[A-Za-z0-9_.\-]{1,64}\Z")
+_RETRY_S = 0.25
+
+
+class ZenohSetupError(RuntimeError):
+    """A Zenoh session that cannot be opened as configured; the message says which setting."""
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """The Zenoh options of every networked subcommand."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help="endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default "
+                            "zenoh.connect, tcp/127.0.0.1:7447)")
+    group.add_argument("--listen", action="append", metavar="ENDPOINT",
+                       help="endpoint to listen on (repeatable; default zenoh.listen)")
+    group.add_argument("--zenoh-config", metavar="FILE",
+                       help="a Zenoh JSON5 config file (TLS, access control); the options "
+                            "above override it")
+    group.add_argument("--mode", choices=("client", "peer"),
+                       help="client: through the router; peer: direct links (default zenoh.mode)")
+    group.add_argument("--run", metavar="NAME",
+                       help="run name; every key lives under hdqn/NAME/ (default run.name)")
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How one process joins the Zenoh network. Empty endpoint tuples mean 'not set here'."""
+
+    run: str
+    mode: str = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str = ""
+    multicast_scouting: bool = False
+    connect_timeout_s: float = 10.0
+    # Set on the command line: win over the file too.
+    explicit_connect: bool = False
+    explicit_listen: bool = False
+    explicit_mode: bool = False
+
+
+def zenoh_settings(args: argparse.Namespace, config: Config) -> ZenohSettings:
+    """Resolve the Zenoh options against the config; `--run` is also written to `run.name` so
+    that the run directory follows it."""
+    if getattr(args, "run", None):
+        set_value(config, "run.name", args.run)
+    check_key_chunk(config.run.name, "run name")
+    z = config.zenoh
+    connect = tuple(args.connect) if getattr(args, "connect", None) else tuple(z.connect)
+    listen = tuple(args.listen) if getattr(args, "listen", None) else tuple(z.listen)
+    config_file = getattr(args, "zenoh_config", None) or z.config_file
+    if config_file and not Path(config_file).is_file():
+        raise ConfigError(f"--zenoh-config: no such file {config_file!r}")
+    return ZenohSettings(
+        run=config.run.name, mode=getattr(args, "mode", None) or z.mode, connect=connect,
+        listen=listen, config_file=config_file, multicast_scouting=z.multicast_scouting,
+        connect_timeout_s=z.connect_timeout_s,
+        explicit_connect=bool(getattr(args, "connect", None)),
+        explicit_listen=bool(getattr(args, "listen", None)),
+        explicit_mode=bool(getattr(args, "mode", None)))
+
+
+def _insert(zconfig: zenoh.Config, key: str, value: object, what: str) -> None:
+    try:
+        zconfig.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as error:
+        raise ZenohSetupError(f"{what} {value!r}: {str(error).split(' at /')[0]}") from None
+
+
+def session_config(settings: ZenohSettings, mode: str | None = None) -> zenoh.Config:
+    """The zenoh.Config for these settings; `mode` forces a mode (the router's)."""
+    if settings.config_file:
+        try:
+            zconfig = zenoh.Config.from_file(settings.config_file)
+        except zenoh.ZError as error:
+            raise ZenohSetupError(f"Zenoh config {settings.config_file}: "
+                                  f"{str(error).split(' at /')[0]}") from None
+    else:
+        zconfig = zenoh.Config()
+    file_mode = json.loads(zconfig.get_json("mode"))
+    if mode is None:
+        mode = settings.mode if settings.explicit_mode or not file_mode else file_mode
+    if mode not in MODES:
+        raise ZenohSetupError(f"Zenoh mode {mode!r}: expected one of {', '.join(MODES)}")
+    _insert(zconfig, "mode", mode, "Zenoh mode")
+
+    file_connect = json.loads(zconfig.get_json("connect/endpoints"))
+    if settings.explicit_connect or not (isinstance(file_connect, list) and file_connect):
+        _insert(zconfig, "connect/endpoints", list(settings.connect), "connect endpoints")
+
+    file_listen = json.loads(zconfig.get_json("listen/endpoints"))
+    if settings.explicit_listen or not isinstance(file_listen, list):
+        listen = list(settings.listen)
+        if not listen and mode == "peer":
+            listen = [PEER_LISTEN]
+        if not listen and mode == "router":
+            listen = [DEFAULT_ROUTER_LISTEN]
+        _insert(zconfig, "listen/endpoints", listen, "listen endpoints")
+
+    if json.loads(zconfig.get_json("scouting/multicast/enabled")) is None:
+        _insert(zconfig, "scouting/multicast/enabled", settings.multicast_scouting,
+                "multicast scouting")
+    return zconfig
+
+
+def open_session(settings: ZenohSettings, mode: str | None = None) -> zenoh.Session:
+    """Open a session, retrying a client's connection until `connect_timeout_s` has passed."""
+    zconfig = session_config(settings, mode)
+    deadline = time.monotonic() + settings.connect_timeout_s
+    while True:
+        try:
+            return zenoh.open(zconfig)
+        except zenoh.ZError as error:
+            if time.monotonic() >= deadline:
+                raise ZenohSetupError(
+                    f"cannot open a Zenoh session (mode {json.loads(zconfig.get_json('mode'))}, "
+                    f"connect {list(settings.connect)}, listen {list(settings.listen)}): "
+                    f"{str(error).split(' at /')[0]}") from None
+        time.sleep(_RETRY_S)
+
+
+def check_key_chunk(value: str, what: str) -> str:
+    """A run, role or id used inside a key: no '/', no wildcards, nothing to escape in logs."""
+    if not isinstance(value, str) or not _CHUNK.match(value):
+        raise ConfigError(f"{what}: expected 1-64 of [A-Za-z0-9_.-], got {value!r}")
+    return value
+
+
+class Keys:
+    """The key space of one run (DESIGN.md, "Zenoh key space")."""
+
+    def __init__(self, run: str) -> None:
+        self.run = check_key_chunk(run, "run name")
+        self.prefix = f"hdqn/{run}"
+
+    def _leaf(self, *chunks: str) -> str:
+        for chunk in chunks:
+            check_key_chunk(chunk, "key chunk")
+        return "/".join((self.prefix, *chunks))
+
+    def d1(self, actor: str) -> str:
+        return self._leaf("d1", actor)
+
+    def d2(self, actor: str) -> str:
+        return self._leaf("d2", actor)
+
+    def priorities(self, learner: str) -> str:
+        return self._leaf("priorities", learner)
+
+    def status(self, role: str, ident: str) -> str:
+        return self._leaf("status", role, ident)
+
+    def stats(self, role: str, ident: str) -> str:
+        return self._leaf("stats", role, ident)
+
+    def alive(self, role: str, ident: str) -> str:
+        return self._leaf("alive", role, ident)
+
+    @property
+    def d1_all(self) -> str:
+        return f"{self.prefix}/d1/*"
+
+    @property
+    def d2_all(self) -> str:
+        return f"{self.prefix}/d2/*"
+
+    @property
+    def priorities_all(self) -> str:
+        return f"{self.prefix}/priorities/*"
+
+    @property
+    def params(self) -> str:
+        return f"{self.prefix}/params"
+
+    @property
+    def params_latest(self) -> str:
+        return f"{self.prefix}/params/latest"
+
+    @property
+    def sample(self) -> str:
+        return f"{self.prefix}/sample"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/alive/**"
+
+    def parse_alive(self, key: str) -> tuple[str, str] | None:
+        """(role, id) of a liveliness key of this run, None for anything else."""
+        head = f"{self.prefix}/alive/"
+        if not key.startswith(head):
+            return None
+        parts = key[len(head):].split("/")
+        return (parts[0], parts[1]) if len(parts) == 2 else None
+
+
+def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for data that must not be lost: RELIABLE, and BLOCK when queues are full
+    (Zenoh's default DROP loses large messages under load)."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
+def declare_liveliness(session: zenoh.Session, keys: Keys, role: str,
+                       ident: str) -> zenoh.LivelinessToken:
+    """Announce this process under hdqn/<run>/alive/<role>/<id> for as long as it lives."""
+    return session.liveliness().declare_token(keys.alive(role, ident))
