@@ -117,11 +117,11 @@ class LearnerConfig:
     adam_eps: float = _f(1.5e-4, lo=0.0, hi=1.0, doc="Adam epsilon (Dopamine's Rainbow scale)")
     huber_delta: float = _f(1.0, lo=0.0, doc="Huber loss threshold; 0: the squared error")
     meta_discount_by_steps: bool = _f(False, doc="Q2 target discounted by gamma**N, not gamma")
+    meta_reward_scale: float = _f(1.0, lo=0.0, doc="F is multiplied by this in Q2's target "
+                                  "(Montezuma pays 100 and 300; DQN clipped rewards to 1)")
     grad_clip: float = _f(10.0, lo=0.0, doc="0 disables gradient-norm clipping")
     broadcast_every: int = _f(100, lo=1, doc="parameters sent every K updates")
     broadcast_dtype: str = _f("float32", choices=("float32", "float16"))
-    meta_reward_scale: float = _f(1.0, lo=0.0, doc="F is multiplied by this in Q2's target "
-                                  "(Montezuma pays 100 and 300; DQN clipped rewards to 1)")
     checkpoint_every_s: float = _f(300.0, lo=0.0)
     prefetch: int = _f(4, lo=1, hi=64, doc="sample queries in flight")
     device: str = _f("cpu", choices=("cpu", "cuda", "auto"))
