@@ -19,6 +19,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "entities": ("hdqn.common.entities_cmd", "draw and list the detected entities of room 1"),
     "router": ("hdqn.common.router", "a Zenoh router for single-host runs"),
     "replay": ("hdqn.replay_server.server", "the replay server holding D1 and D2"),
+    "learner": ("hdqn.learner.process", "the learner: updates Q1 and Q2, broadcasts parameters"),
+    "actor": ("hdqn.actors.actor", "an actor: plays Montezuma's Revenge, publishes D1 and D2"),
+    "train": ("hdqn.common.launcher", "a whole run on this host: router, replay, learner, actors"),
+    "status": ("hdqn.common.status_cmd", "the processes alive in a run and their counters"),
 }
 
 

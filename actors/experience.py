@@ -1,0 +1,117 @@
+"""The actor's side of "store transition": the loop's sink, turned into wire messages.
+
+Controller steps accumulate per environment into D1 segments (each frame sent once: the reset
+frame opens an episode's first segment, then one new frame per step); meta transitions are sent
+in small D2 batches and at every episode end. The writer knows nothing of Zenoh: `publish`
+receives (table, payload), so the same code feeds a benchmark or a test.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from hdqn.common import wire
+from hdqn.common.hierarchy import ControllerTransition, EpisodeSummary, MetaTransition
+
+RECENT = 100  # episodes and options behind the running means
+D2_BATCH = 16  # meta transitions per D2 message at most
+
+
+@dataclasses.dataclass
+class _Segment:
+    """The part of one episode not yet sent."""
+
+    episode: int
+    first_step: int = 0
+    frames: list = dataclasses.field(default_factory=list)
+    steps: list = dataclasses.field(default_factory=list)
+
+
+class ExperienceWriter:
+    """A `TransitionSink` that encodes D1 segments and D2 batches and hands them to `publish`."""
+
+    def __init__(self, sender: wire.Sender, limits: wire.WireLimits, n_envs: int,
+                 segment_steps: int, publish: Callable[[str, bytes], None],
+                 on_episode: Callable[[EpisodeSummary], None] = lambda summary: None) -> None:
+        self.sender, self.limits, self.segment_steps = sender, limits, segment_steps
+        self.publish, self.on_episode = publish, on_episode
+        self.segments = [_Segment(episode=-1) for _ in range(n_envs)]
+        self.d2_buffer: list[MetaTransition] = []
+        self.episode_base = time.time_ns() // 1000  # episode ids unique across restarts
+        self.returns: collections.deque[float] = collections.deque(maxlen=RECENT)
+        self.options: collections.deque[bool] = collections.deque(maxlen=RECENT)
+        self.episodes = 0
+        self.events: collections.Counter[str] = collections.Counter()
+
+    def controller_transition(self, t: ControllerTransition) -> None:
+        segment = self.segments[t.env_index]
+        if t.step == 0:
+            self.segments[t.env_index] = segment = _Segment(episode=self.episode_base + t.episode)
+            segment.frames.append(t.state[-1])
+        segment.frames.append(t.next_state[-1])
+        segment.steps.append((t.action, t.goal, t.reward, t.extrinsic, t.goal_reached,
+                              t.terminal))
+        episode_end = t.terminal or t.truncated
+        if t.goal_reached or episode_end:
+            self.options.append(t.goal_reached)
+        if len(segment.steps) >= self.segment_steps or episode_end:
+            self._send_segment(segment, episode_end)
+
+    def _send_segment(self, segment: _Segment, episode_end: bool) -> None:
+        action, goal, intrinsic, extrinsic, reached, terminal = zip(*segment.steps, strict=True)
+        message = wire.D1Segment(
+            sender=self.sender, actor=self.sender.id, episode=segment.episode,
+            first_step=segment.first_step, frames=np.stack(segment.frames),
+            action=np.array(action, np.uint8), goal=np.array(goal, np.uint8),
+            intrinsic=np.array(intrinsic, np.float32), extrinsic=np.array(extrinsic, np.float32),
+            goal_reached=np.array(reached, bool), terminal=np.array(terminal, bool),
+            episode_end=episode_end)
+        self.publish("d1", wire.encode_d1_segment(message, self.limits))
+        segment.first_step += len(segment.steps)
+        segment.frames, segment.steps = [], []
+
+    def meta_transition(self, t: MetaTransition) -> None:
+        # The environment returns a fresh stack each step: holding references copies nothing.
+        self.d2_buffer.append(t)
+        if len(self.d2_buffer) >= D2_BATCH:
+            self._send_d2()
+
+    def _send_d2(self) -> None:
+        if not self.d2_buffer:
+            return
+        batch, self.d2_buffer = self.d2_buffer, []
+        message = wire.D2Transitions(
+            sender=self.sender, s0=np.stack([t.start_state for t in batch]),
+            goal=np.array([t.goal for t in batch], np.uint8),
+            F=np.array([t.extrinsic_return for t in batch], np.float32),
+            sN=np.stack([t.end_state for t in batch]),
+            terminal=np.array([t.terminal for t in batch], bool),
+            steps=np.array([t.steps for t in batch], np.int32))
+        self.publish("d2", wire.encode_d2_transitions(message, self.limits))
+
+    def episode_end(self, summary: EpisodeSummary) -> None:
+        self._send_d2()
+        self.episodes += 1
+        self.returns.append(summary.extrinsic_return)
+        self.events.update(summary.events)
+        self.on_episode(summary)
+
+    def flush(self) -> None:
+        """Send the unfinished segments (a clean stop loses nothing)."""
+        for segment in self.segments:
+            if segment.steps:
+                self._send_segment(segment, episode_end=False)
+        self._send_d2()
+
+    @property
+    def mean_return(self) -> float:
+        return float(np.mean(self.returns)) if self.returns else 0.0
+
+    @property
+    def goal_success(self) -> float:
+        return float(np.mean(self.options)) if self.options else 0.0

@@ -1,0 +1,79 @@
+"""`hdqn train --profile test` as a user runs it, checked from the outside."""
+
+from __future__ import annotations
+
+import csv
+import re
+import signal
+import time
+
+import pytest
+
+from hdqn.common.status_cmd import collect_status
+from hdqn.common.zenoh_util import ZenohSettings, open_session
+from tests.conftest import free_port, hdqn_command
+
+pytestmark = pytest.mark.slow
+
+
+def wait_for(session, run, predicate, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    status = {}
+    while time.monotonic() < deadline:
+        status = collect_status(session, run, timeout_s=1.0)
+        if predicate(status):
+            return status
+        time.sleep(1.0)
+    raise AssertionError(f"condition not met in {timeout_s} s; last status: {status}")
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as handle:
+            return handle.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_local_training_run_end_to_end(tmp_path, processes):
+    port, run = free_port(), "e2e"
+    run_dir = tmp_path / "run"
+    launcher = processes.start(hdqn_command(
+        "train", "--profile", "test", "--run", run, "--run-dir", str(run_dir), "--port",
+        str(port), "--duration", "400"), log_path=tmp_path / "train.log")
+    settings = ZenohSettings(run=run, connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=60)
+    first_version = {}
+
+    def actor_version(status):
+        return int(status.get("actor/actor-0", {}).get("param_version", 0))
+
+    with open_session(settings) as session:
+        def learning(status):
+            version = actor_version(status)
+            if version and "v" not in first_version:
+                first_version["v"] = version
+            learner = status.get("learner/0", {})
+            replay = status.get("replay/0", {})
+            return (learner.get("controller_updates", 0) > 20
+                    and learner.get("meta_updates", 0) > 2
+                    and replay.get("d1", {}).get("size", 0) > 500
+                    and replay.get("d2", {}).get("size", 0) > 10
+                    and "v" in first_version and version >= first_version["v"] + 2)
+
+        status = wait_for(session, run, learning, timeout_s=240)
+    assert launcher.poll() is None
+    launcher.send_signal(signal.SIGINT)
+    assert launcher.wait(timeout=180) == 0
+    log = (tmp_path / "train.log").read_text()
+    pids = [int(p) for p in re.findall(r"pid (\d+)", log)]
+    assert len(pids) == 4  # router, replay, learner, one actor
+    assert not [pid for pid in pids if pid_alive(pid)]
+    assert status["actor/actor-0"]["d1_sent"] > 0
+    assert list((run_dir / "checkpoints").glob("*.pt"))
+    assert list((run_dir / "replay").glob("snapshot*"))
+    assert list((run_dir / "metrics").glob("events.out.tfevents.*"))
+    with open(run_dir / "metrics" / "scalars.csv") as handle:
+        tags = {row["tag"] for row in csv.DictReader(handle)}
+    assert {"controller/loss", "meta/loss", "learner/updates_per_s",
+            "learner/param_version", "actors/extrinsic_return"} <= tags
+    assert "run directory:" in log
