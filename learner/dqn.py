@@ -146,10 +146,12 @@ class DQNLearner(abc.ABC):
         updates = state.get("updates")
         if not isinstance(updates, int) or updates < 0:
             raise ValueError(f"state has no valid update count: {updates!r}")
-        try:
+        for part in ("online", "target"):  # checked first, so a misfit changes nothing
+            _check_module_state(state.get(part), self.online, part)
+        try:  # the optimiser checks its groups before it changes; the networks fit (above)
+            self.optimizer.load_state_dict(state["optimizer"])
             self.online.load_state_dict(state["online"])
             self.target.load_state_dict(state["target"])
-            self.optimizer.load_state_dict(state["optimizer"])
         except (KeyError, RuntimeError, ValueError, TypeError) as error:
             raise ValueError(f"state does not fit {type(self.online).__name__}: {error}") from None
         self.updates = updates
@@ -225,6 +227,19 @@ class MetaLearner(DQNLearner):
                        chosen=_to_device(goal, self.device),
                        reward=_to_device(extrinsic, self.device),
                        discount=_to_device(discount, self.device))
+
+
+def _check_module_state(state: Any, module: nn.Module, part: str) -> None:
+    expected = module.state_dict()
+    if not isinstance(state, Mapping) or list(state) != list(expected):
+        raise ValueError(f"state's {part!r} network does not have the tensors of "
+                         f"{type(module).__name__}")
+    for name, tensor in expected.items():
+        if not isinstance(state[name], torch.Tensor) or state[name].shape != tensor.shape:
+            shape = getattr(state[name], "shape", None)
+            raise ValueError(f"state's {part!r} tensor {name!r} has shape "
+                             f"{tuple(shape) if shape is not None else None}, "
+                             f"{type(module).__name__} needs {tuple(tensor.shape)}")
 
 
 _TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.int64): torch.int64,

@@ -1,0 +1,209 @@
+"""A learner resumed from a checkpoint is the learner that stopped; a damaged, foreign or
+mismatched checkpoint is refused with CheckpointError instead of being half loaded."""
+
+from __future__ import annotations
+
+import os
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from hdqn.common.config import LearnerConfig, load_config, to_dict
+from hdqn.learner.checkpoint import (
+    SCHEMA_VERSION,
+    CheckpointError,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from hdqn.learner.dqn import ControllerLearner, MetaLearner
+
+CPU = torch.device("cpu")
+GOALS = ["left door", "right door", "middle ladder", "bottom-left ladder",
+         "bottom-right ladder", "key"]
+CONFIG = LearnerConfig(target_update_every=2)
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _batches(seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    frames = [rng.integers(0, 256, (4, 4, 84, 84), dtype=np.uint8) for _ in range(2)]
+    mask = np.zeros((4, 84, 84), dtype=np.uint8)
+    mask[:, 10:20, 30:40] = 1
+    controller = {"s": frames[0], "s_next": frames[1], "mask": mask,
+                  "action": rng.integers(0, 18, 4), "reward": rng.random(4),
+                  "done": rng.random(4) < 0.5}
+    meta = {"s0": frames[0], "sN": frames[1], "goal": rng.integers(0, 6, 4),
+            "F": rng.random(4) * 100, "terminal": rng.random(4) < 0.5,
+            "steps": rng.integers(1, 20, 4)}
+    return controller, meta
+
+
+def _learners(seed: int, n_goals: int = 6) -> tuple[ControllerLearner, MetaLearner]:
+    torch.manual_seed(seed)
+    return (ControllerLearner(CONFIG, n_goals=n_goals, device=CPU),
+            MetaLearner(CONFIG, n_goals=n_goals, device=CPU))
+
+
+def _trained() -> tuple[ControllerLearner, MetaLearner]:
+    controller, meta = _learners(seed=0)
+    controller_batch, meta_batch = _batches()
+    for _ in range(3):  # odd, so the targets lag one update behind the online networks
+        controller.update(controller_batch)
+        meta.update(meta_batch)
+    return controller, meta
+
+
+def _save(directory, controller, meta, keep: int = 3, version: int = 7, **extra):
+    arguments = {"counters": {"env_steps": 1234, "param_version": version},
+                 "schedule": {"phase": 2, "epsilon2": 0.55},
+                 "config": to_dict(load_config(profile="test")), "goal_names": GOALS,
+                 **extra}
+    return save_checkpoint(directory, controller=controller.state_dict(),
+                           meta=meta.state_dict(), keep=keep, **arguments)
+
+
+def _params(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def test_a_resumed_learner_has_the_same_networks_counters_and_next_update(tmp_path):
+    controller, meta = _trained()
+    path = _save(tmp_path, controller, meta)
+    state = load_checkpoint(path, goal_names=GOALS)
+    restored_controller, restored_meta = _learners(seed=1)
+    restored_controller.load_state_dict(state["controller"])
+    restored_meta.load_state_dict(state["meta"])
+
+    assert (restored_controller.updates, restored_meta.updates) == (3, 3)
+    assert state["counters"] == {"env_steps": 1234, "param_version": 7}
+    assert state["schedule"] == {"phase": 2, "epsilon2": 0.55}
+    assert state["config"] == to_dict(load_config(profile="test"))
+    assert state["goal_names"] == GOALS
+    controller_batch, meta_batch = _batches(seed=5)
+    frames, mask = torch.from_numpy(controller_batch["s"]), torch.from_numpy(
+        controller_batch["mask"])
+    for original, restored in ((controller, restored_controller), (meta, restored_meta)):
+        for network in ("online", "target"):
+            inputs = (frames, mask) if original is controller else (frames,)
+            with torch.no_grad():
+                assert torch.equal(getattr(original, network)(*inputs),
+                                   getattr(restored, network)(*inputs))
+    # The optimiser state came back too: the next update is the same bit for bit.
+    for original, restored, batch in ((controller, restored_controller, controller_batch),
+                                      (meta, restored_meta, meta_batch)):
+        assert original.update(batch) == restored.update(batch)
+        for a, b in zip(_params(original.online), _params(restored.online), strict=True):
+            assert torch.equal(a, b)
+
+
+def test_only_the_newest_checkpoints_are_kept_and_the_latest_is_found(tmp_path):
+    controller, meta = _learners(seed=0)
+    assert latest_checkpoint(tmp_path / "missing") is None
+    assert latest_checkpoint(tmp_path) is None
+    (tmp_path / ".checkpoint-00000009.pt.tmp").write_bytes(b"a save that crashed")
+    paths = [_save(tmp_path, controller, meta, keep=2, version=v) for v in range(3)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [p.name for p in paths[1:]]
+    assert latest_checkpoint(tmp_path) == paths[-1]
+    assert load_checkpoint(latest_checkpoint(tmp_path))["counters"]["param_version"] == 2
+
+
+def _damaged(tmp_path, damage) -> str:
+    controller, meta = _learners(seed=0)
+    path = _save(tmp_path, controller, meta)
+    data = bytearray(path.read_bytes())
+    path.write_bytes(damage(data))
+    return path
+
+
+@pytest.mark.parametrize("damage, fragment", [
+    (lambda data: bytes(data[:len(data) // 2]), "not a readable checkpoint"),
+    (lambda data: bytes(data[:100]), "not a readable checkpoint"),
+    (lambda data: os.urandom(4096), "not a readable checkpoint"),
+    (lambda data: bytes(data[:len(data) // 2]) + bytes([data[len(data) // 2] ^ 0xFF])
+     + bytes(data[len(data) // 2 + 1:]), "do not match their digest"),
+])
+def test_a_damaged_file_raises_checkpoint_error(tmp_path, damage, fragment):
+    with pytest.raises(CheckpointError, match=fragment):
+        load_checkpoint(_damaged(tmp_path, damage))
+
+
+class _RunsCode:
+    def __reduce__(self):
+        return (os.system, ("touch pwned",))
+
+
+def test_a_file_holding_arbitrary_objects_is_refused_without_running_them(tmp_path,
+                                                                          monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "checkpoint-00000001.pt"
+    torch.save({"format": "hdqn-learner-checkpoint", "payload": _RunsCode()}, path)
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(path)
+    assert not (tmp_path / "pwned").exists()
+
+
+def test_another_schema_version_or_format_is_refused(tmp_path):
+    controller, meta = _learners(seed=0)
+    payload = torch.load(_save(tmp_path, controller, meta), weights_only=True)
+    newer = tmp_path / "newer.pt"
+    torch.save({**payload, "schema": SCHEMA_VERSION + 1}, newer)
+    with pytest.raises(CheckpointError, match=f"schema version {SCHEMA_VERSION + 1}"):
+        load_checkpoint(newer)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(CheckpointError, match="not an hdqn learner checkpoint"):
+        load_checkpoint(foreign)
+    with pytest.raises(CheckpointError, match="no such checkpoint"):
+        load_checkpoint(tmp_path / "absent.pt")
+
+
+def test_a_checkpoint_of_another_goal_set_is_refused(tmp_path):
+    controller, meta = _learners(seed=0)
+    path = _save(tmp_path, controller, meta)
+    with pytest.raises(CheckpointError, match="written for goals"):
+        load_checkpoint(path, goal_names=[*GOALS, "rope"])
+
+
+def test_a_learner_of_another_shape_refuses_the_state_and_stays_as_it_was(tmp_path):
+    controller, meta = _learners(seed=0)
+    state = load_checkpoint(_save(tmp_path, controller, meta))
+    _, seven_goals = _learners(seed=1, n_goals=7)
+    before = _params(seven_goals.online)
+    with pytest.raises(ValueError, match=re.escape("head.weight")):
+        seven_goals.load_state_dict(state["meta"])
+    assert seven_goals.updates == 0
+    assert all(torch.equal(a, b) for a, b in zip(before, _params(seven_goals.online),
+                                                 strict=True))
+    adam = MetaLearner(LearnerConfig(optimizer="adam"), n_goals=6, device=CPU)
+    with pytest.raises(ValueError, match="optimiser 'rmsprop'"):
+        adam.load_state_dict(state["meta"])
+
+
+def test_numpy_numbers_in_the_schedule_are_stored_as_plain_numbers(tmp_path):
+    controller, meta = _learners(seed=0)
+    path = _save(tmp_path, controller, meta,
+                 schedule={"phase": np.int64(1), "epsilon2": np.float32(0.5)})
+    schedule = load_checkpoint(path)["schedule"]
+    assert schedule == {"phase": 1, "epsilon2": 0.5}
+    assert type(schedule["phase"]) is int and type(schedule["epsilon2"]) is float
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    ({"counters": {"env_steps": -1}}, "counter 'env_steps' must be a non-negative integer"),
+    ({"schedule": {"phase": object()}}, "object cannot go into a checkpoint"),
+])
+def test_values_that_cannot_be_resumed_from_are_refused_at_save(tmp_path, extra, fragment):
+    controller, meta = _learners(seed=0)
+    with pytest.raises(ValueError, match=fragment):
+        _save(tmp_path, controller, meta, **extra)
+    assert latest_checkpoint(tmp_path) is None
