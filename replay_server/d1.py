@@ -1,0 +1,349 @@
+"""D1, the controller's replay memory: each frame stored once in a ring, stacks rebuilt on sampling.
+
+The layout follows Dopamine's circular buffer, adapted to segments of many actors arriving
+interleaved. Slot i holds one frame f_j of some episode and, when j >= 1, the step that ended at
+it (action, goal, rewards, flags of step j-1). Beside each slot:
+
+- `prev`: the slot of f_{j-1} of the same episode (f_0 points to itself, which repeats f_0 below
+  the episode's start as the environment does at reset). Following `prev` `stack` times from a
+  transition's slot gives the frames of s and s'; stacks so never cross episodes or actors.
+- `oldest`: the write count of the oldest frame that transition needs, f_{max(0, j - stack)}.
+  Frames are overwritten in write order, so a transition is intact exactly while that frame is:
+  `oldest >= written - capacity`. Checking one number per candidate keeps sampling vectorised.
+- `dependents`: how many intact transitions have this slot's frame as their oldest, so the
+  count of sampleable transitions stays exact as frames are overwritten.
+
+That is 23 bytes beside each 84x84 frame (7056 bytes); the prioritized sampler adds a float64
+sum tree (about 16 bytes a slot). The table is not thread-safe: the server serialises access.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from hdqn.replay_server.sampling import (
+    SlotSampler,
+    check_array,
+    check_batch_size,
+    live_slots,
+    ring_counters,
+    ring_put,
+    state_array,
+    state_value,
+)
+
+_HAS_STEP = 1  # the frame ends a step, so a transition is stored in this slot
+_GOAL_REACHED = 2
+_TERMINAL = 4
+_STATE_VERSION = 1
+_MAX_ID = 2**63 - 1
+
+EpisodeKey = tuple[str, int]
+
+
+@dataclass
+class _OpenEpisode:
+    next_step: int
+    recent: np.ndarray  # write counts of its last min(next_step + 1, stack) frames, oldest first
+
+
+class D1Table:
+    """Controller transitions (s, a, g, r, s', done) of many actors, frames stored once.
+
+    An episode's frames are f_0, f_1, ...; step t goes from f_t to f_{t+1}; s_t stacks
+    f_{t-3}..f_t with f_0 repeated below 0. A segment with `first_step` k and n steps carries
+    f_{k+1}..f_{k+n}, preceded by f_0 when k is 0. At most `max_open_episodes` unfinished
+    episodes (and as many finished ones, to reject their duplicates) are remembered; the least
+    recently extended is forgotten first.
+    """
+
+    def __init__(self, capacity: int, frame_shape: tuple[int, ...] = (84, 84), stack: int = 4,
+                 sampler: str = "uniform", alpha: float = 0.6, beta: float = 0.4,
+                 max_open_episodes: int = 4096) -> None:
+        for name, value, lo, hi in (("capacity", capacity, 2, 2**31 - 1), ("stack", stack, 1, 64),
+                                    ("max_open_episodes", max_open_episodes, 1, 2**31 - 1)):
+            if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
+                raise ValueError(f"{name}: expected an integer in {lo}..{hi}, got {value!r}")
+        frame_shape = tuple(frame_shape)
+        if not frame_shape or not all(isinstance(d, int) and d > 0 for d in frame_shape):
+            raise ValueError(f"frame_shape: expected positive integers, got {frame_shape!r}")
+        self.capacity = capacity
+        self.frame_shape = frame_shape
+        self.stack = stack
+        self.max_open_episodes = max_open_episodes
+        self._sampler = SlotSampler(capacity, sampler, alpha, beta)
+        self._frames = np.zeros((capacity, *frame_shape), np.uint8)
+        self._prev = np.zeros(capacity, np.int32)
+        self._oldest = np.zeros(capacity, np.int64)
+        self._dependents = np.zeros(capacity, np.uint8)
+        self._action = np.zeros(capacity, np.uint8)
+        self._goal = np.zeros(capacity, np.uint8)
+        self._intrinsic = np.zeros(capacity, np.float32)
+        self._extrinsic = np.zeros(capacity, np.float32)
+        self._flags = np.zeros(capacity, np.uint8)
+        self._written = 0  # frames ever written: the next frame's write count
+        self._valid = 0  # sampleable transitions
+        self._open: OrderedDict[EpisodeKey, _OpenEpisode] = OrderedDict()
+        self._ended: OrderedDict[EpisodeKey, None] = OrderedDict()
+
+    def __len__(self) -> int:
+        return self._valid
+
+    @property
+    def sampler(self) -> str:
+        return self._sampler.kind
+
+    @property
+    def nbytes(self) -> int:
+        arrays = (self._frames, self._prev, self._oldest, self._dependents, self._action,
+                  self._goal, self._intrinsic, self._extrinsic, self._flags)
+        return sum(a.nbytes for a in arrays) + self._sampler.nbytes
+
+    @property
+    def _filled(self) -> int:
+        return min(self._written, self.capacity)
+
+    def add_segment(self, actor: str, episode: int, first_step: int, frames: np.ndarray,
+                    action: np.ndarray, goal: np.ndarray, intrinsic: np.ndarray,
+                    extrinsic: np.ndarray, goal_reached: np.ndarray, terminal: np.ndarray,
+                    episode_end: bool) -> int:
+        """Store one segment and return its number of steps; ValueError stores nothing."""
+        key = self._check_key(actor, episode, first_step)
+        where = f"segment of actor {actor!r} episode {episode} at step {first_step}"
+        try:
+            action = check_array("action", action, "byte", (None,))
+            n = len(action)
+            if n == 0:
+                raise ValueError("a segment holds at least one step")
+            count = n + 1 if first_step == 0 else n
+            frames = check_array("frames", frames, "uint8", (count, *self.frame_shape))
+            goal = check_array("goal", goal, "byte", (n,))
+            intrinsic = check_array("intrinsic", intrinsic, "float", (n,))
+            extrinsic = check_array("extrinsic", extrinsic, "float", (n,))
+            goal_reached = check_array("goal_reached", goal_reached, "bool", (n,))
+            terminal = check_array("terminal", terminal, "bool", (n,))
+            if not isinstance(episode_end, (bool, np.bool_)):
+                raise ValueError(f"episode_end: expected a bool, got {type(episode_end).__name__}")
+            if count > self.capacity:
+                raise ValueError(f"{count} frames do not fit a ring of {self.capacity}")
+            known = self._continued_frames(key, first_step)
+        except ValueError as error:
+            raise ValueError(f"{where}: {error}") from None
+
+        written, capacity = self._written, self.capacity
+        first_index = first_step + 1 if first_step else 0  # episode index of the first new frame
+        base = first_index - len(known)  # episode index of chain[0]
+        counters = written + np.arange(count, dtype=np.int64)
+        chain = np.concatenate([known, counters])
+        index = first_index + np.arange(count)
+        prev = chain[np.maximum(index - 1, 0) - base]
+        oldest = chain[np.maximum(index - self.stack, 0) - base]
+        floor = max(0, written + count - capacity)
+
+        # Transitions whose oldest frame is about to be overwritten stop being sampleable.
+        slots = counters % capacity
+        self._valid -= int(self._dependents[slots].sum())
+        self._dependents[slots] = 0
+
+        start = written % capacity
+        pad = count - n
+        flags = np.zeros(count, np.uint8)
+        flags[pad:] = _HAS_STEP | goal_reached * _GOAL_REACHED | terminal * _TERMINAL
+        ring_put(self._frames, start, frames)
+        ring_put(self._prev, start, (prev % capacity).astype(np.int32))
+        ring_put(self._oldest, start, oldest)
+        ring_put(self._flags, start, flags)
+        for column, values in ((self._action, action), (self._goal, goal),
+                               (self._intrinsic, intrinsic), (self._extrinsic, extrinsic)):
+            ring_put(column, start, np.concatenate([np.zeros(pad, column.dtype), values]))
+
+        intact = (flags != 0) & (oldest >= floor)
+        self._valid += int(intact.sum())
+        np.add.at(self._dependents, oldest[intact] % capacity, 1)
+        self._sampler.on_write(slots, intact)
+        self._written = written + count
+        self._remember(key, first_step + n, chain, bool(episode_end))
+        return n
+
+    def _check_key(self, actor: object, episode: object, first_step: object) -> EpisodeKey:
+        if not isinstance(actor, str) or not actor:
+            raise ValueError(f"actor: expected a non-empty string, got {actor!r}")
+        for name, value in (("episode", episode), ("first_step", first_step)):
+            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) \
+                    or not 0 <= value <= _MAX_ID:
+                raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
+        return actor, int(episode)
+
+    def _continued_frames(self, key: EpisodeKey, first_step: int) -> np.ndarray:
+        """Write counts of the stored frames a segment at `first_step` builds on, or ValueError."""
+        open_episode = self._open.get(key)
+        if first_step == 0:
+            if open_episode is not None:
+                raise ValueError(f"the episode already started: step 0 is a duplicate (next "
+                                 f"expected step {open_episode.next_step})")
+            if key in self._ended:
+                raise ValueError("the episode already ended")
+            return np.empty(0, np.int64)
+        if open_episode is None:
+            if key in self._ended:
+                raise ValueError("the episode already ended")
+            raise ValueError("the episode is unknown: an episode starts with a segment at "
+                             "step 0 carrying f_0 (or it was forgotten)")
+        expected = open_episode.next_step
+        if first_step > expected:
+            raise ValueError(f"expected step {expected}: steps {expected}..{first_step - 1} "
+                             "are missing")
+        if first_step < expected:
+            raise ValueError(f"expected step {expected}: steps {first_step}..{expected - 1} "
+                             "were already stored")
+        return open_episode.recent
+
+    def _remember(self, key: EpisodeKey, next_step: int, chain: np.ndarray, ended: bool) -> None:
+        if ended:
+            self._open.pop(key, None)
+            self._ended[key] = None
+            if len(self._ended) > self.max_open_episodes:
+                self._ended.popitem(last=False)
+            return
+        recent = chain[-min(next_step + 1, self.stack):].copy()
+        self._open[key] = _OpenEpisode(next_step, recent)
+        self._open.move_to_end(key)
+        if len(self._open) > self.max_open_episodes:
+            self._open.popitem(last=False)
+
+    def _is_valid(self, slots: np.ndarray) -> np.ndarray:
+        floor = self._written - self.capacity
+        return ((self._flags[slots] & _HAS_STEP) != 0) & (self._oldest[slots] >= floor)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """A minibatch: stacks (B, stack, *frame_shape) for s and s', and the step's data.
+
+        `reward` is the intrinsic reward; `done` is goal reached or terminal; `indices`
+        identify the items for `update_priorities`; `weights` are importance weights.
+        """
+        batch_size = check_batch_size(batch_size)
+        if self._valid == 0:
+            raise ValueError("d1 holds no sampleable transition yet")
+        slots, weights = self._sampler.draw(batch_size, rng, self._filled, self._valid,
+                                            self._is_valid)
+        columns = [slots]
+        for _ in range(self.stack):
+            columns.append(self._prev[columns[-1]])
+        chain = np.stack(columns[::-1], axis=1)
+        flags = self._flags[slots]
+        return {
+            "s": self._frames[chain[:, :-1]],
+            "s_next": self._frames[chain[:, 1:]],
+            "action": self._action[slots],
+            "goal": self._goal[slots],
+            "reward": self._intrinsic[slots],
+            "extrinsic": self._extrinsic[slots],
+            "done": (flags & (_GOAL_REACHED | _TERMINAL)) != 0,
+            "indices": ring_counters(slots, self._written, self.capacity),
+            "weights": weights,
+        }
+
+    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
+        """New priorities for sampled items (prioritized only); overwritten items are skipped."""
+        if not self._sampler.prioritized:
+            raise ValueError("d1 samples uniformly: it keeps no priorities to update")
+        slots, priorities = live_slots(indices, priorities, self._written, self.capacity)
+        intact = self._is_valid(slots)
+        self._sampler.update(slots[intact], priorities[intact])
+
+    def state_dict(self) -> dict[str, np.ndarray | int | float | str]:
+        """Everything needed to rebuild the table; `frames` is a view, so save it before the
+        table changes again (the other arrays are copies)."""
+        filled = self._filled
+        episodes = list(self._open.items())
+        recent = np.full((len(episodes), self.stack), -1, np.int64)
+        for row, (_, episode) in enumerate(episodes):
+            recent[row, :len(episode.recent)] = episode.recent
+        state: dict[str, np.ndarray | int | float | str] = {
+            "kind": "d1", "version": _STATE_VERSION, "capacity": self.capacity,
+            "frame_shape": np.array(self.frame_shape, np.int64), "stack": self.stack,
+            "sampler": self.sampler, "alpha": self._sampler.alpha, "beta": self._sampler.beta,
+            "max_open_episodes": self.max_open_episodes, "written": self._written,
+            "frames": self._frames[:filled],
+        }
+        for name in ("prev", "oldest", "action", "goal", "intrinsic", "extrinsic", "flags"):
+            state[name] = getattr(self, f"_{name}")[:filled].copy()
+        state["open_actor"] = np.array([actor for (actor, _), _ in episodes], dtype=str)
+        state["open_episode"] = np.array([ep for (_, ep), _ in episodes], np.int64)
+        state["open_next_step"] = np.array([e.next_step for _, e in episodes], np.int64)
+        state["open_recent"] = recent
+        state["ended_actor"] = np.array([actor for actor, _ in self._ended], dtype=str)
+        state["ended_episode"] = np.array([ep for _, ep in self._ended], np.int64)
+        state.update(self._sampler.state_dict(filled))
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> D1Table:
+        """The table `state_dict` described; ValueError says what does not fit."""
+        if state.get("kind") != "d1" or state.get("version") != _STATE_VERSION:
+            raise ValueError(f"state: expected a d1 table of version {_STATE_VERSION}, got "
+                             f"kind {state.get('kind')!r} version {state.get('version')!r}")
+        capacity = state_value(state, "capacity", int)
+        stack = state_value(state, "stack", int)
+        frame_shape = state.get("frame_shape")
+        if not isinstance(frame_shape, np.ndarray) or frame_shape.ndim != 1:
+            raise ValueError("state: 'frame_shape' must be a 1-D array")
+        table = cls(capacity, tuple(int(d) for d in frame_shape), stack,
+                    state_value(state, "sampler", str), state_value(state, "alpha", float),
+                    state_value(state, "beta", float),
+                    state_value(state, "max_open_episodes", int))
+        written = state_value(state, "written", int)
+        if written < 0:
+            raise ValueError(f"state: 'written' must be >= 0, got {written}")
+        filled = min(written, capacity)
+        frames = state_array(state, "frames", np.uint8, (filled, *table.frame_shape))
+        columns = {name: state_array(state, name, getattr(table, f"_{name}").dtype, (filled,))
+                   for name in ("prev", "oldest", "action", "goal", "intrinsic", "extrinsic",
+                                "flags")}
+        if filled and (columns["prev"].min() < 0 or columns["prev"].max() >= filled
+                       or columns["oldest"].min() < 0 or columns["oldest"].max() >= written
+                       or columns["flags"].max() > _HAS_STEP | _GOAL_REACHED | _TERMINAL):
+            raise ValueError("state: prev, oldest or flags hold values out of range")
+        if filled == capacity and frames.flags.c_contiguous and frames.flags.writeable:
+            table._frames = frames  # adopt the loaded array: a full D1 is gigabytes
+        else:
+            table._frames[:filled] = frames
+        for name, values in columns.items():
+            getattr(table, f"_{name}")[:filled] = values
+        table._written = written
+        intact = table._is_valid(np.arange(filled))
+        dependents = np.bincount(table._oldest[:filled][intact] % capacity, minlength=capacity)
+        if dependents.max(initial=0) > stack:
+            raise ValueError("state: more transitions share an oldest frame than a stack allows")
+        table._dependents[:] = dependents
+        table._valid = int(intact.sum())
+        table._load_episodes(state, written)
+        table._sampler.load_state_dict(state, filled)
+        return table
+
+    def _load_episodes(self, state: dict, written: int) -> None:
+        opened, ended = (len(state[key]) if isinstance(state.get(key), np.ndarray)
+                         and state[key].ndim == 1 else -1 for key in ("open_actor", "ended_actor"))
+        if opened < 0 or ended < 0:
+            raise ValueError("state: 'open_actor' and 'ended_actor' must be 1-D arrays")
+        if opened > self.max_open_episodes or ended > self.max_open_episodes:
+            raise ValueError("state: more episodes than max_open_episodes")
+        actors = state_array(state, "open_actor", str, (opened,))
+        episodes = state_array(state, "open_episode", np.int64, (opened,))
+        next_steps = state_array(state, "open_next_step", np.int64, (opened,))
+        recent = state_array(state, "open_recent", np.int64, (opened, self.stack))
+        rows = zip(actors, episodes, next_steps, recent, strict=True)
+        for actor, episode, next_step, row in rows:
+            known = min(int(next_step) + 1, self.stack)
+            if next_step < 1 or (row[:known] < 0).any() or (row[:known] >= written).any() \
+                    or (row[known:] != -1).any():
+                raise ValueError(f"state: open episode {actor!r}/{episode} is inconsistent")
+            self._open[(str(actor), int(episode))] = _OpenEpisode(int(next_step),
+                                                                  row[:known].copy())
+        ended_actors = state_array(state, "ended_actor", str, (ended,))
+        ended_episodes = state_array(state, "ended_episode", np.int64, (ended,))
+        for actor, episode in zip(ended_actors, ended_episodes, strict=True):
+            self._ended[(str(actor), int(episode))] = None

@@ -1,0 +1,154 @@
+"""D2, the meta-controller's replay memory: whole option transitions in a FIFO ring.
+
+D2 keeps its own s0 and sN stacks rather than pointing into D1's frames, because a meta
+transition outlives the frames of D1 (the paper's D2 holds 5e4 options, D1 1e6 steps). The
+arrays are allocated zeroed, so memory pages are only touched as the ring fills. Not
+thread-safe: the server serialises access.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from hdqn.replay_server.sampling import (
+    SlotSampler,
+    check_array,
+    check_batch_size,
+    live_slots,
+    ring_counters,
+    ring_put,
+    state_array,
+    state_value,
+)
+
+_STATE_VERSION = 1
+_COLUMNS = ("s0", "goal", "F", "sN", "terminal", "steps")
+
+
+class D2Table:
+    """Meta transitions (s0, goal, F, sN, terminal, steps); the oldest is evicted first."""
+
+    def __init__(self, capacity: int, stack_shape: tuple[int, ...] = (4, 84, 84),
+                 sampler: str = "uniform", alpha: float = 0.6, beta: float = 0.4) -> None:
+        if not isinstance(capacity, int) or isinstance(capacity, bool) \
+                or not 1 <= capacity < 2**31:
+            raise ValueError(f"capacity: expected a positive integer, got {capacity!r}")
+        stack_shape = tuple(stack_shape)
+        if not stack_shape or not all(isinstance(d, int) and d > 0 for d in stack_shape):
+            raise ValueError(f"stack_shape: expected positive integers, got {stack_shape!r}")
+        self.capacity = capacity
+        self.stack_shape = stack_shape
+        self._sampler = SlotSampler(capacity, sampler, alpha, beta)
+        self._s0 = np.zeros((capacity, *stack_shape), np.uint8)
+        self._sN = np.zeros((capacity, *stack_shape), np.uint8)
+        self._goal = np.zeros(capacity, np.uint8)
+        self._F = np.zeros(capacity, np.float32)
+        self._terminal = np.zeros(capacity, np.bool_)
+        self._steps = np.zeros(capacity, np.int32)
+        self._written = 0
+
+    def __len__(self) -> int:
+        return min(self._written, self.capacity)
+
+    @property
+    def sampler(self) -> str:
+        return self._sampler.kind
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, f"_{name}").nbytes for name in _COLUMNS) + self._sampler.nbytes
+
+    def add(self, s0: np.ndarray, goal: np.ndarray, F: np.ndarray, sN: np.ndarray,
+            terminal: np.ndarray, steps: np.ndarray) -> int:
+        """Store N transitions and return N; ValueError stores nothing."""
+        try:
+            goal = check_array("goal", goal, "byte", (None,))
+            n = len(goal)
+            if not 1 <= n <= self.capacity:
+                raise ValueError(f"expected 1..{self.capacity} transitions, got {n}")
+            values = {
+                "s0": check_array("s0", s0, "uint8", (n, *self.stack_shape)),
+                "goal": goal,
+                "F": check_array("F", F, "float", (n,)),
+                "sN": check_array("sN", sN, "uint8", (n, *self.stack_shape)),
+                "terminal": check_array("terminal", terminal, "bool", (n,)),
+                "steps": check_array("steps", steps, "count", (n,)),
+            }
+        except ValueError as error:
+            raise ValueError(f"d2 transitions: {error}") from None
+        start = self._written % self.capacity
+        for name, column in values.items():
+            ring_put(getattr(self, f"_{name}"), start, column)
+        slots = (start + np.arange(n)) % self.capacity
+        self._sampler.on_write(slots, np.ones(n, np.bool_))
+        self._written += n
+        return n
+
+    @staticmethod
+    def _is_valid(slots: np.ndarray) -> np.ndarray:
+        return np.ones(len(slots), np.bool_)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        """A minibatch of stored transitions with `indices` and importance `weights`."""
+        batch_size = check_batch_size(batch_size)
+        if self._written == 0:
+            raise ValueError("d2 holds no transition yet")
+        slots, weights = self._sampler.draw(batch_size, rng, len(self), len(self),
+                                            self._is_valid)
+        batch = {name: getattr(self, f"_{name}")[slots] for name in _COLUMNS}
+        batch["indices"] = ring_counters(slots, self._written, self.capacity)
+        batch["weights"] = weights
+        return batch
+
+    def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
+        """New priorities for sampled items (prioritized only); overwritten items are skipped."""
+        if not self._sampler.prioritized:
+            raise ValueError("d2 samples uniformly: it keeps no priorities to update")
+        self._sampler.update(*live_slots(indices, priorities, self._written, self.capacity))
+
+    def state_dict(self) -> dict[str, np.ndarray | int | float | str]:
+        """Everything needed to rebuild the table; the stacks are views, so save them before
+        the table changes again."""
+        filled = len(self)
+        state: dict[str, np.ndarray | int | float | str] = {
+            "kind": "d2", "version": _STATE_VERSION, "capacity": self.capacity,
+            "stack_shape": np.array(self.stack_shape, np.int64), "sampler": self.sampler,
+            "alpha": self._sampler.alpha, "beta": self._sampler.beta, "written": self._written,
+        }
+        for name in _COLUMNS:
+            column = getattr(self, f"_{name}")[:filled]
+            state[name] = column if column.ndim > 1 else column.copy()
+        state.update(self._sampler.state_dict(filled))
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state: dict) -> D2Table:
+        """The table `state_dict` described; ValueError says what does not fit."""
+        if state.get("kind") != "d2" or state.get("version") != _STATE_VERSION:
+            raise ValueError(f"state: expected a d2 table of version {_STATE_VERSION}, got "
+                             f"kind {state.get('kind')!r} version {state.get('version')!r}")
+        stack_shape = state.get("stack_shape")
+        if not isinstance(stack_shape, np.ndarray) or stack_shape.ndim != 1:
+            raise ValueError("state: 'stack_shape' must be a 1-D array")
+        table = cls(state_value(state, "capacity", int), tuple(int(d) for d in stack_shape),
+                    state_value(state, "sampler", str), state_value(state, "alpha", float),
+                    state_value(state, "beta", float))
+        written = state_value(state, "written", int)
+        if written < 0:
+            raise ValueError(f"state: 'written' must be >= 0, got {written}")
+        filled = min(written, table.capacity)
+        for name in _COLUMNS:
+            column = getattr(table, f"_{name}")
+            values = state_array(state, name, column.dtype, (filled, *column.shape[1:]))
+            if name == "steps" and filled and values.min() < 1:
+                raise ValueError("state: 'steps' must be >= 1")
+            if name == "F" and not np.isfinite(values).all():
+                raise ValueError("state: 'F' must be finite")
+            if filled == table.capacity and values.ndim > 1 and values.flags.c_contiguous \
+                    and values.flags.writeable:
+                setattr(table, f"_{name}", values)  # adopt the loaded stacks: no second copy
+            else:
+                column[:filled] = values
+        table._written = written
+        table._sampler.load_state_dict(state, filled)
+        return table
