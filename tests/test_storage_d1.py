@@ -1,0 +1,354 @@
+"""D1 storage: stacks rebuilt from a ring of frames equal the naive stacks of the frames sent.
+
+A reference model keeps every episode's frames as sent and builds s_t and s'_t by plain
+indexing with f_0 repeated below 0; it knows nothing of the ring. It also tracks which
+transitions are still whole after the ring wrapped (all their frames not yet overwritten), so
+the table must sample exactly those and nothing else.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hdqn.replay_server.storage import D1Table
+
+STACK = 4
+SMALL = (2, 4)  # 8 bytes: room for a unique 64-bit frame id
+
+
+@dataclass
+class Episode:
+    actor: str
+    episode: int
+    length: int  # steps it will have
+    frames: list = field(default_factory=list)
+    counters: list = field(default_factory=list)  # write count of each frame, as the ring sees it
+    steps: dict = field(default_factory=lambda: {k: [] for k in STEP_FIELDS})
+
+    @property
+    def sent(self) -> int:
+        return len(self.steps["action"])
+
+
+STEP_FIELDS = ("action", "goal", "intrinsic", "extrinsic", "goal_reached", "terminal")
+
+
+class Reference:
+    """What D1 should hold, built without any of its machinery."""
+
+    def __init__(self, capacity: int, frame_shape: tuple[int, ...], seed: int) -> None:
+        self.capacity = capacity
+        self.frame_shape = frame_shape
+        self.rng = np.random.default_rng(seed)
+        self.written = 0
+        self.by_counter: dict[int, tuple[Episode, int]] = {}  # counter -> (episode, frame index)
+        self.serial = 0
+
+    def new_frame(self) -> np.ndarray:
+        self.serial += 1
+        if self.frame_shape == SMALL:
+            return np.frombuffer(np.uint64(self.serial).tobytes(), np.uint8).reshape(SMALL).copy()
+        return self.rng.integers(0, 256, self.frame_shape, dtype=np.uint8)
+
+    def segment(self, ep: Episode, n: int) -> dict:
+        """The next n steps of `ep` as add_segment's keyword arguments (not yet recorded)."""
+        first_step = ep.sent
+        count = n + 1 if first_step == 0 else n
+        rng = self.rng
+        return {
+            "actor": ep.actor, "episode": ep.episode, "first_step": first_step,
+            "frames": np.stack([self.new_frame() for _ in range(count)]),
+            "action": rng.integers(0, 18, n).astype(np.uint8),
+            "goal": rng.integers(0, 6, n).astype(np.uint8),
+            "intrinsic": rng.normal(size=n).astype(np.float32),
+            "extrinsic": rng.normal(size=n).astype(np.float32),
+            "goal_reached": rng.random(n) < 0.2, "terminal": rng.random(n) < 0.1,
+            "episode_end": first_step + n == ep.length,
+        }
+
+    def record(self, ep: Episode, seg: dict) -> None:
+        for frame in seg["frames"]:
+            self.by_counter[self.written] = (ep, len(ep.frames))
+            ep.frames.append(frame)
+            ep.counters.append(self.written)
+            self.written += 1
+        for name in STEP_FIELDS:
+            ep.steps[name].extend(seg[name])
+        for stale in [c for c in self.by_counter if c < self.written - self.capacity]:
+            del self.by_counter[stale]
+
+    def whole(self) -> set[int]:
+        """Counters of the stored transitions none of whose frames were overwritten."""
+        floor = self.written - self.capacity
+        return {c for c, (ep, j) in self.by_counter.items()
+                if j >= 1 and ep.counters[max(0, j - STACK)] >= floor}
+
+    def expected(self, counter: int) -> dict:
+        ep, j = self.by_counter[counter]
+        t = j - 1
+        frame = lambda i: ep.frames[max(0, i)]  # noqa: E731 - f_0 repeated below the start
+        step = {name: ep.steps[name][t] for name in STEP_FIELDS}
+        return {
+            "s": np.stack([frame(t - 3 + i) for i in range(STACK)]),
+            "s_next": np.stack([frame(t - 2 + i) for i in range(STACK)]),
+            "action": step["action"], "goal": step["goal"], "reward": step["intrinsic"],
+            "extrinsic": step["extrinsic"], "done": step["goal_reached"] or step["terminal"],
+        }
+
+
+def send(table: D1Table, ref: Reference, ep: Episode, n: int) -> None:
+    seg = ref.segment(ep, n)
+    assert table.add_segment(**seg) == n
+    ref.record(ep, seg)
+
+
+def assert_batch_matches(batch: dict, ref: Reference) -> None:
+    whole = ref.whole()
+    indices = batch["indices"]
+    for counter in np.unique(indices).tolist():
+        assert counter in whole, f"sampled {counter}, which is not a whole transition"
+        rows = indices == counter
+        for name, value in ref.expected(counter).items():
+            assert (batch[name][rows] == value).all(), (name, counter)
+
+
+def check_table(table: D1Table, ref: Reference, rng: np.random.Generator,
+                coverage: bool = True) -> None:
+    whole = ref.whole()
+    assert len(table) == len(whole)
+    if not whole:
+        with pytest.raises(ValueError, match="no sampleable transition"):
+            table.sample(4, rng)
+        return
+    big = table.sample(40 * len(whole), rng)  # small tables: draws from the listed valid slots
+    assert big["s"].shape == (40 * len(whole), STACK, *ref.frame_shape)
+    assert big["s"].dtype == np.uint8 and big["done"].dtype == np.bool_
+    if coverage:
+        assert set(big["indices"].tolist()) == whole
+    assert_batch_matches(big, ref)
+    for _ in range(3):  # small batches: rejection of invalid candidate slots
+        assert_batch_matches(table.sample(3, rng), ref)
+
+
+@st.composite
+def programs(draw):
+    """A capacity, episodes of several actors, and the interleaved order of their segments."""
+    capacity = draw(st.integers(6, 48))
+    episodes = [Episode(draw(st.sampled_from("abc")), number, draw(st.integers(1, 14)))
+                for number in range(draw(st.integers(1, 5)))]
+    left = {i: ep.length for i, ep in enumerate(episodes)}
+    order = []
+    while left:
+        i = draw(st.sampled_from(sorted(left)))
+        n = draw(st.integers(1, min(5, left[i])))
+        order.append((i, n))
+        left[i] -= n
+        if not left[i]:
+            del left[i]
+    return capacity, episodes, order
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(programs(), st.integers(0, 2**32 - 1))
+def test_interleaved_actors_across_wraparound_sample_the_naive_stacks(program, seed):
+    capacity, episodes, order = program
+    table = D1Table(capacity, frame_shape=SMALL)
+    ref = Reference(capacity, SMALL, seed)
+    rng = np.random.default_rng(seed)
+    for i, n in order:
+        send(table, ref, episodes[i], n)
+        check_table(table, ref, rng)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(programs(), st.integers(0, 2**32 - 1))
+def test_prioritized_table_samples_only_whole_transitions(program, seed):
+    capacity, episodes, order = program
+    table = D1Table(capacity, frame_shape=SMALL, sampler="prioritized")
+    ref = Reference(capacity, SMALL, seed)
+    rng = np.random.default_rng(seed)
+    for i, n in order:
+        send(table, ref, episodes[i], n)
+        check_table(table, ref, rng, coverage=False)
+        if len(table):
+            batch = table.sample(8, rng)
+            table.update_priorities(batch["indices"], rng.uniform(0.0, 3.0, 8))
+
+
+def test_full_size_frames_of_three_actors_match_byte_for_byte():
+    capacity = 600
+    table = D1Table(capacity)
+    ref = Reference(capacity, (84, 84), seed=7)
+    rng = np.random.default_rng(7)
+    episodes = [Episode(actor, number, int(rng.integers(30, 260)))
+                for number, actor in enumerate(["a", "b", "c"] * 3)]
+    running = [0, 1, 2]  # each actor runs one episode at a time
+    following = {0: 3, 1: 4, 2: 5, 3: 6, 4: 7, 5: 8}
+    while running:
+        slot = int(rng.integers(len(running)))
+        ep = episodes[running[slot]]
+        send(table, ref, ep, min(int(rng.integers(20, 120)), ep.length - ep.sent))
+        if ep.sent == ep.length:
+            if running[slot] in following:
+                running[slot] = following[running[slot]]
+            else:
+                running.pop(slot)
+    assert ref.written > 2 * capacity  # the ring wrapped
+    whole = ref.whole()
+    assert len(table) == len(whole)
+    batch = table.sample(512, rng)
+    assert_batch_matches(batch, ref)
+    assert np.all(batch["weights"] == 1.0)
+
+
+def test_first_transitions_repeat_f0_and_never_reach_into_another_episode():
+    table = D1Table(64, frame_shape=SMALL)
+    ref = Reference(64, SMALL, seed=1)
+    first, second = Episode("a", 0, 3), Episode("a", 1, 3)
+    send(table, ref, first, 3)
+    send(table, ref, second, 3)
+    batch = table.sample(400, np.random.default_rng(0))
+    assert_batch_matches(batch, ref)
+    first_ids = {frame.tobytes() for frame in first.frames}
+    for row, counter in enumerate(batch["indices"].tolist()):
+        if ref.by_counter[counter][0] is second:
+            stacked = [*batch["s"][row], *batch["s_next"][row]]
+            assert not {frame.tobytes() for frame in stacked} & first_ids
+
+
+def test_a_continuation_after_its_frames_were_overwritten_keeps_only_whole_stacks():
+    capacity = 20
+    table = D1Table(capacity, frame_shape=SMALL)
+    ref = Reference(capacity, SMALL, seed=2)
+    slow, busy = Episode("slow", 0, 10), Episode("busy", 1, 60)
+    send(table, ref, slow, 5)
+    for _ in range(6):
+        send(table, ref, busy, 5)  # 31 frames: every frame of `slow` is overwritten
+    send(table, ref, slow, 5)  # f_6..f_10: only step 9 (f_6..f_10) has all its frames
+    check_table(table, ref, np.random.default_rng(3))
+    kept = {ref.by_counter[c][1] - 1 for c in ref.whole() if ref.by_counter[c][0] is slow}
+    assert kept == {9}
+
+
+def good_segment(ref: Reference, ep: Episode, n: int = 3) -> dict:
+    return ref.segment(ep, n)
+
+
+def bad_segments():
+    """(what is wrong, how to break a good next segment, words the error must contain)."""
+    def replace(**changes):
+        return lambda seg: {**seg, **changes}
+
+    return [
+        ("gap", replace(first_step=5), "steps 3..4 are missing"),
+        ("duplicate", replace(first_step=1), "steps 1..2 were already stored"),
+        ("restart", lambda s: {**s, "first_step": 0, "frames": np.concatenate(
+            [s["frames"], s["frames"][:1]])}, "already started"),
+        ("unknown episode", replace(episode=99), "unknown"),
+        ("one frame too many", lambda s: {**s, "frames": np.concatenate(
+            [s["frames"], s["frames"][:1]])}, "frames: expected shape (3, 2, 4)"),
+        ("float frames", lambda s: {**s, "frames": s["frames"].astype(np.float32)}, "uint8"),
+        ("wrong frame shape", lambda s: {**s, "frames": s["frames"].reshape(3, 4, 2)}, "shape"),
+        ("nan reward", lambda s: {**s, "intrinsic": np.array([0, np.nan, 0], np.float32)},
+         "finite"),
+        ("action out of range", replace(action=np.array([1, 300, 2])), "0..255"),
+        ("short goal", lambda s: {**s, "goal": s["goal"][:2]}, "goal: expected shape (3)"),
+        ("int flags", lambda s: {**s, "terminal": s["terminal"].astype(np.int64)}, "bool"),
+        ("list instead of array", lambda s: {**s, "extrinsic": [0.0, 0.0, 0.0]}, "numpy array"),
+        ("no steps", lambda s: {**s, **{k: s[k][:0] for k in STEP_FIELDS},
+                                "frames": s["frames"][:0]}, "at least one step"),
+        ("empty actor", replace(actor=""), "actor"),
+        ("negative episode", replace(episode=-1), "episode"),
+        ("episode_end not a bool", replace(episode_end="yes"), "episode_end"),
+    ]
+
+
+def snapshot_of(table: D1Table) -> dict:
+    return {k: (v.copy() if isinstance(v, np.ndarray) else v)
+            for k, v in table.state_dict().items()}
+
+
+def assert_same_state(before: dict, after: dict) -> None:
+    assert before.keys() == after.keys()
+    for key, value in before.items():
+        if isinstance(value, np.ndarray):
+            assert value.dtype == after[key].dtype and np.array_equal(value, after[key]), key
+        else:
+            assert value == after[key], key
+
+
+@pytest.mark.parametrize(("what", "breaks", "words"), bad_segments(),
+                         ids=[case[0] for case in bad_segments()])
+def test_a_bad_segment_is_rejected_and_nothing_is_stored(what, breaks, words):
+    table = D1Table(32, frame_shape=SMALL)
+    ref = Reference(32, SMALL, seed=4)
+    ep = Episode("a", 0, 40)
+    send(table, ref, ep, 3)
+    before = snapshot_of(table)
+    with pytest.raises(ValueError) as raised:
+        table.add_segment(**breaks(good_segment(ref, ep)))
+    assert words in str(raised.value), str(raised.value)
+    assert_same_state(before, snapshot_of(table))
+    send(table, ref, ep, 3)  # the episode still continues where it was
+    check_table(table, ref, np.random.default_rng(0))
+
+
+def test_an_ended_episode_takes_no_more_segments():
+    table = D1Table(32, frame_shape=SMALL)
+    ref = Reference(32, SMALL, seed=5)
+    ep = Episode("a", 0, 3)
+    first = ref.segment(ep, 3)
+    table.add_segment(**first)
+    ref.record(ep, first)
+    with pytest.raises(ValueError, match="already ended"):
+        table.add_segment(**{**first, "frames": first["frames"].copy()})
+    with pytest.raises(ValueError, match="already ended"):
+        table.add_segment(**{**ref.segment(ep, 2), "first_step": 3})
+
+
+def test_a_segment_longer_than_the_ring_is_refused():
+    table = D1Table(8, frame_shape=SMALL)
+    ref = Reference(8, SMALL, seed=6)
+    with pytest.raises(ValueError, match="do not fit a ring of 8"):
+        table.add_segment(**ref.segment(Episode("a", 0, 9), 9))
+    assert len(table) == 0
+
+
+def test_open_episodes_are_bounded_and_the_stalest_is_forgotten():
+    table = D1Table(256, frame_shape=SMALL, max_open_episodes=3)
+    ref = Reference(256, SMALL, seed=8)
+    episodes = [Episode("a", number, 10) for number in range(4)]
+    for ep in episodes:
+        send(table, ref, ep, 2)
+    for ep in episodes[1:]:
+        send(table, ref, ep, 2)
+    with pytest.raises(ValueError, match="unknown"):
+        table.add_segment(**ref.segment(episodes[0], 2))
+    check_table(table, ref, np.random.default_rng(1))
+
+
+@pytest.mark.parametrize("sampler", ["uniform", "prioritized"])
+def test_memory_per_stored_transition_is_within_5_percent_of_one_frame(sampler):
+    capacity = 100_000
+    table = D1Table(capacity, sampler=sampler)  # zeroed pages: nothing is touched
+    assert table.nbytes / capacity / (84 * 84) <= 1.05
+
+
+def test_sampling_an_empty_table_and_bad_arguments_raise():
+    table = D1Table(16, frame_shape=SMALL)
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="no sampleable transition"):
+        table.sample(4, rng)
+    with pytest.raises(ValueError, match="batch_size"):
+        table.sample(0, rng)
+    with pytest.raises(ValueError, match="uniformly"):
+        table.update_priorities(np.array([0]), np.array([1.0]))
+    with pytest.raises(ValueError, match="capacity"):
+        D1Table(1)
+    with pytest.raises(ValueError, match="sampler"):
+        D1Table(16, sampler="greedy")
