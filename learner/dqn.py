@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import abc
 import copy
+import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -114,12 +115,17 @@ class DQNLearner(abc.ABC):
         loss.backward()
         max_norm = self.grad_clip if self.grad_clip > 0 else float("inf")
         grad_norm = nn.utils.clip_grad_norm_(self.online.parameters(), max_norm)
+        # One device-to-host transfer for all the figures, before the step so that a diverged
+        # update never reaches the parameters (and from there every actor).
+        loss_value, mean_q, mean_target, norm = torch.stack(
+            [loss.detach(), q_chosen.detach().mean(), targets.mean(), grad_norm]).tolist()
+        if not (math.isfinite(loss_value) and math.isfinite(norm)):
+            raise FloatingPointError(
+                f"{type(self.online).__name__}: non-finite loss {loss_value} or gradient norm "
+                f"{norm} at update {self.updates + 1}; the step was not taken")
         self.optimizer.step()
         self.updates += 1
         self._refresh_target()
-        # One device-to-host transfer for all the figures.
-        loss_value, mean_q, mean_target, norm = torch.stack(
-            [loss.detach(), q_chosen.detach().mean(), targets.mean(), grad_norm]).tolist()
         return {"loss": loss_value, "mean_q": mean_q, "mean_target": mean_target,
                 "grad_norm": norm, "updates": self.updates}
 

@@ -185,6 +185,15 @@ def test_gradients_are_clipped_to_the_configured_norm():
     assert clipped.item() == pytest.approx(1e-3, rel=1e-3)
 
 
+def test_a_diverging_update_raises_before_it_reaches_the_parameters():
+    learner = _meta(LearnerConfig(huber_delta=0.0))
+    before = _params(learner.online)
+    batch = {**_meta_batch(4), "F": np.full(4, 3e38, np.float32)}
+    with pytest.raises(FloatingPointError, match="non-finite loss"):
+        learner.update(batch)
+    assert learner.updates == 0 and _same(_params(learner.online), before)
+
+
 def test_the_optimisers_are_dqns_centred_rmsprop_or_adam():
     rmsprop = _meta().optimizer
     assert isinstance(rmsprop, torch.optim.RMSprop)
