@@ -72,6 +72,8 @@ class MontezumaConfig:
     goal_reward: float = _f(1.0)
     death_penalty: float = _f(-1.0, doc="intrinsic reward when a life is lost")
     include_rope: bool = _f(False, doc="the rope as a seventh goal")
+    template_threshold: float = _f(0.8, lo=0.0, hi=1.0,
+                                   doc="static entities: least normalised correlation accepted")
 
 
 @dataclass
