@@ -17,7 +17,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: setup
-	$(BIN)/hdqn mdp
+	# A short local training (two-core test profile); it prints where its results are.
+	$(BIN)/hdqn train --profile test --duration 120
 
 test: setup
 	$(BIN)/ruff check .

@@ -56,8 +56,7 @@ class Child:
 def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, str, list[str]]]:
     """(role, id, argv) of every process of the run, in start order."""
     hdqn = [sys.executable, "-m", "hdqn.common.cli", "--log-level", args.log_level]
-    shared = ["--profile", args.profile, "--run", config.run.name,
-              "--set", f"run.run_dir={config.run.directory()}"]
+    shared = ["--profile", args.profile, "--run", config.run.name]
     if args.config:
         shared += ["--config", args.config]
     for item in args.overrides:
@@ -168,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
         print("hdqn train: --actors must be at least 1", file=sys.stderr)
         return 2
     from hdqn.common.status_cmd import collect_status
-    from hdqn.common.zenoh_util import ZenohSettings, open_session
+    from hdqn.common.zenoh_util import ZenohSettings, ZenohSetupError, open_session
 
     launcher = Launcher(args, config)
     previous = {sig: signal.signal(sig, lambda signum, _f: launcher.request_stop(
@@ -178,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         launcher.start()
         settings = ZenohSettings(run=config.run.name, connect=(f"tcp/127.0.0.1:{args.port}",),
-                                 connect_timeout_s=30.0)
+                                 connect_timeout_s=15.0)
         with open_session(settings) as session:
             last_line = 0.0
             while not launcher.stop.wait(args.status_every):
@@ -201,6 +200,9 @@ def run(args: argparse.Namespace) -> int:
             final = _progress_text(collect_status(session, config.run.name, 1.0), started)
         launcher.log.info("stopping (%s)", launcher.stop_reason)
         launcher.log.info("%s", final)
+    except ZenohSetupError as error:
+        launcher.log.error("cannot reach the run's router: %s", error)
+        launcher.check_children()
     finally:
         code = launcher.shutdown()
         for sig, handler in previous.items():

@@ -181,6 +181,7 @@ class Learner:
         self.episode_stats: list[dict[str, float]] = []
         self._stats_lock = threading.Lock()
         self.stats_rejected = 0
+        self.skipped_batches = 0
         self.updates_per_s = 0.0
         self.fetchers = {
             "d1": Fetcher(session, keys, self.sender, "d1", lc.batch_size, lc.prefetch,
@@ -290,7 +291,7 @@ class Learner:
                 "d2_waiting": self.fetchers["d2"].batches.qsize(),
                 "d1_not_ready": self.fetchers["d1"].not_ready[:200],
                 "d2_not_ready": self.fetchers["d2"].not_ready[:200],
-                "stats_rejected": self.stats_rejected}
+                "stats_rejected": self.stats_rejected, "skipped_batches": self.skipped_batches}
 
     def _on_status(self, query: zenoh.Query) -> None:
         try:
@@ -345,7 +346,12 @@ class Learner:
                 batch = fetcher.take()
                 if batch is None:
                     continue
-                figures = learner.update(batch)
+                try:
+                    figures = learner.update(batch)
+                except FloatingPointError as error:
+                    self.skipped_batches += 1
+                    self.log.warning("skipped a %s batch: %s", tag, error)
+                    continue
                 did += 1
                 if learner.updates % 10 == 0:
                     self.metrics.scalars(learner.updates, {
