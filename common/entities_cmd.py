@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from hdqn.common.cli import add_config_arguments, config_from_args
-from hdqn.common.detector import Box, agent_box, box_centre, skull_box
+from hdqn.common.detector import Box, DetectionError, agent_box, box_centre, skull_box
 from hdqn.common.goals import ROPE, GoalSet
 from hdqn.common.montezuma import make_montezuma_env
 
@@ -64,6 +64,9 @@ def run(args: argparse.Namespace) -> int:
         _, info = env.reset()
         screen = env.render()
         entities = env.entities
+    except DetectionError as error:
+        print(f"hdqn entities: {error}", file=sys.stderr)
+        return 1
     finally:
         env.close()
     goals = GoalSet.from_entities(entities, include_rope=cfg.montezuma.include_rope)

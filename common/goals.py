@@ -18,6 +18,7 @@ import numpy as np
 from hdqn.common.config import MontezumaConfig
 from hdqn.common.detector import (
     SCREEN_SHAPE,
+    TEMPLATE_THRESHOLD,
     Box,
     DetectionError,
     box_centre,
@@ -31,7 +32,8 @@ ROPE = "rope"
 MASK_SIZE = 84
 
 
-def room1_entities(screen: np.ndarray, threshold: float = 0.8) -> dict[str, Box]:
+def room1_entities(screen: np.ndarray,
+                   threshold: float = TEMPLATE_THRESHOLD) -> dict[str, Box]:
     """Name the static entities detected on a first-room screen (with its key still there).
 
     Both doors look alike, and so do the three ladders, so names come from the room's layout:
