@@ -27,6 +27,7 @@ from hdqn.common.detector import (
     SCREEN_SHAPE,
     SKULL_RGB,
     AgentDetector,
+    AgentSighting,
     Box,
     ColourTracker,
     load_templates,
@@ -130,7 +131,7 @@ class MontezumaEnv(gym.Env):
                               template.image[e_top:e_bottom, e_left:e_right])
 
     def _info(self, life_lost: bool, events: tuple[str, ...], room: int,
-              sighting: Any) -> dict[str, Any]:
+              sighting: AgentSighting) -> dict[str, Any]:
         skull = self._skull.locate(self._screen)
         return {"agent": sighting.centre, "agent_visible": sighting.visible,
                 "skull": skull, "room": room, "lives": self._lives, "life_lost": life_lost,
