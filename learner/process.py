@@ -367,10 +367,7 @@ class Learner:
                 since_broadcast = 0
             if now - last_rate >= 5.0:
                 self.updates_per_s = rate_updates / (now - last_rate)
-                self.metrics.scalars(self.controller.updates, {
-                    "learner/updates_per_s": self.updates_per_s,
-                    "learner/param_version": float(self.version),
-                    "learner/epsilon2": self.epsilon2, "learner/env_steps": float(self.env_steps)})
+                self._write_progress()
                 rate_updates, last_rate = 0, now
             if lc.checkpoint_every_s > 0 and now - last_checkpoint >= lc.checkpoint_every_s:
                 self.checkpoint()
@@ -384,10 +381,17 @@ class Learner:
             if not did:
                 self.stop.wait(0.005)
 
+    def _write_progress(self) -> None:
+        self.metrics.scalars(self.controller.updates, {
+            "learner/updates_per_s": self.updates_per_s,
+            "learner/param_version": float(self.version),
+            "learner/epsilon2": self.epsilon2, "learner/env_steps": float(self.env_steps)})
+
     def close(self) -> None:
         self.stop.set()
         self.checkpoint()
         self._log_episodes()
+        self._write_progress()
         self.metrics.close()
         for fetcher in self.fetchers.values():
             for thread in fetcher.threads:
