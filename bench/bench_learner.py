@@ -1,0 +1,150 @@
+"""Learner updates/s fed over Zenoh against the bare torch update, in one run.
+
+Over Zenoh: a router and a replay server run as processes, D1 is filled by a publisher, and the
+learner's own `Fetcher` (several sample queries in flight) feeds its `ControllerLearner`, exactly
+as `hdqn learner` does. Bare: the same update on batches already in memory (bench_update.py).
+The two are measured alternately (bare, Zenoh, bare) since the machine is shared.
+
+    .venv/bin/python bench/bench_learner.py [--seconds 10] [--batch 32] [--threads 1]
+Target (issue 5): over Zenoh at least 0.8 of the bare update rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from bench_update import bare_update_rate, goal_mask_table
+
+from hdqn.common import wire
+from hdqn.common.config import LearnerConfig
+from hdqn.common.logs import process_logger
+from hdqn.common.zenoh_util import Keys, ZenohSettings, declare_data_publisher, open_session
+from hdqn.learner.dqn import ControllerLearner
+from hdqn.learner.process import Fetcher
+
+TARGET_RATIO = 0.8
+RUN = "bench-learner"
+HDQN = str(Path(sys.executable).with_name("hdqn"))
+STEPS = 100  # per segment; one episode per segment
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def replay_d1_size(session, keys: Keys) -> int:
+    for reply in session.get(keys.status("replay", "0"), timeout=5):
+        if reply.ok is not None:
+            return int(wire.decode_status(reply.ok.payload.to_bytes()).counters["d1"]["size"])
+    return -1
+
+
+def fill_d1(session, keys: Keys, transitions: int) -> None:
+    """Publish random-frame episodes until the replay server holds `transitions`."""
+    rng = np.random.default_rng(0)
+    publisher = declare_data_publisher(session, keys.d1("filler"))
+    sender = wire.Sender(RUN, "actor", "filler")
+    zeros = np.zeros(STEPS, np.uint8)
+    for episode in range(transitions // STEPS):
+        frames = rng.integers(0, 256, (STEPS + 1, 84, 84), dtype=np.uint8)
+        publisher.put(wire.encode(wire.D1Segment(
+            sender, "filler", episode, 0, frames, zeros, rng.integers(0, 6, STEPS, np.uint8),
+            np.zeros(STEPS, np.float32), np.zeros(STEPS, np.float32), np.zeros(STEPS, bool),
+            np.zeros(STEPS, bool), True)))
+    deadline = time.monotonic() + 60
+    while replay_d1_size(session, keys) < transitions * 0.9:
+        if time.monotonic() > deadline:
+            raise SystemExit("the replay server did not take the transitions in 60 s")
+        time.sleep(0.2)
+
+
+def stop_all(processes: list[subprocess.Popen]) -> None:
+    for process in reversed(processes):
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(10)
+
+
+def fed_over_zenoh(session, keys: Keys, batch: int, seconds: float, in_flight: int) -> float:
+    stop = threading.Event()
+    fetcher = Fetcher(session, keys, wire.Sender(RUN, "learner", "bench"), "d1", batch,
+                      in_flight, wire.WireLimits(), stop, process_logger("bench", "learner"))
+    table = goal_mask_table()
+    learner = ControllerLearner(LearnerConfig(), n_goals=6, device=torch.device("cpu"),
+                                mask_builder=lambda ids: table[ids])
+    waited = 0.0
+    try:
+        for _ in range(3):  # warm-up, as the bare measurement does
+            learner.update(fetcher.batches.get(timeout=30))
+        updates, started = 0, time.perf_counter()
+        while time.perf_counter() - started < seconds:
+            before = time.perf_counter()
+            batch_arrays = fetcher.batches.get(timeout=30)
+            waited += time.perf_counter() - before
+            learner.update(batch_arrays)
+            updates += 1
+        rate = updates / (time.perf_counter() - started)
+    finally:
+        stop.set()
+        for thread in fetcher.threads:
+            thread.join(timeout=15)
+    print(f"  (over Zenoh the network waited {waited:.2f} s of {seconds:.0f} s for batches)")
+    return rate
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (learner default 1)")
+    parser.add_argument("--in-flight", type=int, default=4)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    keys = Keys(RUN)
+    processes: list[subprocess.Popen] = []
+    with tempfile.TemporaryDirectory() as workdir, contextlib.ExitStack() as stack:
+        stack.callback(stop_all, processes)
+        log = stack.enter_context(open(Path(workdir) / "servers.log", "wb"))
+        processes.append(subprocess.Popen([HDQN, "router", "--listen", endpoint], stdout=log,
+                                          stderr=subprocess.STDOUT))
+        processes.append(subprocess.Popen(
+            [HDQN, "replay", "--connect", endpoint, "--run", RUN,
+             "--set", f"run.run_dir={workdir}", "--set", "replay.d1_capacity=20000",
+             "--set", "replay.d1_min_size=1", "--set", "replay.samples_per_insert=0",
+             "--set", "replay.snapshot_interval_s=0"], stdout=log, stderr=subprocess.STDOUT))
+        settings = ZenohSettings(run=RUN, connect=(endpoint,), connect_timeout_s=20)
+        with open_session(settings) as session:
+            fill_d1(session, keys, 20_000)
+            bare_before = bare_update_rate("controller", args.batch, seconds=args.seconds)
+            zenoh_rate = fed_over_zenoh(session, keys, args.batch, args.seconds, args.in_flight)
+            bare_after = bare_update_rate("controller", args.batch, seconds=args.seconds)
+    bare = (bare_before + bare_after) / 2
+    ratio = zenoh_rate / bare
+    print(f"bare torch update (in memory)     {bare:7.1f} updates/s "
+          f"({bare_before:.1f} before, {bare_after:.1f} after)")
+    print(f"fed over Zenoh, {args.in_flight} queries in flight  {zenoh_rate:7.1f} updates/s"
+          f"   ratio {ratio:.2f}   (target >= {TARGET_RATIO}: "
+          f"{'PASS' if ratio >= TARGET_RATIO else 'FAIL'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
