@@ -1,0 +1,168 @@
+"""`hdqn eval CHECKPOINT` plays a checkpoint, records what it did, and refuses a bad one."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+
+from hdqn.actors.evaluate import STRIP_HEIGHT
+from hdqn.common.cli import main
+from hdqn.common.config import load_config, to_dict
+from hdqn.common.goals import goal_set
+from hdqn.learner.checkpoint import save_checkpoint
+from hdqn.learner.dqn import ControllerLearner, MetaLearner
+from tests.conftest import hdqn_command
+
+SCALE = 3
+SHORT = ("--set", "montezuma.max_episode_steps=200")
+
+
+def _checkpoint(directory, goal_names=None, **config_changes):
+    config = to_dict(load_config(profile="test"))
+    for key, value in config_changes.items():
+        section, name = key.split("__")
+        config[section][name] = value
+    goals = goal_set(load_config(profile="test").montezuma)
+    torch.manual_seed(0)
+    cpu = torch.device("cpu")
+    learner_config = load_config(profile="test").learner
+    controller = ControllerLearner(learner_config, n_goals=len(goals), device=cpu)
+    meta = MetaLearner(learner_config, n_goals=len(goals), device=cpu)
+    return save_checkpoint(directory, controller=controller.state_dict(),
+                           meta=meta.state_dict(),
+                           counters={"env_steps": 1000, "param_version": 3},
+                           schedule={"phase": 1, "epsilon2": 1.0}, config=config,
+                           goal_names=goal_names or goals.names)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return _checkpoint(tmp_path_factory.mktemp("checkpoints"))
+
+
+def _eval(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(hdqn_command("eval", *args), capture_output=True, text=True,
+                          timeout=120)
+
+
+def _episode_rows(stdout: str) -> list[list[str]]:
+    return [line.split() for line in stdout.splitlines() if re.match(r"^\s+\d+\s+\d+\s", line)]
+
+
+def _goal_rows(stdout: str, names) -> dict[str, tuple[int, int]]:
+    rows = {}
+    for line in stdout.splitlines():
+        parts = line.split()
+        if parts and parts[0] in names:
+            rows[parts[0]] = (int(parts[1]), int(parts[2]))
+    return rows
+
+
+def _boxes_drawn(frame: np.ndarray, boxes: np.ndarray) -> list[int]:
+    """Goals whose box outline (drawn just outside the box, SCALE px wide) is red."""
+    red = (frame[..., 0] > 170) & (frame[..., 1] < 80) & (frame[..., 2] < 80)
+    drawn = []
+    for goal, (top, left, bottom, right) in enumerate(boxes * SCALE):
+        outer = red[top - SCALE:bottom + SCALE, left - SCALE:right + SCALE]
+        ring = np.ones(outer.shape, bool)
+        ring[SCALE:-SCALE, SCALE:-SCALE] = False
+        if outer[ring].mean() > 0.8:
+            drawn.append(goal)
+    return drawn
+
+
+@pytest.mark.slow
+def test_eval_plays_and_its_video_shows_the_chosen_goals_boxes(checkpoint, tmp_path):
+    video = tmp_path / "play.mp4"
+    result = _eval(str(checkpoint), "--episodes", "2", "--seed", "3", *SHORT,
+                   "--video", str(video))
+    assert result.returncode == 0, result.stderr
+    episodes = _episode_rows(result.stdout)
+    assert [row[0] for row in episodes] == ["1", "2"]
+    assert re.search(r"^\s+mean\s", result.stdout, re.M)
+    steps = sum(int(row[1]) for row in episodes)
+    assert all(1 <= int(row[1]) <= 200 for row in episodes)
+
+    goals = goal_set(load_config(profile="test").montezuma)
+    frames = iio.imread(video, index=None)
+    assert frames.shape == (steps, (210 + STRIP_HEIGHT) * SCALE, 160 * SCALE, 3)
+    drawn_per_frame = [_boxes_drawn(frame, goals.boxes) for frame in frames]
+    assert all(len(drawn) == 1 for drawn in drawn_per_frame)  # one red goal box on each frame
+    chosen = {name for name, (times, _) in _goal_rows(result.stdout, goals.names).items()
+              if times}
+    assert {goals.names[d[0]] for d in drawn_per_frame} == chosen
+    strip = frames[:, 210 * SCALE:]
+    assert (strip.max(axis=(1, 2, 3)) > 200).all()  # the goal's name and the score
+
+    # The recording does not change the play: the same seed plays the same episodes.
+    again = _eval(str(checkpoint), "--episodes", "2", "--seed", "3", *SHORT)
+    assert again.returncode == 0, again.stderr
+    assert _episode_rows(again.stdout) == episodes
+
+
+@pytest.mark.slow
+def test_eval_writes_a_gif_too(checkpoint, tmp_path):
+    video = tmp_path / "play.gif"
+    result = _eval(str(checkpoint.parent), "--episodes", "1", "--epsilon", "0", *SHORT,
+                   "--video", str(video))
+    assert result.returncode == 0, result.stderr
+    steps = int(_episode_rows(result.stdout)[0][1])
+    frames = iio.imread(video, index=None)[..., :3]
+    goals = goal_set(load_config(profile="test").montezuma)
+    assert len(frames) == steps
+    assert all(len(_boxes_drawn(frame, goals.boxes)) == 1 for frame in frames)
+
+
+def _refusal(capsys, *args: str) -> str:
+    code = main(["eval", *args])
+    captured = capsys.readouterr()
+    assert code == 2
+    lines = [line for line in captured.err.splitlines() if line.startswith("hdqn eval:")]
+    assert len(lines) == 1, captured.err
+    assert "Traceback" not in captured.err
+    return lines[0]
+
+
+def test_a_damaged_checkpoint_is_refused_in_one_line(checkpoint, tmp_path, capsys):
+    data = checkpoint.read_bytes()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(data[: len(data) // 3])
+    assert "not a readable checkpoint" in _refusal(capsys, str(truncated))
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF
+    damaged = tmp_path / "flipped.pt"
+    damaged.write_bytes(bytes(flipped))
+    assert "corrupted" in _refusal(capsys, str(damaged))
+    assert "no such checkpoint" in _refusal(capsys, str(tmp_path / "missing.pt"))
+    assert "no checkpoint-*.pt" in _refusal(capsys, str(tmp_path))
+
+
+def test_a_checkpoint_of_another_schema_goal_set_or_network_is_refused(checkpoint, tmp_path,
+                                                                       capsys):
+    payload = torch.load(checkpoint, weights_only=True)
+    payload["schema"] = 99
+    future = tmp_path / "future.pt"
+    torch.save(payload, future)
+    assert "schema version 99" in _refusal(capsys, str(future))
+
+    renamed = _checkpoint(tmp_path / "renamed",
+                          goal_names=["door a", "door b", "ladder a", "ladder b", "ladder c",
+                                      "key"])
+    assert "written for goals" in _refusal(capsys, str(renamed))
+    assert "written for goals" in _refusal(capsys, str(checkpoint), "--set",
+                                           "montezuma.include_rope=true")
+    other_stack = _checkpoint(tmp_path / "stack", montezuma__frame_stack=2)
+    assert "does not fit" in _refusal(capsys, str(other_stack))
+    unknown_key = _checkpoint(tmp_path / "unknown", montezuma__colour="red")
+    assert "config does not fit" in _refusal(capsys, str(unknown_key))
+
+
+def test_bad_options_are_refused_before_playing(checkpoint, capsys):
+    assert "must end in .mp4 or .gif" in _refusal(capsys, str(checkpoint), "--video", "a.avi")
+    assert "--epsilon" in _refusal(capsys, str(checkpoint), "--epsilon", "1.5")
+    assert "--episodes" in _refusal(capsys, str(checkpoint), "--episodes", "0")
