@@ -47,6 +47,7 @@ class TDBatch:
     chosen: torch.Tensor  # int64 (B,): the action, or the goal, taken in s
     reward: torch.Tensor  # float32 (B,): r, or F summed over the option
     discount: torch.Tensor  # float32 (B,): gamma-power times (1 - terminal)
+    weights: torch.Tensor | None = None  # float32 (B,): importance weights (prioritized replay)
 
 
 def td_targets(online: nn.Module, target: nn.Module, batch: TDBatch,
@@ -62,11 +63,15 @@ def td_targets(online: nn.Module, target: nn.Module, batch: TDBatch,
         return batch.reward + batch.discount * next_value
 
 
-def td_loss(q_chosen: torch.Tensor, targets: torch.Tensor, huber_delta: float) -> torch.Tensor:
-    """Mean Huber loss of the TD errors (mean squared error when huber_delta is 0)."""
+def td_loss(q_chosen: torch.Tensor, targets: torch.Tensor, huber_delta: float,
+            weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean Huber loss of the TD errors (squared error when huber_delta is 0), each error
+    weighted by its importance weight under prioritized replay."""
     if huber_delta > 0:
-        return F.huber_loss(q_chosen, targets, delta=huber_delta)
-    return F.mse_loss(q_chosen, targets)
+        per_item = F.huber_loss(q_chosen, targets, delta=huber_delta, reduction="none")
+    else:
+        per_item = F.mse_loss(q_chosen, targets, reduction="none")
+    return (per_item * weights).mean() if weights is not None else per_item.mean()
 
 
 def make_optimizer(parameters: Iterable[nn.Parameter], config: LearnerConfig,
@@ -102,15 +107,16 @@ class DQNLearner(abc.ABC):
     def td_batch(self, batch: Mapping[str, np.ndarray]) -> TDBatch:
         """Validate a replay batch (BatchError if unusable) and move it to the device."""
 
-    def update(self, batch: Mapping[str, np.ndarray]) -> dict[str, float]:
-        """One gradient step on a replay batch; returns loss, mean_q, mean_target, grad_norm."""
+    def update(self, batch: Mapping[str, np.ndarray]) -> dict[str, Any]:
+        """One gradient step on a replay batch; returns loss, mean_q, mean_target, grad_norm,
+        and td_errors (|y - Q|, numpy (B,)) for the priorities of a prioritized table."""
         return self.update_td(self.td_batch(batch))
 
-    def update_td(self, batch: TDBatch) -> dict[str, float]:
+    def update_td(self, batch: TDBatch) -> dict[str, Any]:
         """One gradient step on a batch already on the device."""
         q_chosen = self.online(*batch.inputs).gather(1, batch.chosen.unsqueeze(1)).squeeze(1)
         targets = td_targets(self.online, self.target, batch, self.double_dqn)
-        loss = td_loss(q_chosen, targets, self.huber_delta)
+        loss = td_loss(q_chosen, targets, self.huber_delta, batch.weights)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         max_norm = self.grad_clip if self.grad_clip > 0 else float("inf")
@@ -127,7 +133,8 @@ class DQNLearner(abc.ABC):
         self.updates += 1
         self._refresh_target()
         return {"loss": loss_value, "mean_q": mean_q, "mean_target": mean_target,
-                "grad_norm": norm, "updates": self.updates}
+                "grad_norm": norm, "updates": self.updates,
+                "td_errors": (targets - q_chosen.detach()).abs().cpu().numpy()}
 
     def _refresh_target(self) -> None:
         if self.soft_target_tau > 0:
@@ -201,7 +208,8 @@ class ControllerLearner(DQNLearner):
                        next_inputs=(_to_device(s_next, self.device), mask_on_device),
                        chosen=_to_device(action, self.device),
                        reward=_to_device(reward, self.device),
-                       discount=_to_device(discount, self.device))
+                       discount=_to_device(discount, self.device),
+                       weights=_weights(batch, size, where, self.device))
 
 
 class MetaLearner(DQNLearner):
@@ -232,7 +240,8 @@ class MetaLearner(DQNLearner):
                        next_inputs=(_to_device(s_n, self.device),),
                        chosen=_to_device(goal, self.device),
                        reward=_to_device(extrinsic, self.device),
-                       discount=_to_device(discount, self.device))
+                       discount=_to_device(discount, self.device),
+                       weights=_weights(batch, size, where, self.device))
 
 
 def _check_module_state(state: Any, module: nn.Module, part: str) -> None:
@@ -250,6 +259,17 @@ def _check_module_state(state: Any, module: nn.Module, part: str) -> None:
 
 _TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.int64): torch.int64,
                  np.dtype(np.float32): torch.float32}
+
+
+def _weights(batch: Mapping[str, np.ndarray], size: int, where: str,
+             device: torch.device) -> torch.Tensor | None:
+    """Importance weights of a prioritized batch (None for a uniform one)."""
+    if "weights" not in batch:
+        return None
+    weights = _values(batch, "weights", size, where)
+    if (weights < 0).any():
+        raise BatchError(f"{where}: 'weights' must be >= 0")
+    return _to_device(weights, device)
 
 
 def _to_device(array: np.ndarray, device: torch.device) -> torch.Tensor:

@@ -52,6 +52,7 @@ ROLE = "learner"
 STATUS_POLL_S = 1.0
 NOT_READY_BACKOFF_S = 0.2
 LOG_EVERY_S = 30.0
+PRIORITY_EPSILON = 1e-3  # keeps every item sampleable
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -176,6 +177,9 @@ class Learner:
         self._resume()
         self.metrics = Metrics(self.run_dir / "metrics")
         self.publisher = declare_data_publisher(session, keys.params)
+        self.prioritized = config.replay.sampler == "prioritized"
+        self.priority_publisher = (declare_data_publisher(session, keys.priorities(ident))
+                                   if self.prioritized else None)
         self._latest = b""
         self._latest_lock = threading.Lock()
         self.episode_stats: list[dict[str, float]] = []
@@ -263,6 +267,13 @@ class Learner:
         with self._latest_lock:
             self._latest = payload
         self.publisher.put(payload)
+
+    def _send_priorities(self, tag: str, indices: np.ndarray, td_errors: np.ndarray) -> None:
+        """Proportional prioritization: the new priority of an item is its |TD error|."""
+        message = wire.PriorityUpdate(self.sender, "d1" if tag == "controller" else "d2",
+                                      np.asarray(indices, np.int64),
+                                      np.asarray(td_errors, np.float32) + PRIORITY_EPSILON)
+        self.priority_publisher.put(wire.encode_priority_update(message, self.limits))
 
     def _on_latest(self, query: zenoh.Query) -> None:
         with self._latest_lock:
@@ -353,6 +364,8 @@ class Learner:
                     self.log.warning("skipped a %s batch: %s", tag, error)
                     continue
                 did += 1
+                if self.prioritized and "indices" in batch:
+                    self._send_priorities(tag, batch["indices"], figures["td_errors"])
                 if learner.updates % 10 == 0:
                     self.metrics.scalars(learner.updates, {
                         f"{tag}/loss": figures["loss"], f"{tag}/mean_q": figures["mean_q"],

@@ -297,3 +297,14 @@ def test_a_controller_trained_on_one_deterministic_path_prefers_its_action_for_e
         others = torch.cat([q[:, :toward], q[:, toward + 1:]], dim=1).max(dim=1).values
         assert (q.argmax(dim=1) == toward).all(), (goal, q)
         assert (q[:, toward] - others > 0.2).all(), (goal, q[:, toward], others)
+
+
+def test_importance_weights_scale_each_items_loss_and_td_errors_come_back():
+    from hdqn.learner.dqn import td_loss
+
+    q = torch.tensor([1.0, 2.0, 3.0])
+    y = torch.tensor([1.5, 2.0, 0.0])
+    weights = torch.tensor([2.0, 1.0, 0.0])
+    per_item = torch.nn.functional.huber_loss(q, y, delta=1.0, reduction="none")
+    assert td_loss(q, y, 1.0, weights).item() == pytest.approx((per_item * weights).mean().item())
+    assert td_loss(q, y, 1.0).item() == pytest.approx(per_item.mean().item())
