@@ -280,7 +280,7 @@ def plot_learner(scalars: Scalars, bins: int, path: Path) -> Path:
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
     for ax, figure, title, ylabel in (
             (axes[0, 0], "loss", "TD loss", "loss"),
-            (axes[0, 1], "mean_q", "mean Q of the chosen action or goal", "Q")):
+            (axes[0, 1], "mean_q", "mean Q", "Q of the chosen action or goal")):
         drawn = False
         for net, colour in (("controller", "tab:blue"), ("meta", "tab:orange")):
             series = scalars.get(f"{net}/{figure}")
