@@ -89,20 +89,20 @@ def load_agent(path: str | Path, overrides: Sequence[str] = ()) -> Agent:
     """The checkpoint's online networks in eval mode; CheckpointError when they cannot be used.
 
     `overrides` ("section.name=value") change the checkpoint's config for this play, e.g. the
-    episode length; one that changes the goals makes the checkpoint unusable and is refused.
+    episode length (ConfigError when malformed); one that changes the goals is refused.
     """
     path = resolve_checkpoint(path)
     state = load_checkpoint(path)
     try:
         config = from_dict(state["config"])
-        for item in overrides:
-            key, sep, text = item.partition("=")
-            if not sep:
-                raise ConfigError(f"--set {item!r}: expected SECTION.NAME=VALUE")
-            set_value(config, key.strip(), text.strip(), from_text=True)
-        check_consistency(config)
     except ConfigError as error:
         raise CheckpointError(f"{path}: its config does not fit this hdqn: {error}") from None
+    for item in overrides:  # a bad override is the user's ConfigError, not the checkpoint's
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--set {item!r}: expected SECTION.NAME=VALUE")
+        set_value(config, key.strip(), text.strip(), from_text=True)
+    check_consistency(config)
     try:
         goals = goal_set(config.montezuma)
     except (DetectionError, ValueError) as error:

@@ -166,3 +166,4 @@ def test_bad_options_are_refused_before_playing(checkpoint, capsys):
     assert "must end in .mp4 or .gif" in _refusal(capsys, str(checkpoint), "--video", "a.avi")
     assert "--epsilon" in _refusal(capsys, str(checkpoint), "--epsilon", "1.5")
     assert "--episodes" in _refusal(capsys, str(checkpoint), "--episodes", "0")
+    assert "unknown config key" in _refusal(capsys, str(checkpoint), "--set", "replay.nope=1")
