@@ -52,6 +52,8 @@ ROLE = "learner"
 STATUS_POLL_S = 1.0
 NOT_READY_BACKOFF_S = 0.2
 LOG_EVERY_S = 30.0
+MAX_TRACKED_ACTORS = 4096  # alive actors remembered for the log and status, at most
+REPLAY_SEEN = "replay_inserted."  # checkpoint counter prefix: D1 inserts already counted
 PRIORITY_EPSILON = 1e-3  # keeps every item sampleable
 
 
@@ -196,6 +198,9 @@ class Learner:
         self.status_q = session.declare_queryable(keys.status(ROLE, ident), self._on_status)
         self.stats_sub = session.declare_subscriber(f"{keys.prefix}/stats/actor/*",
                                                     self._on_stats)
+        self.actors: set[str] = set()
+        self.actors_watch = session.liveliness().declare_subscriber(
+            f"{keys.prefix}/alive/actor/*", self._on_actor, history=True)
 
     # --- checkpoints -----------------------------------------------------------------
     def _resume(self) -> None:
@@ -209,6 +214,9 @@ class Learner:
         counters = state["counters"]
         self.env_steps = int(counters["env_steps"])
         self.version = int(counters["param_version"])
+        # Without these a replay server that kept running would have its inserts counted twice.
+        self._replay_seen = {name[len(REPLAY_SEEN):]: int(value)
+                             for name, value in counters.items() if name.startswith(REPLAY_SEEN)}
         self.log.info("resumed from %s: %d controller / %d meta updates, parameter v%d, "
                       "%d env steps", path, self.controller.updates, self.meta.updates,
                       self.version, self.env_steps)
@@ -219,7 +227,9 @@ class Learner:
             meta=self.meta.state_dict(),
             counters={"env_steps": self.env_steps, "param_version": self.version,
                       "controller_updates": self.controller.updates,
-                      "meta_updates": self.meta.updates},
+                      "meta_updates": self.meta.updates,
+                      **{f"{REPLAY_SEEN}{ident}": seen
+                         for ident, seen in self._replay_seen.items()}},
             schedule={"phase": self.phase, "epsilon2": self.epsilon2},
             config=to_dict(self.config), goal_names=self.goals.names)
         self.log.info("checkpoint %s (v%d, %d controller updates)", path, self.version,
@@ -282,6 +292,16 @@ class Learner:
             query.reply(self.keys.params_latest, payload)
 
     # --- observability ------------------------------------------------------------------
+    def _on_actor(self, sample: zenoh.Sample) -> None:
+        ident = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            if len(self.actors) < MAX_TRACKED_ACTORS:
+                self.actors.add(ident)
+            self.log.info("actor %s joined (%d alive)", ident, len(self.actors))
+        else:
+            self.actors.discard(ident)
+            self.log.info("actor %s left (%d alive)", ident, len(self.actors))
+
     def _on_stats(self, sample: zenoh.Sample) -> None:
         try:
             message = wire.decode_stats(sample.payload.to_bytes(), self.limits)
@@ -296,7 +316,7 @@ class Learner:
     def counters(self) -> dict[str, Any]:
         return {"updates": self.controller.updates, "controller_updates": self.controller.updates,
                 "meta_updates": self.meta.updates, "param_version": self.version,
-                "env_steps": self.env_steps, "phase": self.phase,
+                "env_steps": self.env_steps, "phase": self.phase, "actors": len(self.actors),
                 "epsilon2": round(self.epsilon2, 4), "updates_per_s": round(self.updates_per_s, 2),
                 "d1_waiting": self.fetchers["d1"].batches.qsize(),
                 "d2_waiting": self.fetchers["d2"].batches.qsize(),
@@ -331,6 +351,7 @@ class Learner:
             if chosen:
                 values[f"goals/success/{name}"] = reached / chosen
         self.metrics.scalars(self.env_steps, values)
+        self.metrics.flush()  # `hdqn plot` of a run in progress sees the last second
 
     # --- the loop ------------------------------------------------------------------------
     def run(self, max_updates: int | None) -> None:

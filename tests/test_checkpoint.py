@@ -101,7 +101,9 @@ def test_a_resumed_learner_has_the_same_networks_counters_and_next_update(tmp_pa
     # The optimiser state came back too: the next update is the same bit for bit.
     for original, restored, batch in ((controller, restored_controller, controller_batch),
                                       (meta, restored_meta, meta_batch)):
-        assert original.update(batch) == restored.update(batch)
+        figures, restored_figures = original.update(batch), restored.update(batch)
+        assert np.array_equal(figures.pop("td_errors"), restored_figures.pop("td_errors"))
+        assert figures == restored_figures
         for a, b in zip(_params(original.online), _params(restored.online), strict=True):
             assert torch.equal(a, b)
 
