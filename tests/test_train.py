@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import re
 import signal
+import subprocess
 import time
 
 import pytest
@@ -77,3 +78,15 @@ def test_local_training_run_end_to_end(tmp_path, processes):
     assert {"controller/loss", "meta/loss", "learner/updates_per_s",
             "learner/param_version", "actors/extrinsic_return"} <= tags
     assert "run directory:" in log
+
+    # The run's own checkpoint is self-describing: eval and plot need nothing else.
+    video = tmp_path / "play.mp4"
+    played = subprocess.run(hdqn_command(
+        "eval", str(run_dir), "--episodes", "1", "--set", "montezuma.max_episode_steps=100",
+        "--video", str(video)), capture_output=True, text=True, timeout=120)
+    assert played.returncode == 0, played.stderr
+    assert "return" in played.stdout and video.stat().st_size > 10_000
+    plotted = subprocess.run(hdqn_command("plot", str(run_dir)), capture_output=True, text=True,
+                             timeout=120)
+    assert plotted.returncode == 0, plotted.stderr
+    assert len(list((run_dir / "plots").glob("*.png"))) == 4
