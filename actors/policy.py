@@ -23,14 +23,19 @@ from hdqn.common.hierarchy import (
     TransitionSink,
 )
 from hdqn.common.montezuma import N_ACTIONS, make_montezuma_env
-from hdqn.common.networks import ControllerQ, MetaQ
+from hdqn.common.networks import ControllerInference, ControllerQ, MetaQ
 
 
 class NetworkQ:
-    """The loop's Q-functions over the local networks, batched across environments."""
+    """The loop's Q-functions over the local networks, batched across environments.
+
+    Q1 goes through `ControllerInference`, which always reads the controller's current
+    parameters, so the actor may load new ones between any two steps.
+    """
 
     def __init__(self, controller: ControllerQ, meta: MetaQ, masks: GoalMasks) -> None:
-        self.controller, self.meta, self.masks = controller, meta, masks
+        self.controller, self.meta = controller, meta
+        self.controller_inference = ControllerInference(controller, masks.all)
 
     @torch.inference_mode()
     def goal_values(self, states: Sequence[np.ndarray]) -> np.ndarray:
@@ -39,7 +44,8 @@ class NetworkQ:
     @torch.inference_mode()
     def action_values(self, states: Sequence[np.ndarray], goals: np.ndarray) -> np.ndarray:
         frames = torch.from_numpy(np.stack(states))
-        return self.controller(frames, torch.from_numpy(self.masks.masks(goals))).numpy()
+        goal_ids = torch.from_numpy(np.asarray(goals, np.int64))
+        return self.controller_inference(frames, goal_ids).numpy()
 
 
 def controller_epsilon(config: Config, n_goals: int) -> GoalEpsilon:

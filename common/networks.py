@@ -16,6 +16,7 @@ from collections.abc import Mapping
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 FRAME_SIZE = 84
@@ -69,6 +70,61 @@ class ControllerQ(nn.Module):
                              f"{FRAME_SIZE}), got {mask.dtype} {tuple(mask.shape)}")
         x = torch.cat([frames.float() / 255.0, mask.unsqueeze(1).float()], dim=1)
         return self.head(self.torso(x))
+
+
+class ControllerInference:
+    """Q1 for acting: `ControllerQ`'s values (to float rounding) for less work per call.
+
+    The first convolution is linear, so conv1([frames / 255, mask]) equals
+    conv(frames, W_frames / 255) + (conv(mask, W_mask) + bias). The bracket depends on the goal
+    alone: it is computed once per goal, and the 1/255 is folded into the weights, so a call
+    concatenates nothing, divides nothing and convolves four channels instead of five. Both are
+    rebuilt when the controller's first-layer parameters change (a parameter load or an
+    optimiser step bumps their version counters; writes through `.data` are not seen); the
+    other layers are the controller's own. The controller itself still trains and loads as
+    before: this object only reads it.
+    """
+
+    def __init__(self, controller: ControllerQ, goal_masks: np.ndarray) -> None:
+        if goal_masks.dtype != np.uint8 or goal_masks.ndim != 3 or goal_masks.shape[1:] != (
+                FRAME_SIZE, FRAME_SIZE) or not len(goal_masks) or goal_masks.max() > 1:
+            raise ValueError(f"goal masks: expected uint8 0/1 (G, {FRAME_SIZE}, {FRAME_SIZE}) "
+                             f"with G >= 1, got {goal_masks.dtype} {goal_masks.shape}")
+        self.controller = controller
+        self.n_goals = len(goal_masks)
+        self._masks = torch.from_numpy(np.array(goal_masks, np.float32)).unsqueeze(1)
+        self._first = controller.torso[0]
+        self._rest = nn.Sequential(*list(controller.torso)[1:], controller.head)
+        self._built_from: tuple[int, ...] | None = None
+        self._frame_weight = torch.empty(0)
+        self._goal_terms = torch.empty(0)
+
+    def _rebuild_if_changed(self) -> None:
+        weight, bias = self._first.weight, self._first.bias
+        source = (weight.data_ptr(), weight._version, bias.data_ptr(), bias._version)
+        if source == self._built_from:
+            return
+        with torch.no_grad():
+            frame_stack = self.controller.frame_stack
+            self._frame_weight = (weight[:, :frame_stack] / 255.0).contiguous()
+            self._goal_terms = F.conv2d(self._masks, weight[:, frame_stack:], bias,
+                                        stride=self._first.stride)
+        self._built_from = source
+
+    def __call__(self, frames: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        """frames uint8 (B, 4, 84, 84), goals int64 (B,) -> Q values (B, n_actions)."""
+        _check_frames(frames, self.controller.frame_stack)
+        if goals.dtype != torch.int64 or tuple(goals.shape) != (frames.shape[0],):
+            raise ValueError(f"goals: expected int64 ({frames.shape[0]},), got {goals.dtype} "
+                             f"{tuple(goals.shape)}")
+        if goals.numel() and (int(goals.min()) < 0 or int(goals.max()) >= self.n_goals):
+            raise ValueError(f"goals must lie in [0, {self.n_goals}), got "
+                             f"{int(goals.min())}..{int(goals.max())}")
+        self._rebuild_if_changed()
+        with torch.no_grad():
+            x = F.conv2d(frames.float(), self._frame_weight, stride=self._first.stride)
+            x += self._goal_terms[goals]
+            return self._rest(x)
 
 
 class MetaQ(nn.Module):

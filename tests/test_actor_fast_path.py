@@ -1,0 +1,253 @@
+"""The actor's fast paths compute what the plain ones do.
+
+`ControllerInference` gives `ControllerQ`'s Q-values (to float rounding), follows every
+parameter change, and leaves the controller and its training untouched; the actor plays the very
+same game with it. `FramePreprocessor` gives `preprocess`'s frames bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+import torch
+
+from hdqn.actors.policy import NetworkQ
+from hdqn.common.config import Config
+from hdqn.common.critic import InternalCritic
+from hdqn.common.goals import GoalMasks, GoalSet, goal_set
+from hdqn.common.hierarchy import (
+    AnnealedGoalEpsilon,
+    ControllerTransition,
+    EpisodeSummary,
+    HierarchicalLoop,
+    MetaTransition,
+)
+from hdqn.common.montezuma import (
+    N_ACTIONS,
+    FramePreprocessor,
+    make_montezuma_env,
+    preprocess,
+)
+from hdqn.common.networks import ControllerInference, ControllerQ, MetaQ, load_arrays, to_arrays
+
+# float32 convolutions summed in another order: differences of a few ulps of the values.
+ATOL = 1e-5
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def goals() -> GoalSet:
+    return goal_set(Config().montezuma)
+
+
+def _frames(batch: int, seed: int = 0) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (batch, 4, 84, 84), dtype=torch.uint8, generator=generator)
+
+
+def _plain(controller: ControllerQ, masks: GoalMasks, frames: torch.Tensor,
+           goal_ids: torch.Tensor) -> torch.Tensor:
+    with torch.inference_mode():
+        return controller(frames, torch.from_numpy(masks.masks(goal_ids.numpy())))
+
+
+def _fast(inference: ControllerInference, frames: torch.Tensor,
+          goal_ids: torch.Tensor) -> torch.Tensor:
+    with torch.inference_mode():
+        return inference(frames, goal_ids)
+
+
+@pytest.mark.parametrize("batch", [1, 8, 13])
+def test_q_values_match_the_controller_for_every_goal(goals: GoalSet, batch: int) -> None:
+    torch.manual_seed(batch)
+    controller, masks = ControllerQ().eval(), GoalMasks(goals)
+    inference = ControllerInference(controller, masks.all)
+    frames = _frames(batch, seed=batch)
+    goal_ids = torch.arange(batch, dtype=torch.int64) % len(goals)
+    plain, fast = _plain(controller, masks, frames, goal_ids), _fast(inference, frames, goal_ids)
+    assert fast.shape == (batch, N_ACTIONS) and fast.dtype == torch.float32
+    torch.testing.assert_close(fast, plain, rtol=0, atol=ATOL)
+    assert torch.equal(fast.argmax(dim=1), plain.argmax(dim=1))
+
+
+def test_q_values_follow_every_parameter_load_and_optimiser_step(goals: GoalSet) -> None:
+    masks = GoalMasks(goals)
+    torch.manual_seed(0)
+    controller = ControllerQ()
+    inference = ControllerInference(controller, masks.all)
+    frames, goal_ids = _frames(4), torch.tensor([0, 2, 4, 5])
+    before = _fast(inference, frames, goal_ids)
+
+    torch.manual_seed(1)
+    load_arrays(controller, to_arrays(ControllerQ()))  # as the actor applies a broadcast
+    loaded = _fast(inference, frames, goal_ids)
+    assert not torch.allclose(loaded, before)
+    torch.testing.assert_close(loaded, _plain(controller, masks, frames, goal_ids), rtol=0,
+                               atol=ATOL)
+
+    optimiser = torch.optim.SGD(controller.parameters(), lr=0.1)
+    controller(frames, torch.from_numpy(masks.masks(goal_ids.numpy()))).sum().backward()
+    optimiser.step()
+    trained = _fast(inference, frames, goal_ids)
+    assert not torch.allclose(trained, loaded)
+    torch.testing.assert_close(trained, _plain(controller, masks, frames, goal_ids), rtol=0,
+                               atol=ATOL)
+
+
+def test_the_controller_loads_and_trains_exactly_as_without_it(goals: GoalSet) -> None:
+    masks = GoalMasks(goals)
+    frames, goal_ids = _frames(6, seed=3), torch.tensor([0, 1, 2, 3, 4, 5])
+    mask_batch = torch.from_numpy(masks.masks(goal_ids.numpy()))
+    states = []
+    for use_fast_path in (False, True):
+        torch.manual_seed(7)
+        controller = ControllerQ()
+        optimiser = torch.optim.RMSprop(controller.parameters(), lr=1e-3)
+        inference = ControllerInference(controller, masks.all)
+        for _ in range(3):
+            if use_fast_path:
+                _fast(inference, frames, goal_ids)
+            optimiser.zero_grad()
+            controller(frames, mask_batch).square().mean().backward()
+            optimiser.step()
+        states.append(to_arrays(controller))
+    plain_state, fast_state = states
+    for name, array in plain_state.items():
+        assert np.array_equal(array, fast_state[name]), name
+
+
+@pytest.mark.parametrize("goal_ids, fragment", [
+    (torch.tensor([0, 1], dtype=torch.int32), "int64"),
+    (torch.tensor([0]), r"\(2,\)"),
+    (torch.tensor([0, 6]), r"\[0, 6\)"),
+    (torch.tensor([-1, 0]), r"\[0, 6\)"),
+])
+def test_bad_goals_are_refused_with_a_clear_message(goals: GoalSet, goal_ids: torch.Tensor,
+                                                     fragment: str) -> None:
+    inference = ControllerInference(ControllerQ(), GoalMasks(goals).all)
+    with pytest.raises(ValueError, match=fragment):
+        inference(_frames(2), goal_ids)
+
+
+def test_bad_frames_and_masks_are_refused(goals: GoalSet) -> None:
+    inference = ControllerInference(ControllerQ(), GoalMasks(goals).all)
+    with pytest.raises(ValueError, match="frames"):
+        inference(_frames(2).float(), torch.tensor([0, 1]))
+    with pytest.raises(ValueError, match="goal masks"):
+        ControllerInference(ControllerQ(), np.full((6, 84, 84), 2, np.uint8))
+    with pytest.raises(ValueError, match="goal masks"):
+        ControllerInference(ControllerQ(), np.zeros((6, 42, 42), np.uint8))
+
+
+class _PlainNetworkQ:
+    """The loop's Q-functions through the networks' own forward, as a reference."""
+
+    def __init__(self, controller: ControllerQ, meta: MetaQ, masks: GoalMasks) -> None:
+        self.controller, self.meta, self.masks = controller, meta, masks
+
+    @torch.inference_mode()
+    def goal_values(self, states: Sequence[np.ndarray]) -> np.ndarray:
+        return self.meta(torch.from_numpy(np.stack(states))).numpy()
+
+    @torch.inference_mode()
+    def action_values(self, states: Sequence[np.ndarray], goal_ids: np.ndarray) -> np.ndarray:
+        return self.controller(torch.from_numpy(np.stack(states)),
+                               torch.from_numpy(self.masks.masks(goal_ids))).numpy()
+
+
+class _Recorder:
+    def __init__(self) -> None:
+        self.steps: list[tuple] = []
+
+    def controller_transition(self, t: ControllerTransition) -> None:
+        self.steps.append((t.env_index, t.step, t.goal, t.action, t.reward, t.extrinsic,
+                           t.goal_reached, t.terminal, t.next_state.tobytes()))
+
+    def meta_transition(self, t: MetaTransition) -> None:
+        self.steps.append(("option", t.env_index, t.goal, t.steps, t.terminal))
+
+    def episode_end(self, summary: EpisodeSummary) -> None:
+        self.steps.append(("episode", summary.env_index, summary.steps))
+
+
+@pytest.mark.slow
+def test_the_actor_plays_the_same_game_with_the_fast_path(goals: GoalSet) -> None:
+    cfg = Config().montezuma
+    masks = GoalMasks(goals)
+    torch.manual_seed(11)
+    controller, meta = ControllerQ().eval(), MetaQ(len(goals)).eval()
+    with torch.no_grad():  # a controller whose greedy action depends on the goal
+        controller.torso[0].weight[:, -1] *= 100
+    records = []
+    for q_type in (_PlainNetworkQ, NetworkQ):
+        envs = [make_montezuma_env(cfg) for _ in range(2)]
+        recorder = _Recorder()
+        loop = HierarchicalLoop(envs, [InternalCritic(goals, cfg) for _ in envs],
+                                q_type(controller, meta, masks), len(goals), N_ACTIONS,
+                                epsilon2=lambda _step: 0.5,
+                                epsilon1=AnnealedGoalEpsilon(lambda _step: 0.3), sink=recorder,
+                                rng=np.random.default_rng(5), seed=5)
+        try:
+            loop.run(max_steps=600)
+        finally:
+            for env in envs:
+                env.close()
+        records.append(recorder.steps)
+    plain, fast = records
+    assert len(plain) > 600 and any(step[0] == "option" for step in plain)
+    assert len({step[3] for step in plain if isinstance(step[0], int)}) > 4  # varied actions
+    assert fast == plain
+
+
+def _screens_of_real_play(steps: int) -> list[np.ndarray]:
+    env = make_montezuma_env(Config().montezuma, seed=2)
+    rng = np.random.default_rng(2)
+    try:
+        env.reset()
+        screens = [env.ale.getScreenGrayscale()]
+        for _ in range(steps):
+            _, _, terminated, truncated, _ = env.step(int(rng.integers(N_ACTIONS)))
+            screens.append(env.ale.getScreenGrayscale())
+            if terminated or truncated:
+                env.reset()
+                screens.append(env.ale.getScreenGrayscale())
+        return screens
+    finally:
+        env.close()
+
+
+def test_incremental_frames_equal_whole_screen_resizes_on_real_play() -> None:
+    screens = _screens_of_real_play(1500)
+    preprocessor = FramePreprocessor()
+    assert np.array_equal(preprocessor.reset(screens[0]), preprocess(screens[0]))
+    for index, screen in enumerate(screens[1:], start=1):
+        assert np.array_equal(preprocessor.update(screen), preprocess(screen)), index
+
+
+def test_incremental_frames_equal_whole_screen_resizes_on_arbitrary_changes() -> None:
+    rng = np.random.default_rng(4)
+    screen = rng.integers(0, 256, (210, 160), dtype=np.uint8)
+    preprocessor = FramePreprocessor()
+    preprocessor.reset(screen)
+    for index in range(2000):
+        screen = screen.copy()
+        for _ in range(int(rng.integers(0, 4))):  # 0 to 3 rectangles, any size, any place
+            top, left = int(rng.integers(0, 210)), int(rng.integers(0, 160))
+            bottom = top + int(rng.integers(1, 211 - top))
+            right = left + int(rng.integers(1, 161 - left))
+            screen[top:bottom, left:right] = rng.integers(0, 256, (bottom - top, right - left))
+        assert np.array_equal(preprocessor.update(screen), preprocess(screen)), index
+
+
+def test_the_preprocessor_refuses_a_screen_of_another_shape() -> None:
+    with pytest.raises(ValueError, match="grayscale screen"):
+        FramePreprocessor().reset(np.zeros((210, 160, 3), np.uint8))
