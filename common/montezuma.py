@@ -14,6 +14,7 @@ The room byte of the RAM and ALE's lives counter serve only these episode rules.
 
 from __future__ import annotations
 
+import itertools
 from typing import Any, ClassVar
 
 import ale_py
@@ -63,6 +64,50 @@ def preprocess(gray: np.ndarray) -> np.ndarray:
     return cv2.resize(gray, (FRAME_SIZE, FRAME_SIZE), interpolation=cv2.INTER_AREA)
 
 
+# 210 screen rows make 84 frame rows, 5 : 2: screen rows [5k, 5k + 5) make frame rows
+# [2k, 2k + 2) and nothing else.
+BAND_SCREEN_ROWS, BAND_FRAME_ROWS = 5, 2
+N_BANDS = SCREEN_SHAPE[0] // BAND_SCREEN_ROWS
+
+
+class FramePreprocessor:
+    """`preprocess` over consecutive screens of one game, redoing only the bands that changed.
+
+    OpenCV's area resize of a 5-row band (full width, the same 5 : 2 row scale) gives exactly
+    that band's two frame rows of the whole-screen resize, so a frame is the previous frame
+    with its changed bands resized again. Montezuma's Revenge redraws about a fifth of its
+    bands a step (the agent, the skull), so this costs about a fifth of `preprocess`.
+    """
+
+    def __init__(self) -> None:
+        self._screen = np.zeros(SCREEN_SHAPE, np.uint8)
+        self._screen_words = self._screen.reshape(N_BANDS, -1).view(np.uint64)
+        self._frame = np.zeros((FRAME_SIZE, FRAME_SIZE), np.uint8)
+
+    def reset(self, gray: np.ndarray) -> np.ndarray:
+        """A screen with no predecessor; returns its frame (a view: copy to keep it)."""
+        if gray.dtype != np.uint8 or gray.shape != SCREEN_SHAPE:
+            raise ValueError(f"expected a grayscale screen uint8 {SCREEN_SHAPE}, got "
+                             f"{gray.dtype} {gray.shape}")
+        self._screen[:] = gray
+        self._frame[:] = preprocess(gray)
+        return self._frame
+
+    def update(self, gray: np.ndarray) -> np.ndarray:
+        """The next screen of the same game; returns its frame (a view: copy to keep it)."""
+        words = gray.reshape(N_BANDS, -1).view(np.uint64)
+        changed = (words != self._screen_words).any(axis=1).nonzero()[0].tolist()
+        # Runs of adjacent bands (band - position is constant along one), one resize each.
+        for _, run in itertools.groupby(enumerate(changed), lambda item: item[1] - item[0]):
+            bands = [band for _, band in run]
+            rows = slice(bands[0] * BAND_SCREEN_ROWS, (bands[-1] + 1) * BAND_SCREEN_ROWS)
+            self._frame[bands[0] * BAND_FRAME_ROWS:(bands[-1] + 1) * BAND_FRAME_ROWS] = (
+                cv2.resize(gray[rows], (FRAME_SIZE, len(bands) * BAND_FRAME_ROWS),
+                           interpolation=cv2.INTER_AREA))
+            self._screen[rows] = gray[rows]
+        return self._frame
+
+
 class MontezumaEnv(gym.Env):
     """gymnasium API; observations uint8 (frame_stack, 84, 84), newest frame last.
 
@@ -89,6 +134,7 @@ class MontezumaEnv(gym.Env):
         self._gray = np.zeros(SCREEN_SHAPE, np.uint8)
         self._screen = np.zeros((*SCREEN_SHAPE, 3), np.uint8)
         self._stack = np.zeros(self.observation_space.shape, np.uint8)
+        self._preprocessor = FramePreprocessor()
         self._agent = AgentDetector()
         self._skull = ColourTracker(SKULL_RGB)
         self._entities: dict[str, Box] = {}
@@ -159,7 +205,7 @@ class MontezumaEnv(gym.Env):
             self._gray[:] = self._start_gray
             self._screen[:] = self._start_screen
         self._present = {name: True for name in ("key", "left_door", "right_door")}
-        self._stack[:] = preprocess(self._gray)
+        self._stack[:] = self._preprocessor.reset(self._gray)
         sighting = self._agent.reset(self._screen)
         self._skull.reset()
         self._steps = 0
@@ -192,7 +238,7 @@ class MontezumaEnv(gym.Env):
         self.ale.getScreenRGB(self._screen)
         self._steps += 1
         self._stack[:-1] = self._stack[1:]
-        self._stack[-1] = preprocess(self._gray)
+        self._stack[-1] = self._preprocessor.update(self._gray)
         sighting = self._agent.update(self._screen)
         lives = self.ale.lives()
         life_lost = lives < self._lives
