@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import os
 import signal
 import threading
 import time
@@ -30,6 +29,7 @@ from hdqn.common import wire
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config
 from hdqn.common.goals import goal_set
+from hdqn.common.health import default_actor_id
 from hdqn.common.hierarchy import (
     EpisodeSummary,
 )
@@ -54,7 +54,8 @@ PARAMS_WAIT_S = 10.0
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     add_zenoh_arguments(parser)
-    parser.add_argument("--id", default="", help="actor id (default actor-<pid>)")
+    parser.add_argument("--id", default="",
+                        help="actor id (default actor-<hostname>-<pid>: unique per container)")
     parser.add_argument("--envs", type=int, help="environments, inference batched (actor.envs)")
     parser.add_argument("--max-steps", type=int, help="stop after this many env steps")
 
@@ -133,6 +134,7 @@ class Actor:
         self.phase = 1
         self._incoming: wire.Params | None = None
         self._incoming_lock = threading.Lock()
+        self._new_learner = False  # the next parameters are taken whatever their version
         self.params_rejected = 0
         self.outbox = Outbox(session, keys, ident, self.log, stop)
         self.stats_publisher = session.declare_publisher(keys.stats("actor", ident))
@@ -143,14 +145,28 @@ class Actor:
         self.loop = montezuma_loop(config, self.goals, self.controller, self.meta, self.writer,
                                    lambda _step: self.epsilon2, seed, config.actor.envs)
         self.params_sub = session.declare_subscriber(keys.params, self._on_params)
+        self.learner_watch = session.liveliness().declare_subscriber(
+            f"{keys.prefix}/alive/learner/*", self._on_learner)
         self.status_q = session.declare_queryable(keys.status("actor", ident), self._on_status)
 
     # --- parameters -------------------------------------------------------------------
     def _offer(self, message: wire.Params) -> None:
         with self._incoming_lock:
             newest = self._incoming.version if self._incoming else self.version
-            if message.version > newest:
-                self._incoming = message
+            if message.version > newest or self._new_learner:
+                self._incoming, self._new_learner = message, False
+
+    def _on_learner(self, sample: zenoh.Sample) -> None:
+        """A learner restarted from its checkpoint counts versions again from the checkpoint's,
+        which may be below what its dead predecessor had broadcast: follow the new one."""
+        ident = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind == zenoh.SampleKind.PUT:
+            with self._incoming_lock:
+                self._new_learner = True
+            self.log.info("learner %s joined; taking its next parameters", ident)
+        else:
+            self.log.warning("learner %s left; acting with parameters v%d until one returns",
+                             ident, self.version)
 
     def _on_params(self, sample: zenoh.Sample) -> None:
         try:
@@ -187,11 +203,12 @@ class Actor:
             self.params_rejected += 1
             self.log.warning("parameters v%d do not fit this actor: %s", message.version, error)
             return False
-        first = self.version == 0
+        first, restarted = self.version == 0, message.version < self.version
         self.version, self.epsilon2, self.phase = message.version, message.epsilon2, message.phase
-        if first:
-            self.log.info("applied parameters v%d (phase %d, epsilon2 %.3f)", self.version,
-                          self.phase, self.epsilon2)
+        if first or restarted:
+            self.log.info("applied parameters v%d (phase %d, epsilon2 %.3f)%s", self.version,
+                          self.phase, self.epsilon2,
+                          " from a restarted learner" if restarted else "")
         return True
 
     # --- episode statistics --------------------------------------------------------
@@ -258,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
         args.overrides = [*args.overrides, f"actor.envs={args.envs}"]
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
-    ident = check_key_chunk(args.id or f"actor-{os.getpid()}", "--id")
+    ident = check_key_chunk(args.id or default_actor_id(), "--id")
     torch.set_num_threads(config.actor.torch_threads)
     log = process_logger("actor", ident)
     stop = threading.Event()

@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "actor": ("hdqn.actors.actor", "an actor: plays Montezuma's Revenge, publishes D1 and D2"),
     "train": ("hdqn.common.launcher", "a whole run on this host: router, replay, learner, actors"),
     "status": ("hdqn.common.status_cmd", "the processes alive in a run and their counters"),
+    "health": ("hdqn.common.health", "exit 0 while a process of a run is alive (containers)"),
     "eval": ("hdqn.actors.evaluate", "play a checkpoint: scores table, optional gameplay video"),
     "plot": ("hdqn.learner.plots", "the paper's Figure 6 and learner plots from a run's metrics"),
 }

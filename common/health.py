@@ -1,0 +1,87 @@
+"""`hdqn health ROLE`: exit 0 only while that process of the run is alive (a container check).
+
+Presence is the process's liveliness token, hdqn/<run>/alive/<role>/<id>, as every other
+process sees it through the router. Without `--id`, an actor means "an actor of this host":
+an actor's default id is actor-<hostname>-<pid> (`default_actor_id`), and in a container the
+hostname is the container's own, so a health check run beside the actor finds it by that prefix
+although its own pid differs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import socket
+import sys
+
+from hdqn.common.cli import add_config_arguments, config_from_args
+from hdqn.common.zenoh_util import (
+    Keys,
+    ZenohSetupError,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_settings,
+)
+
+ROLES = ("replay", "learner", "actor")
+DEFAULT_IDS = {"replay": "0", "learner": "0"}  # the ids `hdqn replay` and `hdqn learner` take
+_NOT_IN_KEY = re.compile(r"[^A-Za-z0-9_.\-]")
+_HOST_CHARS = 50  # "actor-" + host + "-" + a pid of up to 7 digits stays within a key chunk
+
+
+def host_actor_prefix(hostname: str | None = None) -> str:
+    """The start of the default id of every actor started on this host: actor-<hostname>-."""
+    host = _NOT_IN_KEY.sub("-", hostname or socket.gethostname())[:_HOST_CHARS] or "host"
+    return f"actor-{host}-"
+
+
+def default_actor_id() -> str:
+    """actor-<hostname>-<pid>: unique across containers (each has its own hostname, and every
+    one's pid may be 1) and across processes of one host."""
+    return f"{host_actor_prefix()}{os.getpid()}"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
+    add_zenoh_arguments(parser)
+    parser.add_argument("role", choices=ROLES, help="the role of the process to look for")
+    parser.add_argument("--id", help="its id (default 0; an actor: any actor of this host)")
+    parser.add_argument("--timeout", type=float, default=3.0,
+                        help="seconds to wait for the router's answer (default 3)")
+
+
+def alive_ids(session, keys: Keys, role: str, timeout_s: float) -> list[str]:
+    """Ids of the processes of this role that hold a liveliness token in the run."""
+    found = []
+    for reply in session.liveliness().get(f"{keys.prefix}/alive/{role}/*", timeout=timeout_s):
+        if reply.ok is not None:
+            parsed = keys.parse_alive(str(reply.ok.key_expr))
+            if parsed:
+                found.append(parsed[1])
+    return found
+
+
+def run(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    settings = zenoh_settings(args, config)
+    keys = Keys(config.run.name)
+    try:
+        with open_session(settings) as session:
+            ids = alive_ids(session, keys, args.role, args.timeout)
+    except ZenohSetupError as error:
+        print(f"hdqn health: {error}", file=sys.stderr)
+        return 1
+    if args.id or args.role != "actor":
+        wanted = args.id or DEFAULT_IDS[args.role]
+        matches = [ident for ident in ids if ident == wanted]
+        what = f"{args.role}/{wanted}"
+    else:
+        prefix = host_actor_prefix()
+        matches = [ident for ident in ids if ident.startswith(prefix)]
+        what = f"an actor of this host ({prefix}*)"
+    if not matches:
+        print(f"hdqn health: {what} is not alive in run {config.run.name}", file=sys.stderr)
+        return 1
+    print(f"alive in run {config.run.name}: {', '.join(f'{args.role}/{m}' for m in matches)}")
+    return 0
