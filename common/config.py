@@ -100,6 +100,7 @@ class ReplayConfig:
     priority_beta: float = _f(0.4, lo=0.0, hi=1.0)
     snapshot_interval_s: float = _f(300.0, lo=0.0, doc="0 disables periodic snapshots")
     ingest_queue: int = _f(256, lo=1, doc="messages waiting to be inserted, at most")
+    ingest_queue_mib: int = _f(256, lo=1, doc="bytes of messages waiting to be inserted, at most")
     max_actors: int = _f(256, lo=1)
 
 

@@ -14,6 +14,7 @@ import signal
 import threading
 
 from hdqn.common.cli import add_config_arguments, config_from_args
+from hdqn.common.config import ConfigError
 from hdqn.common.logs import process_logger
 from hdqn.common.zenoh_util import (
     ZenohSetupError,
@@ -30,6 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.mode:
+        raise ConfigError("hdqn router: --mode does not apply, a router is always a router")
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
     # A router listens (default tcp/127.0.0.1:7447) and connects only to routers it is told of.

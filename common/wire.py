@@ -645,6 +645,10 @@ def _unpack(payload: Payload, limits: WireLimits) -> dict[str, Any]:
 
 def decode(payload: Payload, limits: WireLimits = DEFAULT_LIMITS) -> Message:
     """Parse and validate any message; raises WireError (never anything else) when it fails."""
+    return _decode(payload, limits, None)
+
+
+def _decode(payload: Payload, limits: WireLimits, expected: type | None) -> Any:
     body = _unpack(payload, limits)
     version = _get(body, "v")
     if type(version) is not int or version != SCHEMA_VERSION:
@@ -655,6 +659,8 @@ def decode(payload: Payload, limits: WireLimits = DEFAULT_LIMITS) -> Message:
     if kind is None:
         raise WireError("bad_kind", f"unknown kind {str(kind_name)[:40]!r}: expected one of "
                                     f"{', '.join(KINDS)}")
+    if expected is not None and kind.cls is not expected:
+        raise WireError("bad_kind", f"expected {_BY_CLASS[expected].name}, got {kind.name}")
     sender = Sender(_get(body, "run"), _get(body, "role"), _get(body, "id"))
     try:
         message = kind.from_map(body, sender, limits)
@@ -665,11 +671,7 @@ def decode(payload: Payload, limits: WireLimits = DEFAULT_LIMITS) -> Message:
 
 
 def _decode_as(payload: Payload, cls: type, limits: WireLimits) -> Any:
-    message = decode(payload, limits)
-    if type(message) is not cls:
-        raise WireError("bad_kind", f"expected {_BY_CLASS[cls].name}, "
-                                    f"got {_BY_CLASS[type(message)].name}")
-    return message
+    return _decode(payload, limits, cls)
 
 
 def _encode_as(message: Any, cls: type, limits: WireLimits) -> bytes:

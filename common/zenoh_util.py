@@ -226,6 +226,16 @@ def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
                                      reliability=zenoh.Reliability.RELIABLE)
 
 
+def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    """Wait until some subscriber matches (what is put before that is lost); says if one does."""
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
 def declare_liveliness(session: zenoh.Session, keys: Keys, role: str,
                        ident: str) -> zenoh.LivelinessToken:
     """Announce this process under hdqn/<run>/alive/<role>/<id> for as long as it lives."""

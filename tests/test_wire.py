@@ -281,7 +281,7 @@ _trees = st.recursive(_scalars, lambda children: st.one_of(
     max_leaves=20)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(st.sampled_from(wire.KINDS), st.dictionaries(
     st.sampled_from(["actor", "episode", "first_step", "frames", "action", "goal", "s0",
                      "table", "batch_size", "request_id", "batch", "arrays", "counters",

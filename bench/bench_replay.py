@@ -1,0 +1,354 @@
+"""The replay server over Zenoh against the same work in process, measured in one run.
+
+Starts `hdqn router`, `hdqn replay` and a bare Zenoh queryable as processes on loopback, then
+runs rounds that alternate every measurement, so that load from elsewhere hits both sides
+alike, and prints the median of each:
+
+- D1 inserts/s over Zenoh: a separate publishing process sends 100-step segments of 4
+  interleaved actors through RELIABLE + BLOCK publishers as fast as it can; the rate is the
+  transitions the server has inserted (its status) over the time since the first put.
+  In process: `D1Table.add_segment` of the same segments, no codec, no Zenoh.
+- D1 batches/s of 32 over Zenoh: sample queries with 1 and with several in flight, each reply
+  decoded as the learner would. In process: `D1Table.sample(32)`. Bare Zenoh: a queryable
+  answering a ready payload of the reply's size, the transport's own limit on this machine.
+- Bytes of memory per stored D1 transition over one 84x84 frame (7056 bytes).
+
+Targets: >= 20,000 D1 transitions/s and >= 500 batches/s of 32 over Zenoh; <= 1.05 bytes ratio.
+
+Run: .venv/bin/python bench/bench_replay.py [--rounds 3] [--mode client|peer]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from hdqn.common import wire
+from hdqn.common.zenoh_util import (
+    Keys,
+    ZenohSettings,
+    declare_data_publisher,
+    open_session,
+    wait_for_subscribers,
+)
+from hdqn.replay_server.storage import D1Table
+
+FRAME = (84, 84)
+SEGMENT = 100
+ACTORS = 4
+EPISODE = 400
+BATCH = 32
+RUN = "bench"
+TARGET_INSERTS = 20_000.0
+TARGET_BATCHES = 500.0
+TARGET_BYTES_RATIO = 1.05
+HDQN = str(Path(sys.executable).with_name("hdqn"))
+
+
+class Segments:
+    """D1 segments of ACTORS interleaved actors, episodes of EPISODE steps, frames from a pool."""
+
+    def __init__(self, prefix: str, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.pool = rng.integers(0, 256, (1009, *FRAME), dtype=np.uint8)
+        self.actors = [f"{prefix}a{i}" for i in range(ACTORS)]
+        self.cursor = 0
+        self.count = 0
+        self.state = [[0, 0] for _ in range(ACTORS)]  # episode, next step
+
+    def next(self) -> wire.D1Segment:
+        index = self.count % ACTORS
+        self.count += 1
+        episode, step = self.state[index]
+        frames = SEGMENT + 1 if step == 0 else SEGMENT
+        take = (self.cursor + np.arange(frames)) % len(self.pool)
+        self.cursor = (self.cursor + frames) % len(self.pool)
+        end = step + SEGMENT >= EPISODE
+        self.state[index] = [episode + 1, 0] if end else [episode, step + SEGMENT]
+        zeros = np.zeros(SEGMENT, np.uint8)
+        actor = self.actors[index]
+        return wire.D1Segment(
+            wire.Sender(RUN, "actor", actor), actor, episode, step, self.pool[take], zeros, zeros,
+            np.zeros(SEGMENT, np.float32), np.zeros(SEGMENT, np.float32),
+            np.zeros(SEGMENT, bool), np.zeros(SEGMENT, bool), end)
+
+
+# -- in process ------------------------------------------------------------------------------
+
+
+def local_inserts(table: D1Table, prefix: str, transitions: int) -> float:
+    segments = Segments(prefix)
+    ready = [segments.next() for _ in range(transitions // SEGMENT)]
+    start = time.perf_counter()
+    for s in ready:
+        table.add_segment(s.actor, s.episode, s.first_step, s.frames, s.action, s.goal,
+                          s.intrinsic, s.extrinsic, s.goal_reached, s.terminal, s.episode_end)
+    return len(ready) * SEGMENT / (time.perf_counter() - start)
+
+
+def local_batches(table: D1Table, seconds: float) -> float:
+    rng = np.random.default_rng(0)
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        table.sample(BATCH, rng)
+        count += 1
+    return count / (time.perf_counter() - start)
+
+
+# -- helper processes ------------------------------------------------------------------------
+
+
+def publisher(endpoint: str, mode: str, prefix: str, transitions: int) -> int:
+    """Publish `transitions` steps as 4 actors would, as fast as the server lets it; print the
+    transitions per second from the first put until the server's status counts them all.
+
+    The session stays open until then: a process that closes its session right after its last
+    put loses what is still in flight (seen here: about 16 MiB, the shared-memory pool).
+    """
+    keys = Keys(RUN)
+    segments = Segments(prefix, seed=1)
+    with open_session(ZenohSettings(run=RUN, connect=(endpoint,), mode=mode)) as session:
+        publishers = {actor: declare_data_publisher(session, keys.d1(actor))
+                      for actor in segments.actors}
+        for pub in publishers.values():
+            if not wait_for_subscribers(pub, 20):
+                raise SystemExit("no replay server subscribed")
+        before = status(session)["d1"]["inserted"]
+        start = time.perf_counter()
+        sent = 0
+        while sent < transitions:
+            segment = segments.next()
+            publishers[segment.actor].put(wire.encode(segment))
+            sent += segment.n_steps
+        put_s = time.perf_counter() - start
+        wait_for(lambda: status(session)["d1"]["inserted"] >= before + sent, 120,
+                 "every transition to be inserted", lambda: status(session))
+        rate = sent / (time.perf_counter() - start)
+        for pub in publishers.values():
+            pub.undeclare()
+    print(json.dumps({"rate": rate, "put_s": put_s, "sent": sent}), flush=True)
+    return 0
+
+
+def bare_queryable(endpoint: str, mode: str, nbytes: int) -> int:
+    """Answer every query on hdqn/<run>/bare with the same ready payload, until SIGTERM."""
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    payload = os.urandom(nbytes)
+    key = f"hdqn/{RUN}/bare"
+    with open_session(ZenohSettings(run=RUN, connect=(endpoint,), mode=mode)) as session:
+        def reply(query: zenoh.Query) -> None:
+            with query:
+                query.reply(key, payload)
+
+        queryable = session.declare_queryable(key, reply)
+        print("ready", flush=True)
+        while not stop.is_set():
+            stop.wait(0.5)
+        queryable.undeclare()
+    return 0
+
+
+def stop_all(processes: list[subprocess.Popen]) -> None:
+    """SIGTERM the processes this run started, newest first; kill one that hangs."""
+    for process in reversed(processes):
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+        try:
+            process.wait(60)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait(10)
+
+
+# -- over Zenoh ------------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def status(session: zenoh.Session) -> dict | None:
+    for reply in session.get(Keys(RUN).status("replay", "0"), timeout=5):
+        if reply.ok is not None:
+            return wire.decode_status(reply.ok.payload.to_bytes()).counters
+    return None
+
+
+def wait_for(condition: Callable[[], object], timeout: float, what: str,
+             explain: Callable[[], object] = lambda: "") -> object:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise SystemExit(f"timed out waiting for {what} {explain()}")
+
+
+def zenoh_inserts(endpoint: str, mode: str, prefix: str, transitions: int) -> dict:
+    published = subprocess.run(
+        [sys.executable, __file__, "--role", "publisher", "--endpoint", endpoint, "--mode", mode,
+         "--prefix", prefix, "--transitions", str(transitions)],
+        capture_output=True, text=True, timeout=600)
+    if published.returncode:
+        raise SystemExit(f"publisher failed: {published.stderr[-2000:]}")
+    return json.loads(published.stdout.strip().splitlines()[-1])
+
+
+def query_rate(session: zenoh.Session, selector: str, payloads: list[bytes] | None,
+               seconds: float, in_flight: int) -> float:
+    """Replies per second with `in_flight` queries outstanding (one thread each); sample
+    replies are decoded and checked as a learner would."""
+    counts = [0] * in_flight
+    deadline = time.perf_counter() + seconds
+
+    def loop(slot: int) -> None:
+        request = slot
+        while time.perf_counter() < deadline:
+            payload = payloads[request % len(payloads)] if payloads else None
+            for reply in session.get(selector, payload=payload, timeout=10):
+                data = reply.ok.payload.to_bytes()
+                if payloads:
+                    answer = wire.decode_sample_reply(data)
+                    assert answer.request_id == request % len(payloads)
+                counts[slot] += 1
+            request += in_flight
+
+    threads = [threading.Thread(target=loop, args=(slot,)) for slot in range(in_flight)]
+    start = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return sum(counts) / (time.perf_counter() - start)
+
+
+def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    results: dict[str, list[float]] = {}
+
+    def record(name: str, value: float) -> None:
+        results.setdefault(name, []).append(value)
+
+    table = D1Table(args.capacity)
+    processes: list[subprocess.Popen] = []
+    with contextlib.ExitStack() as stack:
+        logs = {name: stack.enter_context(open(workdir / f"{name}.log", "wb"))
+                for name in ("router", "replay", "bare")}
+        stack.callback(stop_all, processes)
+        processes.append(subprocess.Popen([HDQN, "router", "--listen", endpoint],
+                                          stdout=logs["router"], stderr=subprocess.STDOUT))
+        processes.append(subprocess.Popen(
+            [HDQN, "replay", "--connect", endpoint, "--run", RUN, "--mode", args.mode,
+             "--set", f"run.run_dir={workdir}", "--set", f"replay.d1_capacity={args.capacity}",
+             "--set", "replay.d1_min_size=1", "--set", "replay.samples_per_insert=0",
+             "--set", "replay.snapshot_interval_s=0"],
+            stdout=logs["replay"], stderr=subprocess.STDOUT))
+        bare = subprocess.Popen(
+            [sys.executable, __file__, "--role", "bare", "--endpoint", endpoint, "--mode",
+             args.mode, "--bytes", str(wire.batch_nbytes("d1", BATCH))],
+            stdout=subprocess.PIPE, stderr=logs["bare"], text=True)
+        processes.append(bare)
+        session = stack.enter_context(open_session(ZenohSettings(
+            run=RUN, connect=(endpoint,), mode=args.mode, connect_timeout_s=20)))
+        wait_for(lambda: status(session), 30, "the replay server")
+        bare.stdout.readline()
+        requests = [wire.encode(wire.SampleRequest(wire.Sender(RUN, "learner", "bench"), "d1",
+                                                   BATCH, i)) for i in range(1024)]
+        for round_index in range(args.rounds):
+            prefix = f"r{round_index}"
+            record("local_inserts", local_inserts(table, prefix, args.transitions))
+            report = zenoh_inserts(endpoint, args.mode, prefix, args.transitions)
+            record("zenoh_inserts", report["rate"])
+            record("put_s", report["put_s"])
+            record("local_batches", local_batches(table, args.seconds))
+            for n in sorted({1, args.in_flight}):
+                record(f"zenoh_batches_{n}", query_rate(session, Keys(RUN).sample, requests,
+                                                        args.seconds, n))
+                record(f"bare_batches_{n}", query_rate(session, f"hdqn/{RUN}/bare", None,
+                                                       args.seconds, n))
+        served = status(session)
+    results["server_bytes_ratio"] = [served["d1"]["nbytes"] / served["d1"]["capacity"]
+                                     / (FRAME[0] * FRAME[1])]
+    results["local_bytes_ratio"] = [table.nbytes / table.capacity / (FRAME[0] * FRAME[1])]
+    results["rejected"] = [served["rejected_total"]]
+    results["waits"] = [served["ingest"]["waits"]]
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--capacity", type=int, default=50_000, help="D1 ring slots")
+    parser.add_argument("--transitions", type=int, default=60_000,
+                        help="D1 steps inserted per round, each way")
+    parser.add_argument("--seconds", type=float, default=2.0, help="per sampling measurement")
+    parser.add_argument("--in-flight", type=int, default=4, help="sample queries outstanding")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--mode", choices=("client", "peer"), default="client")
+    parser.add_argument("--role", choices=("main", "publisher", "bare"), default="main",
+                        help=argparse.SUPPRESS)
+    parser.add_argument("--endpoint", help=argparse.SUPPRESS)
+    parser.add_argument("--prefix", default="", help=argparse.SUPPRESS)
+    parser.add_argument("--bytes", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.role == "publisher":
+        return publisher(args.endpoint, args.mode, args.prefix, args.transitions)
+    if args.role == "bare":
+        return bare_queryable(args.endpoint, args.mode, args.bytes)
+    if args.capacity < 10 * SEGMENT or args.transitions < SEGMENT or args.in_flight < 1 \
+            or args.rounds < 1 or args.seconds <= 0:
+        parser.error(f"--capacity >= {10 * SEGMENT}, --transitions >= {SEGMENT}, and "
+                     "--in-flight, --rounds, --seconds positive")
+
+    with tempfile.TemporaryDirectory(prefix="bench_replay.") as workdir:
+        results = measure(args, Path(workdir))
+    m = {name: statistics.median(values) for name, values in results.items()}
+    n = args.in_flight
+    print(f"D1 replay over Zenoh ({args.mode} mode, through hdqn router) vs in process: "
+          f"capacity {args.capacity}, {args.transitions} transitions a round in segments of "
+          f"{SEGMENT}, median of {args.rounds} rounds, {os.cpu_count()} CPUs")
+    ratio = m["zenoh_inserts"] / m["local_inserts"]
+    print(f"  D1 inserts/s (transitions)   zenoh {m['zenoh_inserts']:9.0f}   in-process "
+          f"{m['local_inserts']:9.0f}   zenoh/in-process {ratio:.3f}   (puts done in "
+          f"{m['put_s']:.2f} s, ingest queue waits {m['waits']:.0f}, rejected "
+          f"{m['rejected']:.0f})")
+    for k in sorted({1, n}):
+        print(f"  batches/s of {BATCH}, {k} in flight  zenoh {m[f'zenoh_batches_{k}']:9.0f}   "
+              f"bare zenoh {m[f'bare_batches_{k}']:9.0f}   zenoh/bare "
+              f"{m[f'zenoh_batches_{k}'] / m[f'bare_batches_{k}']:.3f}   in-process "
+              f"{m['local_batches']:9.0f}   zenoh/in-process "
+              f"{m[f'zenoh_batches_{k}'] / m['local_batches']:.3f}")
+    print(f"  bytes per stored D1 transition / 7056: {m['server_bytes_ratio']:.4f} (server), "
+          f"{m['local_bytes_ratio']:.4f} (in process)")
+    verdicts = [
+        (f"D1 inserts over Zenoh >= {TARGET_INSERTS:,.0f}/s", m["zenoh_inserts"] >= TARGET_INSERTS),
+        (f"batches of {BATCH} over Zenoh, {n} in flight >= {TARGET_BATCHES:,.0f}/s",
+         m[f"zenoh_batches_{n}"] >= TARGET_BATCHES),
+        (f"bytes per D1 transition / 7056 <= {TARGET_BYTES_RATIO}",
+         m["server_bytes_ratio"] <= TARGET_BYTES_RATIO),
+    ]
+    for name, ok in verdicts:
+        print(f"{'PASS' if ok else 'FAIL'}  {name}")
+    return 0 if all(ok for _, ok in verdicts) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
