@@ -1,0 +1,346 @@
+"""A running `--profile test` run survives its processes joining, dying and coming back.
+
+One run (router, replay, learner, actor-0) is shared by the tests of this module to save start
+time; each test checks its own fault from the outside (status queries, logs, the run directory)
+and leaves the run as it found it: a learner, a replay server and actor-0 alive. The processes
+are started with the command lines `hdqn train` gives them (`child_commands`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import signal
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+from hdqn.actors.actor import OUTBOX_LIMIT
+from hdqn.common import launcher
+from hdqn.common.cli import config_from_args
+from hdqn.common.config import load_config
+from hdqn.common.health import host_actor_prefix
+from hdqn.common.status_cmd import collect_status
+from hdqn.common.zenoh_util import ZenohSettings, open_session
+from hdqn.learner.checkpoint import latest_checkpoint, load_checkpoint
+from tests.conftest import Processes, free_port, hdqn_command
+
+pytestmark = pytest.mark.slow
+
+RUN = "faults"
+CHECKPOINT_EVERY_S = 5  # so that a SIGKILLed learner has a recent checkpoint to resume from
+SEGMENT_STEPS = load_config(None, [], "test").actor.segment_steps
+
+
+def launcher_commands(port: int, run: str, run_dir: Path | str, *, profile: str = "test",
+                      actors: int = 1, overrides: tuple[str, ...] = (),
+                      options: tuple[str, ...] = ()) -> dict[tuple[str, str], list[str]]:
+    """(role, id) -> argv, as `hdqn train --profile P --run RUN --run-dir DIR [options]` starts
+    them (`--run` and `--run-dir` reach the launcher's children as these two overrides)."""
+    parser = argparse.ArgumentParser()
+    launcher.add_arguments(parser)
+    sets = [f"run.name={run}", f"run.run_dir={run_dir}", *overrides]
+    args = parser.parse_args(["--profile", profile, "--port", str(port), "--actors", str(actors),
+                              *[part for item in sets for part in ("--set", item)], *options])
+    args.log_level = "INFO"
+    return {(role, ident): argv for role, ident, argv in
+            launcher.child_commands(args, config_from_args(args))}
+
+
+def wait_until(what: str, check: Callable[[], object], timeout_s: float,
+               every_s: float = 0.5) -> object:
+    """check()'s first truthy result; fails naming `what` and the last result after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    result = None
+    while time.monotonic() < deadline:
+        result = check()
+        if result:
+            return result
+        time.sleep(every_s)
+    raise AssertionError(f"not within {timeout_s:.0f} s: {what}; last: {result}")
+
+
+class LiveRun:
+    """The processes of one run on loopback, their logs, and status read through Zenoh."""
+
+    def __init__(self, root: Path, processes: Processes) -> None:
+        self.root, self.processes = root, processes
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.run_dir = root / "run"
+        self.log_dir = root / "logs"
+        self.log_dir.mkdir()
+        self.commands = launcher_commands(self.port, RUN, self.run_dir, actors=2,
+                                          overrides=(f"learner.checkpoint_every_s="
+                                                     f"{CHECKPOINT_EVERY_S}",))
+        self.running: dict[tuple[str, str], subprocess.Popen] = {}
+        self.logs: dict[tuple[str, str], Path] = {}
+        self.session = None
+
+    def start(self, role: str, ident: str, argv: list[str] | None = None) -> subprocess.Popen:
+        """Start (or restart) a process; every start has its own log file."""
+        starts = len(list(self.log_dir.glob(f"{role}-{ident}.*.log")))
+        log_path = self.log_dir / f"{role}-{ident}.{starts}.log"
+        process = self.processes.start(argv or self.commands[(role, ident)], log_path=log_path)
+        self.running[(role, ident)], self.logs[(role, ident)] = process, log_path
+        return process
+
+    def stop(self, role: str, ident: str, sig: signal.Signals, timeout_s: float = 60) -> int:
+        process = self.running[(role, ident)]
+        process.send_signal(sig)
+        return process.wait(timeout=timeout_s)
+
+    def log(self, role: str, ident: str) -> str:
+        return self.logs[(role, ident)].read_text(errors="replace")
+
+    def wait_log(self, role: str, ident: str, pattern: str, timeout_s: float = 30) -> re.Match:
+        return wait_until(f"{pattern!r} in the log of {role}/{ident}",
+                          lambda: re.search(pattern, self.log(role, ident)), timeout_s)
+
+    def status(self) -> dict[str, dict]:
+        return collect_status(self.session, RUN, timeout_s=1.0)
+
+    def counter(self, name: str, key: str, default: int = -1) -> int:
+        return int(self.status().get(name, {}).get(key, default))
+
+    def wait_status(self, what: str, predicate: Callable[[dict], bool],
+                    timeout_s: float = 60) -> dict:
+        def check() -> dict | None:
+            status = self.status()
+            return status if predicate(status) else None
+        return wait_until(what, check, timeout_s, every_s=1.0)
+
+
+def d1(status: dict) -> dict:
+    return status.get("replay/0", {}).get("d1", {})
+
+
+def learner_updates(status: dict) -> int:
+    return int(status.get("learner/0", {}).get("controller_updates", -1))
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory) -> LiveRun:
+    processes = Processes()
+    run = LiveRun(tmp_path_factory.mktemp("faults"), processes)
+    try:
+        run.start("router", "0")
+        time.sleep(0.5)
+        for role, ident in (("replay", "0"), ("learner", "0"), ("actor", "actor-0")):
+            run.start(role, ident)
+        settings = ZenohSettings(run=RUN, connect=(run.endpoint,), connect_timeout_s=30)
+        with open_session(settings) as session:
+            run.session = session
+            run.wait_status("the learner updating on actor-0's data", lambda s: (
+                learner_updates(s) >= 5 and d1(s).get("size", 0) >= 500), timeout_s=150)
+            yield run
+    finally:
+        processes.end_all()
+
+
+def test_actor_attached_from_another_shell_gets_latest_parameters_and_feeds_d1(live_run):
+    version_at_attach = live_run.counter("learner/0", "param_version")
+    # As a user types it in another shell: no id (the default is unique per host and process).
+    live_run.start("actor", "attached", hdqn_command(
+        "actor", "--connect", live_run.endpoint, "--run", RUN, "--profile", "test"))
+    ident = live_run.wait_log("replay", "0", rf"joined: actor/({re.escape(host_actor_prefix())}"
+                              r"\d+)").group(1)
+    live_run.wait_log("learner", "0", rf"actor {ident} joined")
+    applied = int(live_run.wait_log("actor", "attached", r"applied parameters v(\d+)").group(1))
+    assert applied >= version_at_attach  # the latest at once, not v0 then a wait
+    live_run.wait_status("the attached actor's steps in D1 and its parameter version", lambda s: (
+        s.get("replay/0", {}).get("actors", {}).get(ident, 0) > 0
+        and s.get(f"actor/{ident}", {}).get("param_version", 0) >= applied), timeout_s=30)
+
+    assert live_run.stop("actor", "attached", signal.SIGTERM) == 0
+    live_run.wait_log("learner", "0", rf"actor {ident} left")
+    live_run.wait_log("replay", "0", rf"left: actor/{ident}")
+
+
+def test_actor_killed_costs_only_its_log_line(live_run):
+    live_run.start("actor", "actor-1")
+    live_run.wait_status("actor-1's steps in D1", lambda s: (
+        s.get("replay/0", {}).get("actors", {}).get("actor-1", 0) > 0), timeout_s=60)
+
+    assert live_run.stop("actor", "actor-1", signal.SIGKILL) == -signal.SIGKILL
+    live_run.wait_log("replay", "0", r"left: actor/actor-1")
+    live_run.wait_log("learner", "0", r"actor actor-1 left")
+    before = live_run.status()
+    live_run.wait_status("the learner going on with actor-0 alone", lambda s: (
+        learner_updates(s) >= learner_updates(before) + 10
+        and d1(s).get("inserted", 0) > d1(before).get("inserted", 0)), timeout_s=60)
+    after = live_run.status()
+    assert "actor-1" not in after["replay/0"]["actors"]
+    assert after["replay/0"]["rejected_total"] == 0  # its cut-off segment damaged nothing
+    assert live_run.running[("replay", "0")].poll() is None
+    assert live_run.running[("learner", "0")].poll() is None
+
+
+def test_learner_killed_resumes_from_its_newest_checkpoint(live_run):
+    checkpoints = live_run.run_dir / "checkpoints"
+    live_run.wait_status("a checkpoint after some updates", lambda s: (
+        learner_updates(s) > 0 and latest_checkpoint(checkpoints) is not None
+        and load_checkpoint(latest_checkpoint(checkpoints))["counters"]["controller_updates"]
+        > 0), timeout_s=3 * CHECKPOINT_EVERY_S)
+
+    assert live_run.stop("learner", "0", signal.SIGKILL) == -signal.SIGKILL
+    live_run.wait_log("actor", "actor-0", r"learner 0 left")
+    newest = latest_checkpoint(checkpoints)
+    saved = load_checkpoint(newest)["counters"]
+    live_run.start("learner", "0")
+    live_run.wait_log("learner", "0", rf"resumed from {re.escape(str(newest))}: "
+                      rf"{saved['controller_updates']} controller / {saved['meta_updates']} "
+                      rf"meta updates, parameter v{saved['param_version']}\b", timeout_s=60)
+    status = live_run.wait_status("the restarted learner updating past the checkpoint", lambda s: (
+        learner_updates(s) > saved["controller_updates"]), timeout_s=60)
+    learner = status["learner/0"]
+    assert learner["param_version"] > saved["param_version"]
+    # The replay server's inserts before the checkpoint are not counted a second time.
+    assert saved["env_steps"] <= learner["env_steps"] <= d1(status)["inserted"]
+    live_run.wait_log("actor", "actor-0", r"learner 0 joined")
+    live_run.wait_status("actor-0 acting with the restarted learner's parameters", lambda s: (
+        s.get("actor/actor-0", {}).get("param_version", 0) > saved["param_version"]),
+        timeout_s=30)
+
+
+def test_learner_stopped_resumes_from_the_saved_update_count_and_version(live_run):
+    live_run.wait_status("the learner updating", lambda s: learner_updates(s) > 0)
+    assert live_run.stop("learner", "0", signal.SIGTERM) == 0
+    final = re.findall(r"checkpoint (\S+) \(v(\d+), (\d+) controller updates\)",
+                       live_run.log("learner", "0"))[-1]
+    saved = load_checkpoint(final[0])["counters"]
+    assert (saved["param_version"], saved["controller_updates"]) == (int(final[1]),
+                                                                     int(final[2]))
+    assert Path(final[0]) == latest_checkpoint(live_run.run_dir / "checkpoints")
+
+    live_run.start("learner", "0")
+    live_run.wait_log("learner", "0", rf"resumed from {re.escape(final[0])}: "
+                      rf"{saved['controller_updates']} controller / {saved['meta_updates']} "
+                      rf"meta updates, parameter v{saved['param_version']}\b", timeout_s=60)
+    live_run.wait_log("learner", "0", rf"broadcast parameters v{saved['param_version'] + 1};")
+    live_run.wait_status("updates going on from the saved count", lambda s: (
+        learner_updates(s) > saved["controller_updates"]
+        and s["learner/0"]["meta_updates"] >= saved["meta_updates"]))
+
+
+def test_replay_server_restarted_restores_its_snapshot_while_actors_hold_data(live_run):
+    before = live_run.wait_status("D1 filling", lambda s: d1(s).get("size", 0) >= 500)
+    assert live_run.stop("replay", "0", signal.SIGTERM, timeout_s=120) == 0
+    snapshot = re.findall(r"snapshot \S+: d1 (\d+), d2 (\d+)", live_run.log("replay", "0"))[-1]
+    live_run.wait_log("actor", "actor-0", r"replay server 0 left; holding data")
+
+    # The actor holds what it makes, up to its bound, and then stops acting.
+    held = live_run.wait_status("actor-0's outbox full", lambda s: (
+        s.get("actor/actor-0", {}).get("held", 0) >= OUTBOX_LIMIT), timeout_s=60)
+    steps = held["actor/actor-0"]["env_steps"]
+    time.sleep(2.0)
+    paused = live_run.status()["actor/actor-0"]
+    assert paused["held"] == OUTBOX_LIMIT
+    assert paused["env_steps"] - steps <= SEGMENT_STEPS  # no further than its next message
+
+    live_run.start("replay", "0")
+    live_run.wait_log("replay", "0", rf"restored \S+: d1 {snapshot[0]} transitions, "
+                      rf"d2 {snapshot[1]}\b", timeout_s=60)
+    status = live_run.wait_status("held data delivered and new data arriving", lambda s: (
+        s.get("actor/actor-0", {}).get("held", -1) == 0
+        and d1(s).get("inserted", 0) > 0
+        and s["actor/actor-0"]["env_steps"] > paused["env_steps"]), timeout_s=60)
+    # The rate limiter goes on from the snapshot's counts (a full D1 stays about full).
+    assert d1(status)["limiter_inserts"] >= d1(before)["limiter_inserts"] + d1(status)["inserted"]
+    updates = learner_updates(status)
+    live_run.wait_status("the learner sampling the restarted server", lambda s: (
+        learner_updates(s) > updates + 5), timeout_s=60)
+
+
+def test_second_learner_on_a_run_is_refused(live_run):
+    rival = live_run.start("learner", "rival", live_run.commands[("learner", "0")])
+    assert rival.wait(timeout=60) == 3
+    assert re.search(rf"run {RUN} already has a learner \(0\); refusing to start a second one",
+                     live_run.log("learner", "rival"))
+    assert live_run.running[("learner", "0")].poll() is None
+    before = live_run.counter("learner/0", "controller_updates")
+    wait_until("the first learner going on", lambda: (
+        live_run.counter("learner/0", "controller_updates") > before), timeout_s=60)
+
+
+def test_router_killed_and_restarted_the_run_reconnects(live_run):
+    before = live_run.wait_status("the run learning", lambda s: (
+        learner_updates(s) > 0 and "actor/actor-0" in s and d1(s).get("inserted", 0) > 0))
+    assert live_run.stop("router", "0", signal.SIGKILL) == -signal.SIGKILL
+    live_run.wait_log("actor", "actor-0", r"replay server 0 left; holding data")
+    live_run.start("router", "0")
+    live_run.wait_status("learning and acting again through the new router", lambda s: (
+        learner_updates(s) > learner_updates(before) + 5
+        and d1(s).get("inserted", 0) > d1(before)["inserted"]
+        and s.get("actor/actor-0", {}).get("held", -1) == 0), timeout_s=90)
+    for role, ident in (("replay", "0"), ("learner", "0"), ("actor", "actor-0")):
+        assert live_run.running[(role, ident)].poll() is None, f"{role}/{ident} exited"
+
+
+def test_process_uses_the_zenoh_config_file_it_is_given(live_run, tmp_path):
+    config = tmp_path / "zenoh.json5"
+    config.write_text(f'{{ mode: "client", connect: {{ endpoints: ["{live_run.endpoint}"] }} }}')
+    # No --connect, and the config section points nowhere: only the file can lead to the run.
+    nowhere = ["--set", 'zenoh.connect=["tcp/127.0.0.1:9"]', "--set",
+               "zenoh.connect_timeout_s=2", "--run", RUN]
+    found = subprocess.run(hdqn_command("health", "learner", "--zenoh-config", str(config),
+                                        *nowhere), capture_output=True, text=True, timeout=60)
+    assert found.returncode == 0, found.stderr
+    assert f"alive in run {RUN}: learner/0" in found.stdout
+    without = subprocess.run(hdqn_command("health", "learner", *nowhere), capture_output=True,
+                             text=True, timeout=60)
+    assert without.returncode == 1
+
+
+def _certificates(folder: Path) -> dict[str, Path]:
+    """A CA and a router certificate for localhost and 127.0.0.1, made with openssl."""
+    names = {n: folder / n for n in ("ca.key", "ca.pem", "router.key", "router.csr",
+                                      "router.pem", "san.cnf")}
+    names["san.cnf"].write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
+    for argv in (
+        ["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=hdqn CA",
+         "-keyout", names["ca.key"], "-out", names["ca.pem"]],
+        ["req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=localhost",
+         "-keyout", names["router.key"], "-out", names["router.csr"]],
+        ["x509", "-req", "-days", "2", "-in", names["router.csr"], "-CA", names["ca.pem"],
+         "-CAkey", names["ca.key"], "-CAcreateserial", "-extfile", names["san.cnf"],
+         "-out", names["router.pem"]],
+    ):
+        subprocess.run(["openssl", *map(str, argv)], check=True, capture_output=True,
+                       timeout=60)
+    return names
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl to make certificates")
+def test_tls_example_config_joins_a_tls_router_and_plain_tcp_does_not(tmp_path, processes):
+    certs = _certificates(tmp_path)
+    port = free_port()
+    router_config = tmp_path / "router.json5"
+    router_config.write_text(
+        f'{{ listen: {{ endpoints: ["tls/127.0.0.1:{port}"] }}, transport: {{ link: {{ '
+        f'protocols: ["tls"], tls: {{ listen_certificate: "{certs["router.pem"]}", '
+        f'listen_private_key: "{certs["router.key"]}" }} }} }} }}')
+    # The example as a user adapts it: the router's address and where the CA certificate is.
+    example = (Path(__file__).parents[1] / "docs" / "zenoh-tls.json5").read_text()
+    client_config = tmp_path / "client.json5"
+    client_config.write_text(example.replace("tls/router:7447", f"tls/localhost:{port}")
+                             .replace("/certs/ca.pem", str(certs["ca.pem"])))
+    processes.start(hdqn_command("router", "--zenoh-config", str(router_config)),
+                    log_path=tmp_path / "router.log")
+    processes.start(hdqn_command("replay", "--zenoh-config", str(client_config), "--profile",
+                                 "test", "--run", "tls", "--set",
+                                 f"run.run_dir={tmp_path / 'run'}"),
+                    log_path=tmp_path / "replay.log")
+
+    def health(*zenoh_options: str) -> subprocess.CompletedProcess:
+        return subprocess.run(hdqn_command("health", "replay", "--run", "tls", "--set",
+                                           "zenoh.connect_timeout_s=2", *zenoh_options),
+                              capture_output=True, text=True, timeout=60)
+
+    wait_until("the replay server alive over TLS", lambda: health(
+        "--zenoh-config", str(client_config)).returncode == 0, timeout_s=60, every_s=1.0)
+    assert health("--connect", f"tcp/127.0.0.1:{port}").returncode == 1
