@@ -1,0 +1,271 @@
+"""docker-compose.yml without docker: its structure, its command lines, and a run made of them.
+
+Docker cannot run here, so the file is read as compose reads it (its `${NAME:-default}`
+variables filled in from the environment given) and every hdqn service's command is started as a
+local process with the service's environment: the router replaced by `hdqn router` on a free
+loopback port, tcp/router:7447 rewritten to it, and each named volume a folder of a temporary
+directory, mounted where the service mounts it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+import os
+import re
+import signal
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from hdqn.common.cli import SUBCOMMANDS, config_from_args
+from hdqn.common.config import load_config, to_dict
+from hdqn.common.health import host_actor_prefix
+from hdqn.common.launcher import GRACE_S, STOP_ORDER
+from hdqn.common.status_cmd import collect_status
+from hdqn.common.zenoh_util import ZenohSettings, check_key_chunk, open_session, zenoh_settings
+from tests.conftest import free_port, hdqn_command
+from tests.test_faults import launcher_commands, wait_until
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+REPO = Path(__file__).parents[1]
+ROUTER = "tcp/router:7447"
+HDQN_SERVICES = ("replay", "learner", "actor")  # the services that run `hdqn ROLE`
+_VARIABLE = re.compile(r"\$\{(\w+)(?::-([^}]*))?\}")
+
+
+def interpolate(value: Any, env: dict[str, str]) -> Any:
+    """Compose's variable substitution, for the forms the file uses: ${NAME} and ${NAME:-x}."""
+    if isinstance(value, dict):
+        return {key: interpolate(item, env) for key, item in value.items()}
+    if isinstance(value, list):
+        return [interpolate(item, env) for item in value]
+    if isinstance(value, str):
+        filled = _VARIABLE.sub(lambda m: env.get(m[1]) or m[2] or "", value)
+        assert "$" not in filled, f"a variable form this test does not know: {value!r}"
+        return filled
+    return value
+
+
+def compose(name: str = "docker-compose.yml", env: dict[str, str] | None = None) -> dict:
+    return interpolate(yaml.safe_load((REPO / name).read_text()), env or {})
+
+
+def parse_hdqn(argv: list[str]) -> argparse.Namespace:
+    """The arguments `hdqn ARGV` would run with, parsed by the subcommand's own parser."""
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--log-level", default="INFO")
+    commands = parser.add_subparsers(dest="command", required=True)
+    chosen = next(a for a in argv if a in SUBCOMMANDS)
+    importlib.import_module(SUBCOMMANDS[chosen][0]).add_arguments(commands.add_parser(chosen))
+    return parser.parse_args(argv)
+
+
+def effective(argv: list[str]) -> tuple[dict, ZenohSettings, dict]:
+    """What a command line means: its config, its Zenoh settings but the endpoint, its other
+    options; `--run` and `--set run.name=` are the same thing once resolved."""
+    args = parse_hdqn(argv)
+    config = config_from_args(args)
+    settings = zenoh_settings(args, config)
+    options = {key: value for key, value in vars(args).items()
+               if key not in ("connect", "overrides", "run", "id")}
+    return (to_dict(config), dataclasses.replace(settings, connect=(), explicit_connect=False),
+            options)
+
+
+def start_order(services: dict) -> list[str]:
+    """Services in the order compose starts them (each after what it depends on)."""
+    order: list[str] = []
+    while len(order) < len(services):
+        ready = [name for name, service in services.items() if name not in order
+                 and set(service.get("depends_on", {})) <= set(order)]
+        assert ready, f"a dependency cycle among {set(services) - set(order)}"
+        order.extend(sorted(ready))
+    return order
+
+
+def seconds(duration: str) -> float:
+    match = re.fullmatch(r"(\d+)(s|m)", duration)
+    assert match, f"a duration this test does not know: {duration!r}"
+    return int(match[1]) * (60 if match[2] == "m" else 1)
+
+
+def test_host_actor_ids_are_valid_keys_and_unique_per_host():
+    for hostname in ("3f2a1b4c5d6e", "node-7.cluster.local", "x" * 80, "bad/host name", ""):
+        check_key_chunk(f"{host_actor_prefix(hostname)}4194304", "an actor id")
+    containers = [f"{index:012x}" for index in range(0, 2**48, 2**44)]
+    assert len({host_actor_prefix(name) for name in containers}) == len(containers)
+
+
+def test_compose_file_structure():
+    services = compose()["services"]
+    assert set(services) == {"router", *HDQN_SERVICES, "tensorboard"}
+    router = services["router"]
+    assert router["image"].startswith("eclipse/zenoh:")
+    assert router["command"][:2] == ["--listen", "tcp/[::]:7447"]
+    assert "--no-multicast-scouting" in router["command"]
+    assert router["ports"] == ["7447:7447"]
+
+    images = {services[name]["image"] for name in (*HDQN_SERVICES, "tensorboard")}
+    assert len(images) == 1  # one image for every role
+    declared = set(compose()["volumes"])
+    for name, service in services.items():
+        assert service["restart"] == "unless-stopped", name
+        assert service["healthcheck"]["test"][0] in ("CMD", "CMD-SHELL"), name
+        for volume in service.get("volumes", []):
+            assert volume.split(":")[0] in declared, f"{name}: undeclared volume {volume}"
+    for name in HDQN_SERVICES:
+        service = services[name]
+        assert service["build"] == "."
+        assert service["depends_on"]["router"] == {"condition": "service_healthy"}
+        command = service["command"]
+        assert command[2] == name and command[command.index("--connect") + 1] == ROUTER
+        run = command[command.index("--run") + 1]
+        assert service["healthcheck"]["test"] == [
+            "CMD", "hdqn", "health", name, "--connect", ROUTER, "--run", run]
+        assert seconds(service["stop_grace_period"]) >= GRACE_S[name]
+
+    # Compose starts in the launcher's order and stops in the reverse, which is STOP_ORDER.
+    default = start_order({k: v for k, v in services.items() if "profiles" not in v})
+    assert default == ["router", "replay", "learner", "actor"]
+    assert default[::-1] == list(STOP_ORDER)
+    # Scalable actors: nothing a second replica would collide on.
+    actor = services["actor"]
+    assert not {"container_name", "ports", "hostname"} & set(actor)
+    assert "--id" not in actor["command"]
+
+    run_dir = "/runs/default"
+    assert f"run.run_dir={run_dir}" in services["replay"]["command"]
+    assert {"runs:/runs", f"replay-snapshots:{run_dir}/replay"} == set(
+        services["replay"]["volumes"])
+    assert {"runs:/runs", f"checkpoints:{run_dir}/checkpoints"} == set(
+        services["learner"]["volumes"])
+    tensorboard = services["tensorboard"]
+    assert tensorboard["profiles"] == ["tensorboard"]
+    assert tensorboard["volumes"] == ["runs:/runs:ro"]
+    assert tensorboard["entrypoint"] == ["tensorboard"]
+
+
+def test_services_run_the_launchers_command_lines():
+    services = compose()["services"]
+    run, run_dir = "default", "/runs/default"
+    local = launcher_commands(7447, run, run_dir, profile="paper")
+    for role, ident in (("replay", "0"), ("learner", "0"), ("actor", "actor-0")):
+        argv = local[(role, ident)][3:]  # after `python -m hdqn.common.cli`
+        ours = services[role]["command"]
+        assert ours[:3] == argv[:3]  # --log-level INFO ROLE
+        assert parse_hdqn(ours).connect == [ROUTER]
+        assert parse_hdqn(argv).connect == ["tcp/127.0.0.1:7447"]
+        assert effective(ours) == effective(argv), role
+
+    gpu = compose("docker-compose.gpu.yml")["services"]["learner"]
+    assert gpu["command"] == [*services["learner"]["command"], "--device", "cuda"]
+    on_gpu = launcher_commands(7447, run, run_dir, profile="paper", options=("--device", "cuda"))
+    assert effective(gpu["command"]) == effective(on_gpu[("learner", "0")][3:])
+    assert gpu["build"]["args"]["TORCH_INDEX_URL"].rsplit("/", 1)[-1].startswith("cu")
+    device, = gpu["deploy"]["resources"]["reservations"]["devices"]
+    assert device["driver"] == "nvidia" and "gpu" in device["capabilities"]
+
+
+def test_dockerfile_installs_the_cpu_torch_then_the_package_for_every_role():
+    text = (REPO / "Dockerfile").read_text()
+    lines = [line.strip() for line in text.splitlines() if line and not line.startswith("#")]
+    assert lines[0] == "FROM python:3.11-slim"
+    assert "ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu" in lines
+    torch_at = next(i for i, line in enumerate(lines) if 'torch==${TORCH_VERSION}' in line)
+    package_at = next(i for i, line in enumerate(lines) if "pip install ." in line)
+    assert torch_at < package_at
+    assert 'ENTRYPOINT ["hdqn"]' in lines
+    assert "ARG TORCH_VERSION=2.13.0" in lines
+
+    # Every package folder is copied, and the build context lets exactly that through.
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
+    folders = set(pyproject["tool"]["setuptools"]["package-dir"].values())
+    copied = {line.split()[1] for line in lines if line.startswith("COPY ")}
+    assert folders <= copied
+    ignore = [line for line in (REPO / ".dockerignore").read_text().splitlines()
+              if line and not line.startswith("#")]
+    assert ignore[0] == "*"
+    allowed = {line[1:].rstrip("/") for line in ignore if line.startswith("!")}
+    assert copied - {"pyproject.toml", "README.md"} <= allowed
+    assert {"pyproject.toml", "README.md"} <= allowed
+
+
+def _mount(volumes: Path, root: Path, mount: str) -> None:
+    """A named volume as a folder, linked where the container would see it (under root)."""
+    name, target = mount.split(":")[:2]
+    (volumes / name).mkdir(parents=True, exist_ok=True)
+    where = root / target.lstrip("/")
+    if not where.is_symlink():
+        where.parent.mkdir(parents=True, exist_ok=True)
+        where.symlink_to(volumes / name, target_is_directory=True)
+
+
+@pytest.mark.slow
+def test_compose_services_started_as_local_processes_form_a_working_run(tmp_path, processes):
+    run, port = "composed", free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    services = compose(env={"HDQN_PROFILE": "test", "HDQN_RUN": run})["services"]
+    volumes, root = tmp_path / "volumes", tmp_path / "root"
+    mounts = sorted({m for name in HDQN_SERVICES for m in services[name].get("volumes", [])},
+                    key=lambda m: m.split(":")[1].count("/"))
+    for mount in mounts:
+        _mount(volumes, root, mount)
+    targets = [m.split(":")[1] for m in mounts]
+
+    def localise(arg: str) -> str:
+        arg = arg.replace(ROUTER, endpoint)
+        return re.sub(r"(^|=)(/\S*)", lambda m: m[1] + (
+            str(root / m[2].lstrip("/")) if any(m[2] == t or m[2].startswith(t + "/")
+                                                 for t in targets) else m[2]), arg)
+
+    def start(name: str, replica: int = 0) -> subprocess.Popen:
+        service = services[name]
+        env = dict(service.get("environment", {}))
+        assert env.pop("PYTHONUNBUFFERED", "1") == "1"  # `processes` sets that one itself
+        return processes.start(hdqn_command(*map(localise, service["command"])),
+                               log_path=tmp_path / f"{name}-{replica}.log", env=env)
+
+    processes.start(hdqn_command("router", "--listen", endpoint), log_path=tmp_path / "router.log")
+    started = {name: [start(name)] for name in ("replay", "learner")}
+    started["actor"] = [start("actor", replica) for replica in range(2)]  # --scale actor=2
+
+    config = load_config(None, [], "test")
+    prefix = host_actor_prefix()
+    settings = ZenohSettings(run=run, connect=(endpoint,), connect_timeout_s=30)
+    with open_session(settings) as session:
+        def working() -> dict | None:
+            status = collect_status(session, run, timeout_s=1.0)
+            learner, replay = status.get("learner/0", {}), status.get("replay/0", {})
+            actors = replay.get("actors", {})
+            ok = (learner.get("controller_updates", 0) > 0 and learner.get("meta_updates", 0) > 0
+                  and replay.get("d1", {}).get("size", 0) >= config.replay.d1_min_size
+                  and len(actors) == 2 and all(steps > 0 for steps in actors.values()))
+            return status if ok else None
+
+        status = wait_until("learner updates on two actor replicas' data", working, 150, 1.0)
+    assert all(ident.startswith(prefix) for ident in status["replay/0"]["actors"])
+
+    for name in HDQN_SERVICES:  # each healthcheck, run beside its service
+        check = subprocess.run(hdqn_command(*map(localise, services[name]["healthcheck"]["test"]
+                                                [2:])), capture_output=True, text=True,
+                               timeout=60, env=dict(os.environ, **services[name]["environment"]))
+        assert check.returncode == 0, f"{name}: {check.stderr}"
+
+    for role in STOP_ORDER[:-1]:  # `docker compose stop`: dependents first, SIGTERM, grace
+        for process in started[role]:
+            process.send_signal(signal.SIGTERM)
+        for process in started[role]:
+            assert process.wait(timeout=seconds(services[role]["stop_grace_period"])) == 0, role
+    assert list((volumes / "checkpoints").glob("*.pt"))
+    assert (volumes / "replay-snapshots" / "snapshot.npz").is_file()
+    assert (volumes / "runs" / run / "metrics" / "scalars.csv").is_file()
