@@ -53,6 +53,7 @@ ROLE = "replay"
 SNAPSHOT_NAME = "snapshot.npz"
 _TICK_S = 0.5
 _RATE_WINDOW_S = 10.0
+_DRAIN_S = 0.5  # on stop, between leaving the run and closing the data subscribers
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -453,6 +454,11 @@ class ReplayServer:
     def shutdown(self) -> None:
         """Stop taking data, insert what is queued, then write the final snapshot."""
         self.stop.set()
+        if self._declared:
+            # The liveliness token (declared last) goes first: actors start holding their data,
+            # and what they sent before they saw it go still finds the subscribers declared.
+            self._declared.pop().undeclare()
+            time.sleep(_DRAIN_S)
         for declared in self._declared:
             declared.undeclare()
         self._declared = []
