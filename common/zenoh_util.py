@@ -5,6 +5,12 @@ config by `zenoh_settings`. Precedence, highest first: the command line, then a 
 JSON5 file where it sets a value, then the `zenoh` config section. Multicast scouting is off
 unless asked for, a peer listens on loopback unless told otherwise, and a client waits a bounded
 time for its router, so that start order does not matter within that time.
+
+Client mode (everything through the router) is the default. Peer mode links processes directly
+once the router has introduced them; here it lost the first data messages of a publisher while
+that link came up, so it is an option, not the default. Either way, what a process has put but
+not yet delivered when it closes its session is lost (up to the 16 MiB shared-memory pool on one
+host): a sender that must not lose its last messages keeps its session open until they arrive.
 """
 
 from __future__ import annotations

@@ -6,7 +6,8 @@ ingestion queue is bounded in messages and bytes; when it is full the callback w
 with RELIABLE + BLOCK publishers slows the senders instead of dropping their data. Sample
 queries are answered from the queryable's callback under the table's lock, after the rate
 limiter agrees; a request that must wait is answered `not_ready` with the reason. Anything that
-fails validation is dropped, logged once and counted by key and reason in `status`.
+fails validation is dropped and counted by key and reason in `status`; the 1st, 10th, 100th...
+of each reason is logged, so that a flood of garbage cannot flood the log.
 
 Snapshots go to <run_dir>/replay/snapshot.npz every `replay.snapshot_interval_s` and on
 SIGTERM/SIGINT, and are restored on start. The Zenoh session is closed on every exit path.
@@ -471,6 +472,7 @@ class ReplayServer:
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
+    check_key_chunk(args.id, "--id")
     log = process_logger(ROLE, args.id)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
