@@ -33,7 +33,9 @@ pytestmark = pytest.mark.slow
 
 RUN = "faults"
 CHECKPOINT_EVERY_S = 5  # so that a SIGKILLed learner has a recent checkpoint to resume from
-SEGMENT_STEPS = load_config(None, [], "test").actor.segment_steps
+TEST_PROFILE = load_config(None, [], "test")
+SEGMENT_STEPS = TEST_PROFILE.actor.segment_steps
+D1_MIN_SIZE = TEST_PROFILE.replay.d1_min_size
 
 
 def launcher_commands(port: int, run: str, run_dir: Path | str, *, profile: str = "test",
@@ -104,9 +106,6 @@ class LiveRun:
     def status(self) -> dict[str, dict]:
         return collect_status(self.session, RUN, timeout_s=1.0)
 
-    def counter(self, name: str, key: str, default: int = -1) -> int:
-        return int(self.status().get(name, {}).get(key, default))
-
     def wait_status(self, what: str, predicate: Callable[[dict], bool],
                     timeout_s: float = 60) -> dict:
         def check() -> dict | None:
@@ -136,14 +135,15 @@ def live_run(tmp_path_factory) -> LiveRun:
         with open_session(settings) as session:
             run.session = session
             run.wait_status("the learner updating on actor-0's data", lambda s: (
-                learner_updates(s) >= 5 and d1(s).get("size", 0) >= 500), timeout_s=150)
+                learner_updates(s) >= 5 and d1(s).get("size", 0) >= D1_MIN_SIZE), timeout_s=150)
             yield run
     finally:
         processes.end_all()
 
 
 def test_actor_attached_from_another_shell_gets_latest_parameters_and_feeds_d1(live_run):
-    version_at_attach = live_run.counter("learner/0", "param_version")
+    version_at_attach = live_run.wait_status("the learner's status", lambda s: (
+        "learner/0" in s))["learner/0"]["param_version"]
     # As a user types it in another shell: no id (the default is unique per host and process).
     live_run.start("actor", "attached", hdqn_command(
         "actor", "--connect", live_run.endpoint, "--run", RUN, "--profile", "test"))
@@ -228,7 +228,7 @@ def test_learner_stopped_resumes_from_the_saved_update_count_and_version(live_ru
 
 
 def test_replay_server_restarted_restores_its_snapshot_while_actors_hold_data(live_run):
-    before = live_run.wait_status("D1 filling", lambda s: d1(s).get("size", 0) >= 500)
+    before = live_run.wait_status("D1 filling", lambda s: d1(s).get("size", 0) >= D1_MIN_SIZE)
     assert live_run.stop("replay", "0", signal.SIGTERM, timeout_s=120) == 0
     snapshot = re.findall(r"snapshot \S+: d1 (\d+), d2 (\d+)", live_run.log("replay", "0"))[-1]
     live_run.wait_log("actor", "actor-0", r"replay server 0 left; holding data")
@@ -262,9 +262,9 @@ def test_second_learner_on_a_run_is_refused(live_run):
     assert re.search(rf"run {RUN} already has a learner \(0\); refusing to start a second one",
                      live_run.log("learner", "rival"))
     assert live_run.running[("learner", "0")].poll() is None
-    before = live_run.counter("learner/0", "controller_updates")
-    wait_until("the first learner going on", lambda: (
-        live_run.counter("learner/0", "controller_updates") > before), timeout_s=60)
+    before = learner_updates(live_run.wait_status("the first learner's status", lambda s: (
+        learner_updates(s) >= 0)))
+    live_run.wait_status("the first learner going on", lambda s: learner_updates(s) > before)
 
 
 def test_router_killed_and_restarted_the_run_reconnects(live_run):
