@@ -10,13 +10,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from typing import Any
 
 import zenoh
 
 from hdqn.common import wire
 from hdqn.common.cli import add_config_arguments, config_from_args
-from hdqn.common.zenoh_util import Keys, add_zenoh_arguments, open_session, zenoh_settings
+from hdqn.common.zenoh_util import (
+    Keys,
+    ZenohSetupError,
+    add_zenoh_arguments,
+    open_session,
+    zenoh_settings,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -91,9 +98,13 @@ def _format(alive: set[str], status: dict[str, dict]) -> str:
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
-    with open_session(settings) as session:
-        alive = alive_processes(session, config.run.name, args.timeout)
-        status = collect_status(session, config.run.name, args.timeout)
+    try:
+        with open_session(settings) as session:
+            alive = alive_processes(session, config.run.name, args.timeout)
+            status = collect_status(session, config.run.name, args.timeout)
+    except ZenohSetupError as error:
+        print(f"hdqn status: {error}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps({"alive": sorted(alive), "status": status}, indent=1))
     else:

@@ -32,7 +32,7 @@ class Processes:
         out = open(log_path, "ab") if log_path else subprocess.DEVNULL  # noqa: SIM115
         process = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT,
                                    stdin=subprocess.DEVNULL, start_new_session=True,
-                                   env=dict(os.environ, PYTHONUNBUFFERED="1", **(env or {})))
+                                   env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})})
         self.started.append(process)
         return process
 
