@@ -9,7 +9,6 @@ receives (table, payload), so the same code feeds a benchmark or a test.
 from __future__ import annotations
 
 import collections
-import dataclasses
 import time
 from collections.abc import Callable
 
@@ -22,14 +21,29 @@ RECENT = 100  # episodes and options behind the running means
 D2_BATCH = 16  # meta transitions per D2 message at most
 
 
-@dataclasses.dataclass
 class _Segment:
-    """The part of one episode not yet sent."""
+    """The part of one episode not yet sent.
 
-    episode: int
-    first_step: int = 0
-    frames: list = dataclasses.field(default_factory=list)
-    steps: list = dataclasses.field(default_factory=list)
+    Its frames are copied into one buffer reused for every segment of its environment, so a
+    step holds no reference to the environment's observation and sending stacks nothing.
+    """
+
+    def __init__(self, segment_steps: int) -> None:
+        self.episode = -1
+        self.first_step = 0
+        self.frames: np.ndarray | None = None  # (segment_steps + 1, H, W), from the first frame
+        self.n_frames = 0
+        self.steps: list[tuple] = []
+        self.capacity = segment_steps + 1  # the first segment also carries the reset frame
+
+    def begin_episode(self, episode: int) -> None:
+        self.episode, self.first_step, self.n_frames, self.steps = episode, 0, 0, []
+
+    def add_frame(self, frame: np.ndarray) -> None:
+        if self.frames is None:
+            self.frames = np.empty((self.capacity, *frame.shape), frame.dtype)
+        self.frames[self.n_frames] = frame
+        self.n_frames += 1
 
 
 class ExperienceWriter:
@@ -40,7 +54,7 @@ class ExperienceWriter:
                  on_episode: Callable[[EpisodeSummary], None] = lambda summary: None) -> None:
         self.sender, self.limits, self.segment_steps = sender, limits, segment_steps
         self.publish, self.on_episode = publish, on_episode
-        self.segments = [_Segment(episode=-1) for _ in range(n_envs)]
+        self.segments = [_Segment(segment_steps) for _ in range(n_envs)]
         self.d2_buffer: list[MetaTransition] = []
         self.episode_base = time.time_ns() // 1000  # episode ids unique across restarts
         self.returns: collections.deque[float] = collections.deque(maxlen=RECENT)
@@ -51,9 +65,9 @@ class ExperienceWriter:
     def controller_transition(self, t: ControllerTransition) -> None:
         segment = self.segments[t.env_index]
         if t.step == 0:
-            self.segments[t.env_index] = segment = _Segment(episode=self.episode_base + t.episode)
-            segment.frames.append(t.state[-1])
-        segment.frames.append(t.next_state[-1])
+            segment.begin_episode(self.episode_base + t.episode)
+            segment.add_frame(t.state[-1])
+        segment.add_frame(t.next_state[-1])
         segment.steps.append((t.action, t.goal, t.reward, t.extrinsic, t.goal_reached,
                               t.terminal))
         episode_end = t.terminal or t.truncated
@@ -66,14 +80,14 @@ class ExperienceWriter:
         action, goal, intrinsic, extrinsic, reached, terminal = zip(*segment.steps, strict=True)
         message = wire.D1Segment(
             sender=self.sender, actor=self.sender.id, episode=segment.episode,
-            first_step=segment.first_step, frames=np.stack(segment.frames),
+            first_step=segment.first_step, frames=segment.frames[:segment.n_frames],
             action=np.array(action, np.uint8), goal=np.array(goal, np.uint8),
             intrinsic=np.array(intrinsic, np.float32), extrinsic=np.array(extrinsic, np.float32),
             goal_reached=np.array(reached, bool), terminal=np.array(terminal, bool),
             episode_end=episode_end)
         self.publish("d1", wire.encode_d1_segment(message, self.limits))
         segment.first_step += len(segment.steps)
-        segment.frames, segment.steps = [], []
+        segment.n_frames, segment.steps = 0, []
 
     def meta_transition(self, t: MetaTransition) -> None:
         # The environment returns a fresh stack each step: holding references copies nothing.

@@ -2,7 +2,8 @@
 
 `ControllerInference` gives `ControllerQ`'s Q-values (to float rounding), follows every
 parameter change, and leaves the controller and its training untouched; the actor plays the very
-same game with it. `FramePreprocessor` gives `preprocess`'s frames bit for bit.
+same game with it. `FramePreprocessor` gives `preprocess`'s frames bit for bit. The experience
+writer, which copies frames into reused buffers, sends each frame once as the loop saw it.
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from hdqn.actors.policy import NetworkQ
+from hdqn.actors.experience import ExperienceWriter
+from hdqn.actors.policy import NetworkQ, montezuma_loop
+from hdqn.common import wire
 from hdqn.common.config import Config
 from hdqn.common.critic import InternalCritic
 from hdqn.common.goals import GoalMasks, GoalSet, goal_set
@@ -251,3 +254,65 @@ def test_incremental_frames_equal_whole_screen_resizes_on_arbitrary_changes() ->
 def test_the_preprocessor_refuses_a_screen_of_another_shape() -> None:
     with pytest.raises(ValueError, match="grayscale screen"):
         FramePreprocessor().reset(np.zeros((210, 160, 3), np.uint8))
+
+
+class _Tee:
+    """Records what the loop emits and forwards it to the real writer."""
+
+    def __init__(self, writer: ExperienceWriter) -> None:
+        self.writer = writer
+        self.transitions: list[ControllerTransition] = []
+        self.options: list[MetaTransition] = []
+
+    def controller_transition(self, t: ControllerTransition) -> None:
+        self.transitions.append(t)
+        self.writer.controller_transition(t)
+
+    def meta_transition(self, t: MetaTransition) -> None:
+        self.options.append(t)
+        self.writer.meta_transition(t)
+
+    def episode_end(self, summary: EpisodeSummary) -> None:
+        self.writer.episode_end(summary)
+
+
+@pytest.mark.slow
+def test_the_writer_sends_each_frame_once_as_the_loop_saw_it(goals: GoalSet) -> None:
+    config = Config()
+    config.montezuma.max_episode_steps = 70  # several episodes, segments cut by episode ends
+    sent: list[tuple[str, bytes]] = []
+    writer = ExperienceWriter(wire.Sender("t", "actor", "a0"), wire.WireLimits(), 2, 30,
+                              lambda table, payload: sent.append((table, payload)))
+    tee = _Tee(writer)
+    torch.manual_seed(0)
+    loop = montezuma_loop(config, goals, ControllerQ().eval(), MetaQ(len(goals)).eval(), tee,
+                          lambda _step: 1.0, seed=3, n_envs=2,
+                          epsilon1=AnnealedGoalEpsilon(lambda _step: 1.0))
+    try:
+        loop.run(max_steps=400)
+    finally:
+        for env in loop.envs:
+            env.close()
+    writer.flush()
+    segments = [wire.decode_d1_segment(p) for table, p in sent if table == "d1"]
+    batches = [wire.decode_d2_transitions(p) for table, p in sent if table == "d2"]
+    assert all(s.n_steps <= 30 for s in segments) and len(segments) > 10
+    # Per environment and episode, the frames sent are the newest frame of each state seen.
+    expected: dict[tuple[int, int], list[np.ndarray]] = {}
+    for t in tee.transitions:
+        frames = expected.setdefault((t.env_index, t.episode), [])
+        if t.step == 0:
+            frames.append(t.state[-1])
+        frames.append(t.next_state[-1])
+    received: dict[int, list[np.ndarray]] = {}
+    for segment in segments:
+        frames = received.setdefault(segment.episode, [])
+        assert segment.first_step == len(frames) - (1 if frames else 0)
+        frames.extend(segment.frames)
+    assert sorted(received) == sorted(writer.episode_base + episode for _, episode in expected)
+    for (_, episode), want in expected.items():
+        assert np.array_equal(np.stack(received[writer.episode_base + episode]), np.stack(want))
+    s0 = np.concatenate([b.s0 for b in batches])
+    assert np.array_equal(s0, np.stack([o.start_state for o in tee.options]))
+    assert np.array_equal(np.concatenate([b.sN for b in batches]),
+                          np.stack([o.end_state for o in tee.options]))
