@@ -94,7 +94,10 @@ class ControllerInference:
         self.n_goals = len(goal_masks)
         self._masks = torch.from_numpy(np.array(goal_masks, np.float32)).unsqueeze(1)
         self._first = controller.torso[0]
-        self._rest = nn.Sequential(*list(controller.torso)[1:], controller.head)
+        # The controller's own layers after the first convolution; ReLUs in place, as nothing
+        # else holds an activation here (fewer fresh buffers, a warmer cache beside the ALE).
+        self._rest = [torch.relu_ if isinstance(layer, nn.ReLU) else layer
+                      for layer in (*list(controller.torso)[1:], controller.head)]
         self._built_from: tuple[int, ...] | None = None
         self._frame_weight = torch.empty(0)
         self._goal_terms = torch.empty(0)
@@ -124,7 +127,9 @@ class ControllerInference:
         with torch.no_grad():
             x = F.conv2d(frames.float(), self._frame_weight, stride=self._first.stride)
             x += self._goal_terms[goals]
-            return self._rest(x)
+            for layer in self._rest:
+                x = layer(x)
+            return x
 
 
 class MetaQ(nn.Module):
