@@ -6,14 +6,22 @@ greedily so that every step pays for inference; only the Zenoh put is left out (
 bench_replay.py for the transport). Raw ALE is gymnasium's AtariEnv stepping random actions with
 the same frameskip. One torch thread, as an actor runs.
 
-    .venv/bin/python bench/bench_actor.py [--seconds 5]
+The machine is shared, so the three sides run in short alternating blocks (raw ALE, the loop
+with --envs 1, the loop with --envs 8, again and again): a change of load hits all three alike.
+Each round gives one ratio per side against the raw ALE rate of that same round; the verdict is
+the median over rounds.
+
+    .venv/bin/python bench/bench_actor.py [--rounds 5] [--block-seconds 0.5]
 Target (issue 5): with --envs 8, at least 0.4 of raw ALE steps/s.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import statistics
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -23,68 +31,112 @@ from hdqn.actors.policy import montezuma_loop
 from hdqn.common import wire
 from hdqn.common.config import Config
 from hdqn.common.goals import goal_set
-from hdqn.common.hierarchy import AnnealedGoalEpsilon
+from hdqn.common.hierarchy import AnnealedGoalEpsilon, HierarchicalLoop
 from hdqn.common.montezuma import N_ACTIONS, make_atari
 from hdqn.common.networks import ControllerQ, MetaQ
 
 TARGET_RATIO = 0.4
+BLOCKS_PER_ROUND = 4
 
 
-def raw_ale_rate(config: Config, seconds: float) -> float:
-    atari = make_atari(config.montezuma)
-    rng = np.random.default_rng(0)
-    atari.reset(seed=0)
+class RawAle:
+    """gymnasium's AtariEnv, random actions, reset at episode end: the emulator's own rate."""
+
+    def __init__(self, config: Config) -> None:
+        self.atari = make_atari(config.montezuma)
+        self.atari.reset(seed=0)
+        self.rng = np.random.default_rng(0)
+
+    def step(self) -> int:
+        _, _, terminated, truncated, _ = self.atari.step(int(self.rng.integers(N_ACTIONS)))
+        if terminated or truncated:
+            self.atari.reset()
+        return 1
+
+    def close(self) -> None:
+        self.atari.close()
+
+
+class GreedyActorLoop:
+    """The actor's loop over `n_envs` environments with epsilon 0 for both levels."""
+
+    def __init__(self, config: Config, n_envs: int) -> None:
+        goals = goal_set(config.montezuma)
+        torch.manual_seed(0)  # the same networks, so the same game, in every run
+        self.encoded_bytes = 0
+        writer = ExperienceWriter(wire.Sender("bench", "actor", "bench"), wire.WireLimits(),
+                                  n_envs, config.actor.segment_steps, self._publish)
+        self.loop: HierarchicalLoop = montezuma_loop(
+            config, goals, ControllerQ(N_ACTIONS).eval(), MetaQ(len(goals)).eval(), writer,
+            lambda _step: 0.0, seed=0, n_envs=n_envs,
+            epsilon1=AnnealedGoalEpsilon(lambda _step: 0.0))
+        self.loop.run(max_steps=8 * n_envs)  # warm-up
+
+    def _publish(self, table: str, payload: bytes) -> None:
+        self.encoded_bytes += len(payload)
+
+    def step(self) -> int:
+        self.loop.step()
+        return len(self.loop.envs)
+
+    def close(self) -> None:
+        for env in self.loop.envs:
+            env.close()
+
+
+def timed_block(step: Callable[[], int], seconds: float) -> tuple[int, float]:
+    """(env steps, wall seconds) of stepping for about `seconds`."""
     steps, started = 0, time.perf_counter()
     while time.perf_counter() - started < seconds:
-        _, _, terminated, truncated, _ = atari.step(int(rng.integers(N_ACTIONS)))
-        steps += 1
-        if terminated or truncated:
-            atari.reset()
-    rate = steps / (time.perf_counter() - started)
-    atari.close()
-    return rate
-
-
-def actor_rate(config: Config, n_envs: int, seconds: float) -> tuple[float, int]:
-    goals = goal_set(config.montezuma)
-    controller = ControllerQ(N_ACTIONS).eval()
-    meta = MetaQ(len(goals)).eval()
-    sent = {"bytes": 0}
-
-    def publish(table: str, payload: bytes) -> None:
-        sent["bytes"] += len(payload)
-
-    writer = ExperienceWriter(wire.Sender("bench", "actor", "bench"), wire.WireLimits(),
-                              n_envs, config.actor.segment_steps, publish)
-    loop = montezuma_loop(config, goals, controller, meta, writer, lambda _step: 0.0, seed=0,
-                          n_envs=n_envs, epsilon1=AnnealedGoalEpsilon(lambda _step: 0.0))
-    loop.run(max_steps=8 * n_envs)  # warm-up
-    steps_before, started = loop.total_steps, time.perf_counter()
-    while time.perf_counter() - started < seconds:
-        loop.step()
-    rate = (loop.total_steps - steps_before) / (time.perf_counter() - started)
-    for env in loop.envs:
-        env.close()
-    return rate, sent["bytes"]
+        steps += step()
+    return steps, time.perf_counter() - started
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--block-seconds", type=float, default=0.5,
+                        help="length of one block of one side; a round is 4 blocks of each")
     args = parser.parse_args()
+    if args.rounds < 1 or args.block_seconds <= 0:
+        parser.error("--rounds must be at least 1 and --block-seconds positive")
     torch.set_num_threads(1)
     config = Config()
-    raw = raw_ale_rate(config, args.seconds)
-    one, _ = actor_rate(config, 1, args.seconds)
-    eight, sent = actor_rate(config, 8, args.seconds)
-    raw_after = raw_ale_rate(config, args.seconds)  # the machine is shared: bracket the runs
-    raw = (raw + raw_after) / 2
-    print(f"raw ALE (frameskip 4)        {raw:8.0f} steps/s")
-    print(f"actor loop, --envs 1         {one:8.0f} steps/s   ratio {one / raw:.2f}")
-    print(f"actor loop, --envs 8         {eight:8.0f} steps/s   ratio {eight / raw:.2f}   "
-          f"(target >= {TARGET_RATIO}: {'PASS' if eight / raw >= TARGET_RATIO else 'FAIL'})")
-    print(f"D1/D2 bytes encoded in the --envs 8 run: {sent / 2**20:.1f} MiB")
-    return 0
+    sides = {"raw": RawAle(config), "envs1": GreedyActorLoop(config, 1),
+             "envs8": GreedyActorLoop(config, 8)}
+    load_before = os.getloadavg()[0]
+    ratios: dict[str, list[float]] = {"envs1": [], "envs8": []}
+    rates: dict[str, list[float]] = {name: [] for name in sides}
+    try:
+        for round_index in range(args.rounds):
+            totals = {name: [0, 0.0] for name in sides}
+            for _ in range(BLOCKS_PER_ROUND):
+                for name, side in sides.items():
+                    steps, seconds = timed_block(side.step, args.block_seconds)
+                    totals[name][0] += steps
+                    totals[name][1] += seconds
+            round_rates = {name: steps / seconds for name, (steps, seconds) in totals.items()}
+            for name, rate in round_rates.items():
+                rates[name].append(rate)
+            for name in ratios:
+                ratios[name].append(round_rates[name] / round_rates["raw"])
+            print(f"round {round_index + 1}: raw ALE {round_rates['raw']:6.0f}/s   "
+                  f"--envs 1 {round_rates['envs1']:6.0f}/s ({ratios['envs1'][-1]:.2f})   "
+                  f"--envs 8 {round_rates['envs8']:6.0f}/s ({ratios['envs8'][-1]:.2f})")
+        encoded = sides["envs8"].encoded_bytes
+    finally:
+        for side in sides.values():
+            side.close()
+    median = {name: statistics.median(values) for name, values in rates.items()}
+    one, eight = statistics.median(ratios["envs1"]), statistics.median(ratios["envs8"])
+    print(f"load average (1 min) before {load_before:.2f}, after {os.getloadavg()[0]:.2f} "
+          f"on {os.cpu_count()} cores; medians over {args.rounds} rounds:")
+    print(f"raw ALE (frameskip 4)        {median['raw']:8.0f} steps/s")
+    print(f"actor loop, --envs 1         {median['envs1']:8.0f} steps/s   ratio {one:.2f}")
+    print(f"actor loop, --envs 8         {median['envs8']:8.0f} steps/s   ratio {eight:.2f}   "
+          f"(target >= {TARGET_RATIO}: {'PASS' if eight >= TARGET_RATIO else 'FAIL'})")
+    print(f"D1/D2 bytes encoded by the --envs 8 loop: {encoded / 2**20:.1f} MiB")
+    return 0 if eight >= TARGET_RATIO else 1
 
 
 if __name__ == "__main__":
