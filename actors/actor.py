@@ -49,6 +49,7 @@ from hdqn.common.zenoh_util import (
 
 OUTBOX_LIMIT = 64  # messages held while no replay server is alive
 PARAMS_WAIT_S = 10.0
+LINGER_S = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -259,6 +260,23 @@ class Actor:
             self.apply_params()
             self.loop.step()
 
+    def _linger(self, timeout_s: float) -> None:
+        """Keep the session open until the replay server counts every step this actor sent:
+        Zenoh may drop what is still in flight when a session closes."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for reply in self.session.get(f"{self.keys.prefix}/status/replay/*", timeout=1.0):
+                try:
+                    counters = wire.decode_status(reply.ok.payload.to_bytes(), self.limits)
+                    received = int(counters.counters["actors"][self.ident])
+                except (AttributeError, KeyError, TypeError, ValueError, wire.WireError):
+                    continue
+                if received >= self.writer.steps_sent:
+                    return
+            time.sleep(0.1)
+        self.log.warning("stopping before the replay server confirmed all %d steps sent",
+                         self.writer.steps_sent)
+
     def close(self) -> None:
         """Send what is complete and what is held, so a clean stop loses nothing sent."""
         self.writer.flush()
@@ -266,6 +284,8 @@ class Actor:
         if left:
             self.log.warning("stopping with %d messages never delivered (no replay server)",
                              left)
+        else:
+            self._linger(timeout_s=LINGER_S)
         for env in self.loop.envs:
             env.close()
 

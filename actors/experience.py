@@ -60,6 +60,7 @@ class ExperienceWriter:
         self.returns: collections.deque[float] = collections.deque(maxlen=RECENT)
         self.options: collections.deque[bool] = collections.deque(maxlen=RECENT)
         self.episodes = 0
+        self.steps_sent = 0  # controller steps handed to `publish`
         self.events: collections.Counter[str] = collections.Counter()
 
     def controller_transition(self, t: ControllerTransition) -> None:
@@ -86,6 +87,7 @@ class ExperienceWriter:
             goal_reached=np.array(reached, bool), terminal=np.array(terminal, bool),
             episode_end=episode_end)
         self.publish("d1", wire.encode_d1_segment(message, self.limits))
+        self.steps_sent += len(segment.steps)
         segment.first_step += len(segment.steps)
         segment.n_frames, segment.steps = 0, []
 
