@@ -3,8 +3,10 @@
 The game runs in ALE through gymnasium and ale-py (frameskip 4, sticky actions off by default,
 all 18 actions). Each step yields the newest 84x84 frame (OpenCV's area resize of ALE's own
 grayscale screen) pushed onto a stack, newest last; a reset fills the stack with the first frame,
-as the replay server does when it rebuilds an episode's first stacks. The detector reads ALE's
-RGB screen for the agent, the skull, and the key and doors that vanish when collected or opened.
+as the replay server does when it rebuilds an episode's first stacks. The detector finds the
+agent, the skull, and the key and doors that vanish when collected or opened. The screen is read
+as ALE's palette indices and turned into grayscale and RGB values with the tables of a `Palette`
+learnt from ALE's own conversions: the same pixels, at a fraction of the cost.
 
 Episodes end, for learning, when a life is lost (the next reset starts a fresh game, so every
 episode begins in a fresh room 1), when the game is over, when the agent leaves the first room
@@ -15,6 +17,7 @@ The room byte of the RAM and ALE's lives counter serve only these episode rules.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import ale_py
@@ -31,6 +34,7 @@ from hdqn.common.detector import (
     AgentSighting,
     Box,
     ColourTracker,
+    Palette,
     load_templates,
 )
 from hdqn.common.goals import room1_entities
@@ -70,6 +74,10 @@ BAND_SCREEN_ROWS, BAND_FRAME_ROWS = 5, 2
 N_BANDS = SCREEN_SHAPE[0] // BAND_SCREEN_ROWS
 
 
+def _already_gray(rows: np.ndarray) -> np.ndarray:
+    return rows
+
+
 class FramePreprocessor:
     """`preprocess` over consecutive screens of one game, redoing only the bands that changed.
 
@@ -77,34 +85,38 @@ class FramePreprocessor:
     that band's two frame rows of the whole-screen resize, so a frame is the previous frame
     with its changed bands resized again. Montezuma's Revenge redraws about a fifth of its
     bands a step (the agent, the skull), so this costs about a fifth of `preprocess`.
+    Screens are grayscale, or anything `to_gray` turns into grayscale rows (the environment
+    hands over palette indices, and converts only the changed rows).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, to_gray: Callable[[np.ndarray], np.ndarray] = _already_gray) -> None:
+        self.to_gray = to_gray
         self._screen = np.zeros(SCREEN_SHAPE, np.uint8)
         self._screen_words = self._screen.reshape(N_BANDS, -1).view(np.uint64)
         self._frame = np.zeros((FRAME_SIZE, FRAME_SIZE), np.uint8)
 
-    def reset(self, gray: np.ndarray) -> np.ndarray:
+    def reset(self, screen: np.ndarray) -> np.ndarray:
         """A screen with no predecessor; returns its frame (a view: copy to keep it)."""
-        if gray.dtype != np.uint8 or gray.shape != SCREEN_SHAPE:
-            raise ValueError(f"expected a grayscale screen uint8 {SCREEN_SHAPE}, got "
-                             f"{gray.dtype} {gray.shape}")
-        self._screen[:] = gray
-        self._frame[:] = preprocess(gray)
+        if screen.dtype != np.uint8 or screen.shape != SCREEN_SHAPE:
+            raise ValueError(f"expected a screen uint8 {SCREEN_SHAPE}, got {screen.dtype} "
+                             f"{screen.shape}")
+        self._screen[:] = screen
+        self._frame[:] = preprocess(self.to_gray(screen))
         return self._frame
 
-    def update(self, gray: np.ndarray) -> np.ndarray:
+    def update(self, screen: np.ndarray) -> np.ndarray:
         """The next screen of the same game; returns its frame (a view: copy to keep it)."""
-        words = gray.reshape(N_BANDS, -1).view(np.uint64)
+        words = screen.reshape(N_BANDS, -1).view(np.uint64)
         changed = (words != self._screen_words).any(axis=1).nonzero()[0].tolist()
         # Runs of adjacent bands (band - position is constant along one), one resize each.
         for _, run in itertools.groupby(enumerate(changed), lambda item: item[1] - item[0]):
             bands = [band for _, band in run]
             rows = slice(bands[0] * BAND_SCREEN_ROWS, (bands[-1] + 1) * BAND_SCREEN_ROWS)
             self._frame[bands[0] * BAND_FRAME_ROWS:(bands[-1] + 1) * BAND_FRAME_ROWS] = (
-                cv2.resize(gray[rows], (FRAME_SIZE, len(bands) * BAND_FRAME_ROWS),
+                cv2.resize(self.to_gray(screen[rows]),
+                           (FRAME_SIZE, len(bands) * BAND_FRAME_ROWS),
                            interpolation=cv2.INTER_AREA))
-            self._screen[rows] = gray[rows]
+            self._screen[rows] = screen[rows]
         return self._frame
 
 
@@ -131,17 +143,16 @@ class MontezumaEnv(gym.Env):
                                             np.uint8)
         self._actions = self.ale.getLegalActionSet()
         self._first_seed = seed
-        self._gray = np.zeros(SCREEN_SHAPE, np.uint8)
-        self._screen = np.zeros((*SCREEN_SHAPE, 3), np.uint8)
+        self._indices = np.zeros(SCREEN_SHAPE, np.uint8)  # the screen, as palette indices
+        self._palette = Palette()
         self._stack = np.zeros(self.observation_space.shape, np.uint8)
-        self._preprocessor = FramePreprocessor()
+        self._preprocessor = FramePreprocessor(self._gray_rows)
         self._agent = AgentDetector()
         self._skull = ColourTracker(SKULL_RGB)
         self._entities: dict[str, Box] = {}
-        self._entities_screen: np.ndarray | None = None
+        self._entities_indices: np.ndarray | None = None
         self._start_state: ale_py.ALEState | None = None
-        self._start_gray = self._gray.copy()
-        self._start_screen = self._screen.copy()
+        self._start_indices = self._indices.copy()
         self._present: dict[str, bool] = {}
         self._steps = 0
         self._lives = 0
@@ -155,30 +166,44 @@ class MontezumaEnv(gym.Env):
         return dict(self._entities)
 
     def render(self) -> np.ndarray:
-        """The RGB screen of the last reset or step (a copy)."""
-        return self._screen.copy()
+        """The RGB screen of the last reset or step (a new array)."""
+        return self._palette.to_rgb(self._indices)
 
     def close(self) -> None:
         self._atari.close()
 
-    def _detect_room(self) -> None:
+    def _learn_screen(self) -> np.ndarray:
+        """Teach the palette ALE's current screen, the one in `_indices`; returns its RGB."""
+        gray, rgb = self.ale.getScreenGrayscale(), self.ale.getScreenRGB()
+        if not np.array_equal(self.ale.getScreen(), self._indices):
+            raise RuntimeError("palette: ALE's current screen is not the one being converted")
+        self._palette.learn(self._indices, gray, rgb)
+        return rgb
+
+    def _gray_rows(self, rows: np.ndarray) -> np.ndarray:
+        """Grayscale of rows of `_indices`, learning the palette first if they show new indices."""
+        if not self._palette.knows(rows):
+            self._learn_screen()
+        return cv2.LUT(rows, self._palette.gray)
+
+    def _detect_room(self, rgb: np.ndarray) -> None:
         # A fresh game always shows the same first frame; detect again only if it differs.
-        if self._entities_screen is None or not np.array_equal(self._entities_screen,
-                                                                self._screen):
-            self._entities = room1_entities(self._screen, self.cfg.template_threshold)
-            self._entities_screen = self._screen.copy()
+        if self._entities_indices is None or not np.array_equal(self._entities_indices,
+                                                                 self._indices):
+            self._entities = room1_entities(rgb, self.cfg.template_threshold)
+            self._entities_indices = self._indices.copy()
 
     def _shows(self, name: str) -> bool:
         """Whether the entity still looks as it did on the first frame."""
         template = load_templates()["key" if name == "key" else "door"]
         top, left, bottom, right = self._entities[name]
         e_top, e_left, e_bottom, e_right = template.entity_box
-        return np.array_equal(self._screen[top:bottom, left:right],
+        return np.array_equal(self._palette.to_rgb(self._indices[top:bottom, left:right]),
                               template.image[e_top:e_bottom, e_left:e_right])
 
     def _info(self, life_lost: bool, events: tuple[str, ...], room: int,
               sighting: AgentSighting) -> dict[str, Any]:
-        skull = self._skull.locate(self._screen)
+        skull = self._skull.locate(self._indices, self._palette)
         return {"agent": sighting.centre, "agent_visible": sighting.visible,
                 "skull": skull, "room": room, "lives": self._lives, "life_lost": life_lost,
                 "left_room": self._left_room, "events": events, "episode_step": self._steps}
@@ -192,21 +217,20 @@ class MontezumaEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None or self._start_state is None:
             self._atari.reset(seed=seed)
-            self.ale.getScreenGrayscale(self._gray)
-            self.ale.getScreenRGB(self._screen)
+            self.ale.getScreen(self._indices)
+            rgb = self._learn_screen()
             self._start_state = self.ale.cloneState()
-            self._start_gray = self._gray.copy()
-            self._start_screen = self._screen.copy()
-            self._detect_room()
+            self._start_indices = self._indices.copy()
+            self._detect_room(rgb)
         else:
             # The state ALE's game reset reaches, restored: the same game (and the same first
-            # frame) for 0.05 ms instead of the 5 ms, 15 agent steps, a reset emulates.
+            # frame) for 0.05 ms instead of the 5 ms, 15 agent steps, a reset emulates. ALE
+            # keeps showing the old screen until the next step, so the first one is kept here.
             self.ale.restoreState(self._start_state)
-            self._gray[:] = self._start_gray
-            self._screen[:] = self._start_screen
+            self._indices[:] = self._start_indices
         self._present = {name: True for name in ("key", "left_door", "right_door")}
-        self._stack[:] = self._preprocessor.reset(self._gray)
-        sighting = self._agent.reset(self._screen)
+        self._stack[:] = self._preprocessor.reset(self._indices)
+        sighting = self._agent.reset(self._indices, self._palette)
         self._skull.reset()
         self._steps = 0
         self._lives = self.ale.lives()
@@ -234,12 +258,12 @@ class MontezumaEnv(gym.Env):
         reward = 0
         for _ in range(self.cfg.frameskip):
             reward += self.ale.act(ale_action)
-        self.ale.getScreenGrayscale(self._gray)
-        self.ale.getScreenRGB(self._screen)
+        self.ale.getScreen(self._indices)
         self._steps += 1
         self._stack[:-1] = self._stack[1:]
-        self._stack[-1] = self._preprocessor.update(self._gray)
-        sighting = self._agent.update(self._screen)
+        # Converts the changed rows, so the palette then knows every index on the screen.
+        self._stack[-1] = self._preprocessor.update(self._indices)
+        sighting = self._agent.update(self._indices, self._palette)
         lives = self.ale.lives()
         life_lost = lives < self._lives
         self._lives = lives

@@ -2,8 +2,10 @@
 
 `ControllerInference` gives `ControllerQ`'s Q-values (to float rounding), follows every
 parameter change, and leaves the controller and its training untouched; the actor plays the very
-same game with it. `FramePreprocessor` gives `preprocess`'s frames bit for bit. The experience
-writer, which copies frames into reused buffers, sends each frame once as the loop saw it.
+same game with it. `FramePreprocessor` gives `preprocess`'s frames bit for bit. The environment,
+which reads ALE's palette indices instead of its grayscale and RGB screens, sees exactly those
+screens. The experience writer, which copies frames into reused buffers, sends each frame once
+as the loop saw it.
 """
 
 from __future__ import annotations
@@ -19,6 +21,13 @@ from hdqn.actors.policy import NetworkQ, montezuma_loop
 from hdqn.common import wire
 from hdqn.common.config import Config
 from hdqn.common.critic import InternalCritic
+from hdqn.common.detector import (
+    AGENT_FACE_RGB,
+    PLAY_ROWS,
+    SKULL_RGB,
+    DetectionError,
+    Palette,
+)
 from hdqn.common.goals import GoalMasks, GoalSet, goal_set
 from hdqn.common.hierarchy import (
     AnnealedGoalEpsilon,
@@ -34,6 +43,7 @@ from hdqn.common.montezuma import (
     preprocess,
 )
 from hdqn.common.networks import ControllerInference, ControllerQ, MetaQ, load_arrays, to_arrays
+from tests.test_montezuma import DOOR_ROUTE, expand
 
 # float32 convolutions summed in another order: differences of a few ulps of the values.
 ATOL = 1e-5
@@ -252,7 +262,7 @@ def test_incremental_frames_equal_whole_screen_resizes_on_arbitrary_changes() ->
 
 
 def test_the_preprocessor_refuses_a_screen_of_another_shape() -> None:
-    with pytest.raises(ValueError, match="grayscale screen"):
+    with pytest.raises(ValueError, match="expected a screen"):
         FramePreprocessor().reset(np.zeros((210, 160, 3), np.uint8))
 
 
@@ -316,3 +326,73 @@ def test_the_writer_sends_each_frame_once_as_the_loop_saw_it(goals: GoalSet) -> 
     assert np.array_equal(s0, np.stack([o.start_state for o in tee.options]))
     assert np.array_equal(np.concatenate([b.sN for b in batches]),
                           np.stack([o.end_state for o in tee.options]))
+
+
+def _centroid(rgb: np.ndarray, colour: tuple[int, int, int]) -> tuple[float, float] | None:
+    """The reference: the colour's centroid over the whole play area of an RGB screen."""
+    rows, cols = np.nonzero(np.all(rgb[PLAY_ROWS[0]:PLAY_ROWS[1]] == colour, axis=-1))
+    return None if rows.size == 0 else (rows.mean() + PLAY_ROWS[0], cols.mean())
+
+
+def _colours(rgb: np.ndarray) -> set[int]:
+    packed = rgb.reshape(-1, 3).astype(np.uint32)
+    return set(np.unique(packed[:, 0] << 16 | packed[:, 1] << 8 | packed[:, 2]).tolist())
+
+
+@pytest.mark.slow
+def test_the_environment_sees_exactly_ale_screens_through_palette_indices() -> None:
+    """Along the scripted key-and-door route into the next room (new colours there), then in
+    random play with deaths and resets."""
+    cfg = Config().montezuma
+    cfg.end_on_room_exit = False
+    env = make_montezuma_env(cfg, seed=6)
+    rng = np.random.default_rng(6)
+
+    def check(observation: np.ndarray, info: dict, rgb: np.ndarray, gray: np.ndarray) -> None:
+        screen = env.render()
+        assert np.array_equal(screen, rgb)
+        assert np.array_equal(observation[-1], preprocess(gray))
+        face, skull = _centroid(screen, AGENT_FACE_RGB), _centroid(screen, SKULL_RGB)
+        if info["agent_visible"]:
+            assert info["agent"] == pytest.approx(face, abs=1e-9)
+        else:
+            assert face is None
+        assert (info["skull"] is None) == (skull is None)
+        if skull is not None:
+            assert info["skull"] == pytest.approx(skull, abs=1e-9)
+
+    try:
+        first, info = env.reset()
+        first_rgb, first_gray = env.ale.getScreenRGB(), env.ale.getScreenGrayscale()
+        check(first, info, first_rgb, first_gray)
+        colours = _colours(first_rgb)
+        first_colours = len(colours)
+        for action in expand(DOOR_ROUTE) + rng.integers(N_ACTIONS, size=400).tolist():
+            observation, _, terminated, truncated, info = env.step(int(action))
+            rgb = env.ale.getScreenRGB()
+            check(observation, info, rgb, env.ale.getScreenGrayscale())
+            colours |= _colours(rgb)
+            if terminated or truncated:
+                observation, info = env.reset()  # restored: ALE shows the old screen until a step
+                check(observation, info, first_rgb, first_gray)
+    finally:
+        env.close()
+    assert len(colours) > first_colours  # colours the palette learnt along the way
+
+
+def test_a_palette_converts_what_it_learnt_and_refuses_two_colours_for_one_index() -> None:
+    palette = Palette()
+    indices = np.array([[0, 14, 70], [14, 0, 70]], np.uint8)
+    gray = np.array([[0, 80, 120], [80, 0, 120]], np.uint8)
+    rgb = np.stack([gray, gray // 2, np.full_like(gray, 7)], axis=-1)
+    assert not palette.knows(indices)
+    palette.learn(indices, gray, rgb)
+    assert palette.knows(indices) and not palette.knows(np.array([[0, 16]], np.uint8))
+    assert np.array_equal(palette.to_rgb(indices), rgb)
+    assert np.array_equal(palette.gray[indices], gray)
+    members = palette.members((80, 40, 7))
+    assert np.flatnonzero(members).tolist() == [14] and members[14] == 255
+    assert not palette.members((0, 0, 0)).any() or palette.members((0, 0, 7))[0] == 255
+    with pytest.raises(DetectionError, match="two colours"):
+        palette.learn(np.array([[16, 16]], np.uint8), np.array([[1, 2]], np.uint8),
+                      np.zeros((1, 2, 3), np.uint8))
