@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import signal
 import threading
 import time
 import zlib
@@ -33,6 +32,7 @@ from hdqn.common.health import default_actor_id
 from hdqn.common.hierarchy import (
     EpisodeSummary,
 )
+from hdqn.common.lifecycle import stop_on_signals
 from hdqn.common.logs import process_logger
 from hdqn.common.montezuma import N_ACTIONS
 from hdqn.common.networks import ControllerQ, MetaQ
@@ -298,24 +298,17 @@ def run(args: argparse.Namespace) -> int:
     ident = check_key_chunk(args.id or default_actor_id(), "--id")
     torch.set_num_threads(config.actor.torch_threads)
     log = process_logger("actor", ident)
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
     keys = Keys(config.run.name)
-    try:
-        with open_session(settings) as session:
-            token = declare_liveliness(session, keys, "actor", ident)
-            actor = Actor(config, ident, session, keys, stop)
-            log.info("joined run %s with %d env(s), goals %s", config.run.name,
-                     config.actor.envs, ", ".join(actor.goals.names))
-            try:
-                actor.run(args.max_steps)
-            finally:
-                actor.close()
-                token.undeclare()
-            log.info("stopping after %d env steps, %d episodes", actor.loop.total_steps,
-                     actor.writer.episodes)
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with stop_on_signals() as stop, open_session(settings) as session:
+        token = declare_liveliness(session, keys, "actor", ident)
+        actor = Actor(config, ident, session, keys, stop)
+        log.info("joined run %s with %d env(s), goals %s", config.run.name,
+                 config.actor.envs, ", ".join(actor.goals.names))
+        try:
+            actor.run(args.max_steps)
+        finally:
+            actor.close()
+            token.undeclare()
+        log.info("stopping after %d env steps, %d episodes", actor.loop.total_steps,
+                 actor.writer.episodes)
     return 0

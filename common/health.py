@@ -20,6 +20,7 @@ from hdqn.common.zenoh_util import (
     Keys,
     ZenohSetupError,
     add_zenoh_arguments,
+    alive_members,
     open_session,
     zenoh_settings,
 )
@@ -51,24 +52,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds to wait for the router's answer (default 3)")
 
 
-def alive_ids(session, keys: Keys, role: str, timeout_s: float) -> list[str]:
-    """Ids of the processes of this role that hold a liveliness token in the run."""
-    found = []
-    for reply in session.liveliness().get(f"{keys.prefix}/alive/{role}/*", timeout=timeout_s):
-        if reply.ok is not None:
-            parsed = keys.parse_alive(str(reply.ok.key_expr))
-            if parsed:
-                found.append(parsed[1])
-    return found
-
-
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
     keys = Keys(config.run.name)
     try:
         with open_session(settings) as session:
-            ids = alive_ids(session, keys, args.role, args.timeout)
+            ids = [ident for _, ident in alive_members(session, keys, args.role, args.timeout)]
     except ZenohSetupError as error:
         print(f"hdqn health: {error}", file=sys.stderr)
         return 1

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config, to_dict
+from hdqn.common.lifecycle import stop_on_signals
 from hdqn.common.logs import process_logger
 
 STOP_ORDER = ("actor", "learner", "replay", "router")
@@ -170,43 +171,41 @@ def run(args: argparse.Namespace) -> int:
     from hdqn.common.zenoh_util import ZenohSettings, ZenohSetupError, open_session
 
     launcher = Launcher(args, config)
-    previous = {sig: signal.signal(sig, lambda signum, _f: launcher.request_stop(
-        signal.Signals(signum).name)) for sig in (signal.SIGINT, signal.SIGTERM)}
     started = time.monotonic()
     interactive = sys.stderr.isatty()
-    try:
-        launcher.start()
-        settings = ZenohSettings(run=config.run.name, connect=(f"tcp/127.0.0.1:{args.port}",),
-                                 connect_timeout_s=15.0)
-        with open_session(settings) as session:
-            last_line = 0.0
-            while not launcher.stop.wait(args.status_every):
-                launcher.check_children()
-                status = collect_status(session, config.run.name, timeout_s=1.0)
-                text = _progress_text(status, started)
+    # SIGINT/SIGTERM during the shutdown below must not cut it short: still ours.
+    with stop_on_signals(launcher.request_stop):
+        try:
+            launcher.start()
+            settings = ZenohSettings(run=config.run.name, connect=(f"tcp/127.0.0.1:{args.port}",),
+                                     connect_timeout_s=15.0)
+            with open_session(settings) as session:
+                last_line = 0.0
+                while not launcher.stop.wait(args.status_every):
+                    launcher.check_children()
+                    status = collect_status(session, config.run.name, timeout_s=1.0)
+                    text = _progress_text(status, started)
+                    if interactive:
+                        print("\r" + text, end="", file=sys.stderr, flush=True)
+                    elif time.monotonic() - last_line >= 10.0:
+                        print(text, file=sys.stderr, flush=True)
+                        last_line = time.monotonic()
+                    env_steps = sum(int(s.get("env_steps", 0)) for k, s in status.items()
+                                    if k.startswith("actor/"))
+                    if args.steps is not None and env_steps >= args.steps:
+                        launcher.request_stop(f"reached {env_steps:,} env steps")
+                    if args.duration is not None and time.monotonic() - started >= args.duration:
+                        launcher.request_stop(f"ran {args.duration:.0f} s")
                 if interactive:
-                    print("\r" + text, end="", file=sys.stderr, flush=True)
-                elif time.monotonic() - last_line >= 10.0:
-                    print(text, file=sys.stderr, flush=True)
-                    last_line = time.monotonic()
-                env_steps = sum(int(s.get("env_steps", 0)) for k, s in status.items()
-                                if k.startswith("actor/"))
-                if args.steps is not None and env_steps >= args.steps:
-                    launcher.request_stop(f"reached {env_steps:,} env steps")
-                if args.duration is not None and time.monotonic() - started >= args.duration:
-                    launcher.request_stop(f"ran {args.duration:.0f} s")
-            if interactive:
-                print(file=sys.stderr)
-            final = _progress_text(collect_status(session, config.run.name, 1.0), started)
-        launcher.log.info("stopping (%s)", launcher.stop_reason)
-        launcher.log.info("%s", final)
-    except ZenohSetupError as error:
-        launcher.log.error("cannot reach the run's router: %s", error)
-        launcher.check_children()
-    finally:
-        code = launcher.shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+                    print(file=sys.stderr)
+                final = _progress_text(collect_status(session, config.run.name, 1.0), started)
+            launcher.log.info("stopping (%s)", launcher.stop_reason)
+            launcher.log.info("%s", final)
+        except ZenohSetupError as error:
+            launcher.log.error("cannot reach the run's router: %s", error)
+            launcher.check_children()
+        finally:
+            code = launcher.shutdown()
     print(f"run directory: {launcher.run_dir} (metrics: {launcher.run_dir / 'metrics'}, "
           f"checkpoints: {launcher.run_dir / 'checkpoints'}, logs: {launcher.log_dir}); "
           f"watch with: tensorboard --logdir {launcher.run_dir / 'metrics'}")

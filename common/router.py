@@ -10,11 +10,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import signal
-import threading
 
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import ConfigError
+from hdqn.common.lifecycle import stop_on_signals
 from hdqn.common.logs import process_logger
 from hdqn.common.zenoh_util import (
     ZenohSetupError,
@@ -39,20 +38,15 @@ def run(args: argparse.Namespace) -> int:
     settings = dataclasses.replace(
         settings, connect=settings.connect if settings.explicit_connect else ())
     log = process_logger("router", "0")
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        listen = json.loads(session_config(settings, "router").get_json("listen/endpoints"))
-        with open_session(settings, mode="router") as session:
-            log.info("zenoh router %s listening on %s", session.zid(), ", ".join(listen))
-            while not stop.is_set():
-                stop.wait(1.0)
-            log.info("stopping")
-    except ZenohSetupError as error:
-        log.error("%s", error)
-        return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with stop_on_signals() as stop:
+        try:
+            listen = json.loads(session_config(settings, "router").get_json("listen/endpoints"))
+            with open_session(settings, mode="router") as session:
+                log.info("zenoh router %s listening on %s", session.zid(), ", ".join(listen))
+                while not stop.is_set():
+                    stop.wait(1.0)
+                log.info("stopping")
+        except ZenohSetupError as error:
+            log.error("%s", error)
+            return 1
     return 0

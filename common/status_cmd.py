@@ -21,6 +21,7 @@ from hdqn.common.zenoh_util import (
     Keys,
     ZenohSetupError,
     add_zenoh_arguments,
+    alive_members,
     open_session,
     zenoh_settings,
 )
@@ -31,18 +32,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_zenoh_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
-
-
-def alive_processes(session: zenoh.Session, run: str, timeout_s: float = 2.0) -> set[str]:
-    """'role/id' of every process holding a liveliness token in the run."""
-    keys = Keys(run)
-    found = set()
-    for reply in session.liveliness().get(keys.alive_all, timeout=timeout_s):
-        if reply.ok is not None:
-            parsed = keys.parse_alive(str(reply.ok.key_expr))
-            if parsed:
-                found.add("/".join(parsed))
-    return found
 
 
 def collect_status(session: zenoh.Session, run: str, timeout_s: float = 2.0) -> dict[str, dict]:
@@ -100,7 +89,8 @@ def run(args: argparse.Namespace) -> int:
     settings = zenoh_settings(args, config)
     try:
         with open_session(settings) as session:
-            alive = alive_processes(session, config.run.name, args.timeout)
+            alive = {f"{role}/{ident}" for role, ident in alive_members(
+                session, Keys(config.run.name), timeout_s=args.timeout)}
             status = collect_status(session, config.run.name, args.timeout)
     except ZenohSetupError as error:
         print(f"hdqn status: {error}", file=sys.stderr)

@@ -246,3 +246,15 @@ def declare_liveliness(session: zenoh.Session, keys: Keys, role: str,
                        ident: str) -> zenoh.LivelinessToken:
     """Announce this process under hdqn/<run>/alive/<role>/<id> for as long as it lives."""
     return session.liveliness().declare_token(keys.alive(role, ident))
+
+
+def alive_members(session: zenoh.Session, keys: Keys, role: str = "*",
+                  timeout_s: float = 2.0) -> list[tuple[str, str]]:
+    """(role, id) of every process of `role` ('*': any) holding a liveliness token in the run."""
+    found = []
+    for reply in session.liveliness().get(f"{keys.prefix}/alive/{role}/*", timeout=timeout_s):
+        if reply.ok is not None:
+            parsed = keys.parse_alive(str(reply.ok.key_expr))
+            if parsed:
+                found.append(parsed)
+    return found

@@ -14,7 +14,6 @@ import argparse
 import csv
 import itertools
 import queue
-import signal
 import threading
 import time
 from pathlib import Path
@@ -29,12 +28,14 @@ from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config, to_dict
 from hdqn.common.goals import GoalMasks, goal_set
 from hdqn.common.hierarchy import LinearSchedule
+from hdqn.common.lifecycle import stop_on_signals
 from hdqn.common.logs import process_logger
 from hdqn.common.networks import pick_device
 from hdqn.common.params import pack_networks
 from hdqn.common.zenoh_util import (
     Keys,
     add_zenoh_arguments,
+    alive_members,
     declare_data_publisher,
     declare_liveliness,
     open_session,
@@ -432,17 +433,6 @@ class Learner:
                 thread.join(timeout=12.0)
 
 
-def other_learners(session: zenoh.Session, keys: Keys) -> list[str]:
-    """Ids of the learners already alive in this run (a run has one at most)."""
-    found = []
-    for reply in session.liveliness().get(f"{keys.prefix}/alive/{ROLE}/*", timeout=2.0):
-        if reply.ok is not None:
-            parsed = keys.parse_alive(str(reply.ok.key_expr))
-            if parsed:
-                found.append(parsed[1])
-    return found
-
-
 def run(args: argparse.Namespace) -> int:
     if args.device:
         args.overrides = [*args.overrides, f"learner.device={args.device}"]
@@ -455,31 +445,24 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as error:
         log.error("%s", error)
         return 2
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
     keys = Keys(config.run.name)
-    try:
-        with open_session(settings) as session:
-            rivals = other_learners(session, keys)
-            if rivals:
-                log.error("run %s already has a learner (%s); refusing to start a second one "
-                          "that would fight it over the parameters", config.run.name,
-                          ", ".join(rivals))
-                return 3
-            token = declare_liveliness(session, keys, ROLE, args.id)
-            try:
-                learner = Learner(config, args.id, session, keys, stop, device)
-            except CheckpointError as error:
-                log.error("cannot resume: %s", error)
-                return 4
-            log.info("learning on %s; goals %s", device, ", ".join(learner.goals.names))
-            try:
-                learner.run(args.max_updates)
-            finally:
-                learner.close()
-                token.undeclare()
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with stop_on_signals() as stop, open_session(settings) as session:
+        rivals = [ident for _, ident in alive_members(session, keys, ROLE)]
+        if rivals:
+            log.error("run %s already has a learner (%s); refusing to start a second one "
+                      "that would fight it over the parameters", config.run.name,
+                      ", ".join(rivals))
+            return 3
+        token = declare_liveliness(session, keys, ROLE, args.id)
+        try:
+            learner = Learner(config, args.id, session, keys, stop, device)
+        except CheckpointError as error:
+            log.error("cannot resume: %s", error)
+            return 4
+        log.info("learning on %s; goals %s", device, ", ".join(learner.goals.names))
+        try:
+            learner.run(args.max_updates)
+        finally:
+            learner.close()
+            token.undeclare()
     return 0

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
-import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -32,6 +31,7 @@ import zenoh
 from hdqn.common import wire
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config
+from hdqn.common.lifecycle import stop_on_signals
 from hdqn.common.logs import process_logger
 from hdqn.common.zenoh_util import (
     Keys,
@@ -474,26 +474,21 @@ def run(args: argparse.Namespace) -> int:
     settings = zenoh_settings(args, config)
     check_key_chunk(args.id, "--id")
     log = process_logger(ROLE, args.id)
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set())
-                for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with open_session(settings) as session:
-            server = ReplayServer(config, session, args.id, stop)
-            try:
-                if not stop.is_set():
-                    server.serve()
-            finally:
-                server.shutdown()
-        log.info("stopped")
-        return 0
-    except ZenohSetupError as error:
-        log.error("%s", error)
-        return 1
-    except (ValueError, OSError) as error:  # a snapshot that cannot be read or written
-        log.error("%s", error)
-        return 1
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with stop_on_signals() as stop:
+        try:
+            with open_session(settings) as session:
+                server = ReplayServer(config, session, args.id, stop)
+                try:
+                    if not stop.is_set():
+                        server.serve()
+                finally:
+                    server.shutdown()
+            log.info("stopped")
+            return 0
+        except ZenohSetupError as error:
+            log.error("%s", error)
+            return 1
+        except (ValueError, OSError) as error:  # a snapshot that cannot be read or written
+            log.error("%s", error)
+            return 1
 

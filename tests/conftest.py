@@ -55,3 +55,14 @@ def processes() -> Iterator[Processes]:
         yield procs
     finally:
         procs.end_all()
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """Torch on one thread, as the actor and the learner run by default (2-core machines)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -26,12 +26,7 @@ GOALS = ["left door", "right door", "middle ladder", "bottom-left ladder",
 CONFIG = LearnerConfig(target_update_every=2)
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _batches(seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:

@@ -22,12 +22,7 @@ CPU = torch.device("cpu")
 N_GOALS = 6
 
 
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _read_only(array: np.ndarray) -> np.ndarray:

@@ -17,13 +17,7 @@ from hdqn.common.networks import (
     to_arrays,
 )
 
-
-@pytest.fixture(autouse=True)
-def _one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 # The Nature DQN network for 18 actions has 1,693,362 parameters; the mask channel adds one
 # 8x8 filter plane per first-layer filter (32 * 64).
