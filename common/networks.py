@@ -101,6 +101,7 @@ class ControllerInference:
         self._built_from: tuple[int, ...] | None = None
         self._frame_weight = torch.empty(0)
         self._goal_terms = torch.empty(0)
+        self._gathered = torch.empty(0)  # the batch's goal terms; reused, grown as needed
 
     def _rebuild_if_changed(self) -> None:
         weight, bias = self._first.weight, self._first.bias
@@ -120,13 +121,16 @@ class ControllerInference:
         if goals.dtype != torch.int64 or tuple(goals.shape) != (frames.shape[0],):
             raise ValueError(f"goals: expected int64 ({frames.shape[0]},), got {goals.dtype} "
                              f"{tuple(goals.shape)}")
-        if goals.numel() and (int(goals.min()) < 0 or int(goals.max()) >= self.n_goals):
-            raise ValueError(f"goals must lie in [0, {self.n_goals}), got "
-                             f"{int(goals.min())}..{int(goals.max())}")
+        ids = goals.tolist()
+        if ids and (min(ids) < 0 or max(ids) >= self.n_goals):
+            raise ValueError(f"goals must lie in [0, {self.n_goals}), got {min(ids)}..{max(ids)}")
         self._rebuild_if_changed()
         with torch.no_grad():
             x = F.conv2d(frames.float(), self._frame_weight, stride=self._first.stride)
-            x += self._goal_terms[goals]
+            if len(self._gathered) < len(ids):
+                with torch.inference_mode(False):  # writable inside inference mode and out
+                    self._gathered = torch.empty(len(ids), *self._goal_terms.shape[1:])
+            x += torch.index_select(self._goal_terms, 0, goals, out=self._gathered[:len(ids)])
             for layer in self._rest:
                 x = layer(x)
             return x

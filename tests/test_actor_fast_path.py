@@ -138,6 +138,18 @@ def test_the_controller_loads_and_trains_exactly_as_without_it(goals: GoalSet) -
         assert np.array_equal(array, fast_state[name]), name
 
 
+def test_it_answers_inside_and_outside_inference_mode_and_for_growing_batches(
+        goals: GoalSet) -> None:
+    controller, masks = ControllerQ().eval(), GoalMasks(goals)
+    inference = ControllerInference(controller, masks.all)
+    for batch, inference_mode in ((2, True), (2, False), (5, False), (3, True), (9, True)):
+        frames, goal_ids = _frames(batch, seed=batch), torch.arange(batch) % len(goals)
+        with torch.inference_mode(inference_mode):
+            fast = inference(frames, goal_ids)
+        torch.testing.assert_close(fast, _plain(controller, masks, frames, goal_ids), rtol=0,
+                                   atol=ATOL)
+
+
 @pytest.mark.parametrize("goal_ids, fragment", [
     (torch.tensor([0, 1], dtype=torch.int32), "int64"),
     (torch.tensor([0]), r"\(2,\)"),
