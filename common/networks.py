@@ -12,7 +12,7 @@ architecture by accident.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
@@ -72,17 +72,25 @@ class ControllerQ(nn.Module):
         return self.head(self.torso(x))
 
 
+def _in_place(layers: list[nn.Module]) -> list[Callable[[torch.Tensor], torch.Tensor]]:
+    """The layers, with ReLUs applied in place (nothing else holds these activations)."""
+    return [torch.relu_ if isinstance(layer, nn.ReLU) else layer for layer in layers]
+
+
 class ControllerInference:
     """Q1 for acting: `ControllerQ`'s values (to float rounding) for less work per call.
 
     The first convolution is linear, so conv1([frames / 255, mask]) equals
     conv(frames, W_frames / 255) + (conv(mask, W_mask) + bias). The bracket depends on the goal
     alone: it is computed once per goal, and the 1/255 is folded into the weights, so a call
-    concatenates nothing, divides nothing and convolves four channels instead of five. Both are
-    rebuilt when the controller's first-layer parameters change (a parameter load or an
-    optimiser step bumps their version counters; writes through `.data` are not seen); the
-    other layers are the controller's own. The controller itself still trains and loads as
-    before: this object only reads it.
+    concatenates nothing, divides nothing and convolves four channels instead of five. For
+    batches of two and more, the hidden layer's 6.4 MB weight is reordered once for oneDNN
+    rather than by every call (a quarter to a third off that layer where torch has oneDNN; a
+    single row is as fast as it is). The other layers are the controller's own,
+    their ReLUs in place. What is derived is rebuilt when the parameters it comes from change
+    (a parameter load or an optimiser step bumps their version counters; writes through `.data`
+    are not seen), a few ms. The controller itself trains and loads as before: this only reads
+    it.
     """
 
     def __init__(self, controller: ControllerQ, goal_masks: np.ndarray) -> None:
@@ -93,27 +101,38 @@ class ControllerInference:
         self.controller = controller
         self.n_goals = len(goal_masks)
         self._masks = torch.from_numpy(np.array(goal_masks, np.float32)).unsqueeze(1)
-        self._first = controller.torso[0]
-        # The controller's own layers after the first convolution; ReLUs in place, as nothing
-        # else holds an activation here (fewer fresh buffers, a warmer cache beside the ALE).
-        self._rest = [torch.relu_ if isinstance(layer, nn.ReLU) else layer
-                      for layer in (*list(controller.torso)[1:], controller.head)]
-        self._built_from: tuple[int, ...] | None = None
+        torso = list(controller.torso)
+        hidden_at = next(i for i, layer in enumerate(torso) if isinstance(layer, nn.Linear))
+        self._first, self._hidden = torso[0], torso[hidden_at]
+        self._convolutions = _in_place(torso[1:hidden_at])
+        self._output = _in_place([*torso[hidden_at + 1:], controller.head])
+        self._sources = (self._first.weight, self._first.bias, self._hidden.weight,
+                         self._hidden.bias)
+        self._built_from: tuple[tuple[int, int], ...] | None = None
         self._frame_weight = torch.empty(0)
         self._goal_terms = torch.empty(0)
+        self._hidden_weight = torch.empty(0)
         self._gathered = torch.empty(0)  # the batch's goal terms; reused, grown as needed
 
     def _rebuild_if_changed(self) -> None:
-        weight, bias = self._first.weight, self._first.bias
-        source = (weight.data_ptr(), weight._version, bias.data_ptr(), bias._version)
+        source = tuple((tensor.data_ptr(), tensor._version) for tensor in self._sources)
         if source == self._built_from:
             return
         with torch.no_grad():
+            weight, bias = self._first.weight, self._first.bias
             frame_stack = self.controller.frame_stack
             self._frame_weight = (weight[:, :frame_stack] / 255.0).contiguous()
             self._goal_terms = F.conv2d(self._masks, weight[:, frame_stack:], bias,
                                         stride=self._first.stride)
+            if torch.backends.mkldnn.is_available():
+                self._hidden_weight = self._hidden.weight.detach().to_mkldnn()
         self._built_from = source
+
+    def _hidden_layer(self, x: torch.Tensor) -> torch.Tensor:
+        if self._hidden_weight.is_mkldnn and len(x) > 1:
+            return torch.ops.aten.mkldnn_linear(x.to_mkldnn(), self._hidden_weight,
+                                                self._hidden.bias.detach()).to_dense()
+        return self._hidden(x)
 
     def __call__(self, frames: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         """frames uint8 (B, 4, 84, 84), goals int64 (B,) -> Q values (B, n_actions)."""
@@ -131,7 +150,10 @@ class ControllerInference:
                 with torch.inference_mode(False):  # writable inside inference mode and out
                     self._gathered = torch.empty(len(ids), *self._goal_terms.shape[1:])
             x += torch.index_select(self._goal_terms, 0, goals, out=self._gathered[:len(ids)])
-            for layer in self._rest:
+            for layer in self._convolutions:
+                x = layer(x)
+            x = self._hidden_layer(x)
+            for layer in self._output:
                 x = layer(x)
             return x
 

@@ -116,6 +116,22 @@ def test_q_values_follow_every_parameter_load_and_optimiser_step(goals: GoalSet)
                                atol=ATOL)
 
 
+@pytest.mark.parametrize("name", [name for name, _ in ControllerQ().named_parameters()])
+def test_q_values_follow_a_change_of_any_single_parameter(goals: GoalSet, name: str) -> None:
+    masks = GoalMasks(goals)
+    torch.manual_seed(3)
+    controller = ControllerQ()
+    inference = ControllerInference(controller, masks.all)
+    frames, goal_ids = _frames(3, seed=5), torch.tensor([1, 3, 5])
+    before = _fast(inference, frames, goal_ids)
+    with torch.no_grad():
+        dict(controller.named_parameters())[name].mul_(1.5)
+    after = _fast(inference, frames, goal_ids)
+    assert not torch.allclose(after, before)
+    torch.testing.assert_close(after, _plain(controller, masks, frames, goal_ids), rtol=0,
+                               atol=ATOL)
+
+
 def test_the_controller_loads_and_trains_exactly_as_without_it(goals: GoalSet) -> None:
     masks = GoalMasks(goals)
     frames, goal_ids = _frames(6, seed=3), torch.tensor([0, 1, 2, 3, 4, 5])
