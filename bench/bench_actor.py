@@ -6,6 +6,13 @@ greedily so that every step pays for inference; only the Zenoh put is left out (
 bench_replay.py for the transport). Raw ALE is gymnasium's AtariEnv stepping random actions with
 the same frameskip. One torch thread, as an actor runs.
 
+The networks are seeded so that every run plays the same game. Greedy untrained networks play
+degenerate games: with most seeds the agent stands still for ever (no episode ends, few changed
+pixels: a flattering game) or jumps to its death at once. NETWORK_SEED gives a death about every
+40 steps, each with its reset, D2 batch and meta-controller forward: a little more than random
+play's one in about 70, so if anything the figure is pessimistic. The output says how many
+episodes were played.
+
 The machine is shared, so the three sides run in short alternating blocks (raw ALE, the loop
 with --envs 1, the loop with --envs 8, again and again): a change of load hits all three alike.
 Each round gives one ratio per side against the raw ALE rate of that same round; the verdict is
@@ -36,6 +43,7 @@ from hdqn.common.montezuma import N_ACTIONS, make_atari
 from hdqn.common.networks import ControllerQ, MetaQ
 
 TARGET_RATIO = 0.4
+NETWORK_SEED = 2
 BLOCKS_PER_ROUND = 4
 
 
@@ -62,7 +70,7 @@ class GreedyActorLoop:
 
     def __init__(self, config: Config, n_envs: int) -> None:
         goals = goal_set(config.montezuma)
-        torch.manual_seed(0)  # the same networks, so the same game, in every run
+        torch.manual_seed(NETWORK_SEED)  # the same networks, so the same game, in every run
         self.encoded_bytes = 0
         writer = ExperienceWriter(wire.Sender("bench", "actor", "bench"), wire.WireLimits(),
                                   n_envs, config.actor.segment_steps, self._publish)
@@ -124,6 +132,8 @@ def main() -> int:
                   f"--envs 1 {round_rates['envs1']:6.0f}/s ({ratios['envs1'][-1]:.2f})   "
                   f"--envs 8 {round_rates['envs8']:6.0f}/s ({ratios['envs8'][-1]:.2f})")
         encoded = sides["envs8"].encoded_bytes
+        loop8 = sides["envs8"].loop
+        episodes, steps8 = loop8.episodes_started - len(loop8.envs), loop8.total_steps
     finally:
         for side in sides.values():
             side.close()
@@ -135,7 +145,9 @@ def main() -> int:
     print(f"actor loop, --envs 1         {median['envs1']:8.0f} steps/s   ratio {one:.2f}")
     print(f"actor loop, --envs 8         {median['envs8']:8.0f} steps/s   ratio {eight:.2f}   "
           f"(target >= {TARGET_RATIO}: {'PASS' if eight >= TARGET_RATIO else 'FAIL'})")
-    print(f"D1/D2 bytes encoded by the --envs 8 loop: {encoded / 2**20:.1f} MiB")
+    print(f"the --envs 8 loop played {steps8} steps, {episodes} episodes ended "
+          f"({steps8 / max(episodes, 1):.0f} steps each), {encoded / 2**20:.1f} MiB of D1/D2 "
+          f"encoded")
     return 0 if eight >= TARGET_RATIO else 1
 
 
