@@ -114,8 +114,8 @@ class Palette:
         return table
 
     def to_rgb(self, indices: np.ndarray) -> np.ndarray:
-        """The RGB image of learnt `indices` (a new array)."""
-        return self.rgb[indices]
+        """The RGB image of learnt `indices` (uint8, 2-d; a new array)."""
+        return cv2.LUT(cv2.cvtColor(indices, cv2.COLOR_GRAY2RGB), self.rgb.reshape(256, 1, 3))
 
 
 class ColourTracker:
