@@ -9,7 +9,7 @@ the same frameskip. One torch thread, as an actor runs.
 The networks are seeded so that every run plays the same game. Greedy untrained networks play
 degenerate games: with most seeds the agent stands still for ever (no episode ends, few changed
 pixels: a flattering game) or jumps to its death at once. NETWORK_SEED gives a death about every
-40 steps, each with its reset, D2 batch and meta-controller forward: a little more than random
+35 steps, each with its reset, D2 batch and meta-controller forward: twice as often as random
 play's one in about 70, so if anything the figure is pessimistic. The output says how many
 episodes were played.
 
