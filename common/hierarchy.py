@@ -142,16 +142,21 @@ class AdaptiveGoalEpsilon:
     def __init__(self, n_goals: int, window: int, floor: float = 0.1) -> None:
         self.floor = floor
         self.outcomes = [deque(maxlen=window) for _ in range(n_goals)]
+        self.successes = [0] * n_goals  # in the window, kept as outcomes come and go
 
     def success_rate(self, goal: int) -> float:
         recent = self.outcomes[goal]
-        return sum(recent) / len(recent) if recent else 0.0
+        return self.successes[goal] / len(recent) if recent else 0.0
 
     def value(self, goal: int, step: int) -> float:
         return 1.0 - min(1.0 - self.floor, self.success_rate(goal))
 
     def record(self, goal: int, reached: bool) -> None:
-        self.outcomes[goal].append(bool(reached))
+        recent = self.outcomes[goal]
+        if len(recent) == recent.maxlen:
+            self.successes[goal] -= recent[0]
+        recent.append(bool(reached))
+        self.successes[goal] += bool(reached)
 
 
 def epsilon_greedy(rng: np.random.Generator, epsilons: np.ndarray, n_choices: int,

@@ -197,6 +197,14 @@ def load_arrays(module: nn.Module, arrays: Mapping[str, np.ndarray]) -> None:
     Everything is checked before anything is copied, so a rejected message leaves the module as
     it was. All arrays must share one wire dtype (float32 loads bit for bit; float16 is widened).
     """
+    check_arrays(module, arrays)
+    with torch.no_grad():
+        for name, tensor in module.state_dict().items():
+            tensor.copy_(torch.tensor(arrays[name]))  # a copy: wire arrays are read-only
+
+
+def check_arrays(module: nn.Module, arrays: Mapping[str, np.ndarray]) -> None:
+    """The checks of `load_arrays`, changing nothing: names, shapes, one wire dtype, finite."""
     state = module.state_dict()
     missing = [name for name in state if name not in arrays]
     unexpected = [name for name in arrays if name not in state]
@@ -220,9 +228,6 @@ def load_arrays(module: nn.Module, arrays: Mapping[str, np.ndarray]) -> None:
         dtypes.add(array.dtype.name)
     if len(dtypes) > 1:
         raise ValueError(f"parameters mix dtypes {sorted(dtypes)}; expected one wire dtype")
-    with torch.no_grad():
-        for name, tensor in state.items():
-            tensor.copy_(torch.tensor(arrays[name]))  # a copy: wire arrays are read-only
 
 
 def pick_device(name: str) -> torch.device:

@@ -11,7 +11,7 @@ from collections.abc import Mapping
 import numpy as np
 from torch import nn
 
-from hdqn.common.networks import load_arrays, to_arrays
+from hdqn.common.networks import check_arrays, load_arrays, to_arrays
 
 PREFIXES = ("controller.", "meta.")
 
@@ -30,9 +30,7 @@ def unpack_networks(arrays: Mapping[str, np.ndarray], controller: nn.Module,
     if stray:
         raise ValueError(f"parameters {stray[:3]} belong to neither network")
     parts = [{k[len(p):]: v for k, v in arrays.items() if k.startswith(p)} for p in PREFIXES]
-    staged = [type(controller)(controller.n_actions, controller.frame_stack),
-              type(meta)(meta.n_goals, meta.frame_stack)]
-    for module, part in zip(staged, parts, strict=True):
+    for module, part in zip((controller, meta), parts, strict=True):
+        check_arrays(module, part)
+    for module, part in zip((controller, meta), parts, strict=True):
         load_arrays(module, part)
-    controller.load_state_dict(staged[0].state_dict())
-    meta.load_state_dict(staged[1].state_dict())
