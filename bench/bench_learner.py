@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -24,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from bench_replay import HDQN, free_port, stop_all
 from bench_update import bare_update_rate, goal_mask_table
 
 from hdqn.common import wire
@@ -35,14 +34,7 @@ from hdqn.learner.process import Fetcher
 
 TARGET_RATIO = 0.8
 RUN = "bench-learner"
-HDQN = str(Path(sys.executable).with_name("hdqn"))
 STEPS = 100  # per segment; one episode per segment
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def replay_d1_size(session, keys: Keys) -> int:
@@ -69,17 +61,6 @@ def fill_d1(session, keys: Keys, transitions: int) -> None:
         if time.monotonic() > deadline:
             raise SystemExit("the replay server did not take the transitions in 60 s")
         time.sleep(0.2)
-
-
-def stop_all(processes: list[subprocess.Popen]) -> None:
-    for process in reversed(processes):
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(30)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(10)
 
 
 def fed_over_zenoh(session, keys: Keys, batch: int, seconds: float, in_flight: int) -> float:
