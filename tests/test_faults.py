@@ -27,7 +27,7 @@ from hdqn.common.health import host_actor_prefix
 from hdqn.common.status_cmd import collect_status
 from hdqn.common.zenoh_util import ZenohSettings, open_session
 from hdqn.learner.checkpoint import latest_checkpoint, load_checkpoint
-from tests.conftest import Processes, free_port, hdqn_command
+from tests.conftest import Processes, free_port, hdqn_command, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -51,19 +51,6 @@ def launcher_commands(port: int, run: str, run_dir: Path | str, *, profile: str 
     args.log_level = "INFO"
     return {(role, ident): argv for role, ident, argv in
             launcher.child_commands(args, config_from_args(args))}
-
-
-def wait_until(what: str, check: Callable[[], object], timeout_s: float,
-               every_s: float = 0.5) -> object:
-    """check()'s first truthy result; fails naming `what` and the last result after timeout_s."""
-    deadline = time.monotonic() + timeout_s
-    result = None
-    while time.monotonic() < deadline:
-        result = check()
-        if result:
-            return result
-        time.sleep(every_s)
-    raise AssertionError(f"not within {timeout_s:.0f} s: {what}; last: {result}")
 
 
 class LiveRun:
@@ -100,8 +87,8 @@ class LiveRun:
         return self.logs[(role, ident)].read_text(errors="replace")
 
     def wait_log(self, role: str, ident: str, pattern: str, timeout_s: float = 30) -> re.Match:
-        return wait_until(f"{pattern!r} in the log of {role}/{ident}",
-                          lambda: re.search(pattern, self.log(role, ident)), timeout_s)
+        return wait_until(lambda: re.search(pattern, self.log(role, ident)), timeout_s,
+                          f"{pattern!r} in the log of {role}/{ident}", every_s=0.5)
 
     def status(self) -> dict[str, dict]:
         return collect_status(self.session, RUN, timeout_s=1.0)
@@ -111,7 +98,7 @@ class LiveRun:
         def check() -> dict | None:
             status = self.status()
             return status if predicate(status) else None
-        return wait_until(what, check, timeout_s, every_s=1.0)
+        return wait_until(check, timeout_s, what, every_s=1.0)
 
 
 def d1(status: dict) -> dict:
@@ -341,6 +328,6 @@ def test_tls_example_config_joins_a_tls_router_and_plain_tcp_does_not(tmp_path, 
                                            "zenoh.connect_timeout_s=2", *zenoh_options),
                               capture_output=True, text=True, timeout=60)
 
-    wait_until("the replay server alive over TLS", lambda: health(
-        "--zenoh-config", str(client_config)).returncode == 0, timeout_s=60, every_s=1.0)
+    wait_until(lambda: health("--zenoh-config", str(client_config)).returncode == 0, 60,
+               "the replay server alive over TLS", every_s=1.0)
     assert health("--connect", f"tcp/127.0.0.1:{port}").returncode == 1

@@ -9,9 +9,8 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,26 +34,11 @@ from hdqn.common.zenoh_util import (
     wait_for_subscribers,
     zenoh_settings,
 )
+from tests.conftest import free_port, wait_until
 
 HDQN = str(Path(sys.executable).with_name("hdqn"))
 FRAME = (84, 84)
 START_TIMEOUT_S = 30.0
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
-def wait_until(condition: Callable[[], object], timeout: float, what: str) -> object:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
 def stop_process(process: subprocess.Popen, sig: int = signal.SIGTERM,

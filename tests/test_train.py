@@ -6,26 +6,14 @@ import csv
 import re
 import signal
 import subprocess
-import time
 
 import pytest
 
 from hdqn.common.status_cmd import collect_status
 from hdqn.common.zenoh_util import ZenohSettings, open_session
-from tests.conftest import free_port, hdqn_command
+from tests.conftest import free_port, hdqn_command, wait_until
 
 pytestmark = pytest.mark.slow
-
-
-def wait_for(session, run, predicate, timeout_s):
-    deadline = time.monotonic() + timeout_s
-    status = {}
-    while time.monotonic() < deadline:
-        status = collect_status(session, run, timeout_s=1.0)
-        if predicate(status):
-            return status
-        time.sleep(1.0)
-    raise AssertionError(f"condition not met in {timeout_s} s; last status: {status}")
 
 
 def pid_alive(pid: int) -> bool:
@@ -61,7 +49,9 @@ def test_local_training_run_end_to_end(tmp_path, processes):
                     and replay.get("d2", {}).get("size", 0) > 10
                     and "v" in first_version and version >= first_version["v"] + 2)
 
-        status = wait_for(session, run, learning, timeout_s=240)
+        status = wait_until(lambda: (s := collect_status(session, run, 1.0)) and learning(s)
+                            and s, 240, "learning on both networks and two new versions",
+                            every_s=1.0)
     assert launcher.poll() is None
     launcher.send_signal(signal.SIGINT)
     assert launcher.wait(timeout=180) == 0
