@@ -29,8 +29,8 @@ from hdqn.common.health import host_actor_prefix
 from hdqn.common.launcher import GRACE_S, STOP_ORDER
 from hdqn.common.status_cmd import collect_status
 from hdqn.common.zenoh_util import ZenohSettings, check_key_chunk, open_session, zenoh_settings
-from tests.conftest import free_port, hdqn_command
-from tests.test_faults import launcher_commands, wait_until
+from tests.conftest import free_port, hdqn_command, wait_until
+from tests.test_faults import launcher_commands
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -252,7 +252,7 @@ def test_compose_services_started_as_local_processes_form_a_working_run(tmp_path
                   and len(actors) == 2 and all(steps > 0 for steps in actors.values()))
             return status if ok else None
 
-        status = wait_until("learner updates on two actor replicas' data", working, 150, 1.0)
+        status = wait_until(working, 150, "learner updates on two actor replicas' data", 1.0)
     assert all(ident.startswith(prefix) for ident in status["replay/0"]["actors"])
 
     for name in HDQN_SERVICES:  # each healthcheck, run beside its service
