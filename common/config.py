@@ -136,7 +136,6 @@ class ActorConfig:
     envs: int = _f(1, lo=1, hi=256, doc="environments per actor, inference batched")
     segment_steps: int = _f(100, lo=1, hi=1000, doc="D1 segment length")
     torch_threads: int = _f(1, lo=1, hi=256)
-    stats_every_episodes: int = _f(1, lo=1)
 
 
 @dataclass

@@ -28,10 +28,12 @@ from hdqn.replay_server.sampling import (
     SlotSampler,
     check_array,
     check_batch_size,
+    check_state_kind,
     live_slots,
     ring_counters,
     ring_put,
     state_array,
+    state_shape,
     state_value,
 )
 
@@ -283,15 +285,10 @@ class D1Table:
     @classmethod
     def from_state_dict(cls, state: dict) -> D1Table:
         """The table `state_dict` described; ValueError says what does not fit."""
-        if state.get("kind") != "d1" or state.get("version") != _STATE_VERSION:
-            raise ValueError(f"state: expected a d1 table of version {_STATE_VERSION}, got "
-                             f"kind {state.get('kind')!r} version {state.get('version')!r}")
+        check_state_kind(state, "d1", _STATE_VERSION)
         capacity = state_value(state, "capacity", int)
         stack = state_value(state, "stack", int)
-        frame_shape = state.get("frame_shape")
-        if not isinstance(frame_shape, np.ndarray) or frame_shape.ndim != 1:
-            raise ValueError("state: 'frame_shape' must be a 1-D array")
-        table = cls(capacity, tuple(int(d) for d in frame_shape), stack,
+        table = cls(capacity, state_shape(state, "frame_shape"), stack,
                     state_value(state, "sampler", str), state_value(state, "alpha", float),
                     state_value(state, "beta", float),
                     state_value(state, "max_open_episodes", int))

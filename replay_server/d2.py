@@ -14,10 +14,12 @@ from hdqn.replay_server.sampling import (
     SlotSampler,
     check_array,
     check_batch_size,
+    check_state_kind,
     live_slots,
     ring_counters,
     ring_put,
     state_array,
+    state_shape,
     state_value,
 )
 
@@ -124,13 +126,8 @@ class D2Table:
     @classmethod
     def from_state_dict(cls, state: dict) -> D2Table:
         """The table `state_dict` described; ValueError says what does not fit."""
-        if state.get("kind") != "d2" or state.get("version") != _STATE_VERSION:
-            raise ValueError(f"state: expected a d2 table of version {_STATE_VERSION}, got "
-                             f"kind {state.get('kind')!r} version {state.get('version')!r}")
-        stack_shape = state.get("stack_shape")
-        if not isinstance(stack_shape, np.ndarray) or stack_shape.ndim != 1:
-            raise ValueError("state: 'stack_shape' must be a 1-D array")
-        table = cls(state_value(state, "capacity", int), tuple(int(d) for d in stack_shape),
+        check_state_kind(state, "d2", _STATE_VERSION)
+        table = cls(state_value(state, "capacity", int), state_shape(state, "stack_shape"),
                     state_value(state, "sampler", str), state_value(state, "alpha", float),
                     state_value(state, "beta", float))
         written = state_value(state, "written", int)

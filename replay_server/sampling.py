@@ -257,6 +257,21 @@ def check_batch_size(batch_size: object) -> int:
     return int(batch_size)
 
 
+def check_state_kind(state: dict, kind: str, version: int) -> None:
+    """A table's state dict must name its table kind and state version."""
+    if state.get("kind") != kind or state.get("version") != version:
+        raise ValueError(f"state: expected a {kind} table of version {version}, got "
+                         f"kind {state.get('kind')!r} version {state.get('version')!r}")
+
+
+def state_shape(state: dict, key: str) -> tuple[int, ...]:
+    """A shape stored in a table's state dict (a 1-D integer array), or ValueError naming it."""
+    value = state.get(key)
+    if not isinstance(value, np.ndarray) or value.ndim != 1:
+        raise ValueError(f"state: {key!r} must be a 1-D array")
+    return tuple(int(d) for d in value)
+
+
 def state_value(state: dict, key: str, kind: type) -> object:
     """A scalar of a table's state dict, or ValueError naming it."""
     if key not in state:
