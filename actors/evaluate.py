@@ -1,12 +1,13 @@
 """`hdqn eval CHECKPOINT`: play the trained networks and say how well they do.
 
-The checkpoint describes itself (config and goal names), so nothing else is needed. The play
-goes through the one hierarchical loop (`montezuma_loop`) with a fixed epsilon for both levels,
-0.1 as in the paper's test run, 0 for greedy play. A table gives per episode and on average the
-extrinsic return, the goals chosen and reached, and whether the key was taken and a door opened.
-With `--video` every step's screen is written, upscaled, with the current goal's box in red and
-the goal's name and the score in a strip below it (the paper's Figure 5), streamed to ffmpeg so
-memory stays one frame whatever the length.
+The checkpoint describes itself (config, agent, domain and goal names), so nothing else is
+needed. The play goes through the one hierarchical loop (`make_loop`) with a fixed epsilon for
+both levels, 0.1 as in the paper's test run, 0 for greedy play. A table gives per episode and
+on average the extrinsic return, the goals chosen and reached, and the domain's events (key
+taken, door opened). With `--video` every step's screen is written, upscaled, with the current
+goal's box in red and the goal's name and the score in a strip below it (the paper's Figure 5),
+streamed to ffmpeg so memory stays one frame whatever the length; `--max-steps` ends an episode
+of an agent that stalls.
 """
 
 from __future__ import annotations
@@ -22,25 +23,21 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from torch import nn
 
-from hdqn.actors.policy import montezuma_loop
-from hdqn.common.config import Config, ConfigError, check_consistency, from_dict, set_value
-from hdqn.common.detector import SCREEN_SHAPE, DetectionError
-from hdqn.common.goals import GoalSet, goal_set
-from hdqn.common.hierarchy import (
-    AnnealedGoalEpsilon,
-    ControllerTransition,
-    EpisodeSummary,
-    MetaTransition,
-)
-from hdqn.common.montezuma import N_ACTIONS
-from hdqn.common.networks import ControllerQ, MetaQ
-from hdqn.learner.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from hdqn.actors.policy import make_loop, make_networks
+from hdqn.common.algo.exploration import AnnealedGoalEpsilon
+from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary, MetaTransition
+from hdqn.common.config import Config, ConfigError, apply_overrides, from_dict
+from hdqn.common.domains import Domain, make_domain
+from hdqn.common.model.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
+VIDEO_WIDTH = 480  # pixels a video is scaled to, about, unless --scale says otherwise
+GIF_MAX_FRAMES = 1_500
+FLAT_LABEL = "flat DQN"
 GOAL_RED = (255, 0, 0)
 TEXT_WHITE = (236, 236, 236)
-STRIP_HEIGHT = 14  # screen pixels below the play area for the text, before scaling
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,7 +51,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="environment and exploration seed")
     parser.add_argument("--fps", type=int, default=15,
                         help="video frames per second (default 15: real time at frameskip 4)")
-    parser.add_argument("--scale", type=int, default=3, help="video upscaling (default 3)")
+    parser.add_argument("--scale", type=int,
+                        help="video upscaling (default: about 480 pixels wide)")
+    parser.add_argument("--gif-stride", type=int, default=4,
+                        help="a .gif keeps every Nth frame (default 4; .mp4 keeps all)")
+    parser.add_argument("--max-steps", type=int,
+                        help="end an episode after this many steps (a stalled agent)")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.NAME=VALUE",
                         help="override a value of the checkpoint's config, e.g. "
@@ -63,13 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass
 class Agent:
-    """The trained networks of a checkpoint, with the config and goals they were trained for."""
+    """The trained networks of a checkpoint, with the config and domain they were trained for."""
 
     path: Path
     config: Config
-    goals: GoalSet
-    controller: ControllerQ
-    meta: MetaQ
+    domain: Domain
+    networks: dict[str, nn.Module]
     counters: dict[str, int]
 
 
@@ -97,80 +98,91 @@ def load_agent(path: str | Path, overrides: Sequence[str] = ()) -> Agent:
         config = from_dict(state["config"])
     except ConfigError as error:
         raise CheckpointError(f"{path}: its config does not fit this hdqn: {error}") from None
-    for item in overrides:  # a bad override is the user's ConfigError, not the checkpoint's
-        key, sep, text = item.partition("=")
-        if not sep:
-            raise ConfigError(f"--set {item!r}: expected SECTION.NAME=VALUE")
-        set_value(config, key.strip(), text.strip(), from_text=True)
-    check_consistency(config)
+    apply_overrides(config, overrides)  # a bad override is the user's ConfigError
     try:
-        goals = goal_set(config.montezuma)
-    except (DetectionError, ValueError) as error:
-        raise CheckpointError(f"{path}: the goals of its config cannot be set up here: "
+        domain = make_domain(config)
+    except (RuntimeError, ValueError) as error:
+        raise CheckpointError(f"{path}: the domain of its config cannot be set up here: "
                               f"{error}") from None
-    if list(goals.names) != state["goal_names"]:
+    if list(domain.goal_names) != state["goal_names"]:
         raise CheckpointError(f"{path}: written for goals {state['goal_names']}, but its config "
-                              f"gives goals {list(goals.names)} here")
-    frame_stack = config.montezuma.frame_stack
-    controller = ControllerQ(N_ACTIONS, frame_stack)
-    meta = MetaQ(len(goals), frame_stack)
-    for name, network in (("controller", controller), ("meta", meta)):
+                              f"gives goals {list(domain.goal_names)} here")
+    networks = make_networks(config.run.agent, domain)
+    if set(state["networks"]) != set(networks):
+        raise CheckpointError(f"{path}: holds networks {sorted(state['networks'])}, a "
+                              f"{config.run.agent} agent needs {sorted(networks)}")
+    for name, network in networks.items():
         try:
-            network.load_state_dict(state[name]["online"])
+            network.load_state_dict(state["networks"][name]["online"])
         except (RuntimeError, KeyError, TypeError) as error:
             first_line = str(error).strip().splitlines()[0]
             raise CheckpointError(f"{path}: the {name} network does not fit "
                                   f"{type(network).__name__}: {first_line}") from None
-    return Agent(path, config, goals, controller.eval(), meta.eval(), state["counters"])
+    return Agent(path, config, domain, networks, state["counters"])
 
 
 class VideoWriter:
-    """RGB frames streamed to ffmpeg: H.264 for .mp4, GIF for .gif."""
+    """RGB frames streamed to ffmpeg: H.264 for .mp4, GIF for .gif; opened on the first frame
+    (whose size every later frame must have).
 
-    def __init__(self, path: Path, width: int, height: int, fps: int) -> None:
-        import imageio_ffmpeg
+    A GIF stores every frame whole (an hour of play is gigabytes), so for .gif only every
+    `stride`-th frame is kept and at most GIF_MAX_FRAMES frames are written.
+    """
 
-        suffix = path.suffix.lower()
-        codec, pixels = ("gif", "pal8") if suffix == ".gif" else ("libx264", "yuv420p")
-        self.path, self.size = path, (width, height)
-        self._frames = imageio_ffmpeg.write_frames(
-            str(path), (width, height), pix_fmt_in="rgb24", pix_fmt_out=pixels, fps=fps,
-            codec=codec, macro_block_size=1, quality=None if codec == "gif" else 8,
-            ffmpeg_log_level="error")
-        self._frames.send(None)
+    def __init__(self, path: Path, fps: int, stride: int = 1) -> None:
+        self.path, self.fps = path, fps
+        self.gif = path.suffix.lower() == ".gif"
+        self.stride = stride if self.gif else 1
+        self.size: tuple[int, int] | None = None
+        self._frames: Any = None
+        self.seen = 0
         self.written = 0
 
     def write(self, frame: np.ndarray) -> None:
-        if frame.shape != (self.size[1], self.size[0], 3) or frame.dtype != np.uint8:
-            raise ValueError(f"video frame: expected uint8 {(self.size[1], self.size[0], 3)}, "
-                             f"got {frame.dtype} {frame.shape}")
+        self.seen += 1
+        if (self.seen - 1) % self.stride or (self.gif and self.written >= GIF_MAX_FRAMES):
+            return
+        if self._frames is None:
+            import imageio_ffmpeg
+
+            self.size = (frame.shape[1], frame.shape[0])
+            codec, pixels = ("gif", "pal8") if self.gif else ("libx264", "yuv420p")
+            self._frames = imageio_ffmpeg.write_frames(
+                str(self.path), self.size, pix_fmt_in="rgb24", pix_fmt_out=pixels,
+                fps=max(1, self.fps // self.stride), codec=codec, macro_block_size=1,
+                quality=None if self.gif else 8, ffmpeg_log_level="error")
+            self._frames.send(None)
         self._frames.send(np.ascontiguousarray(frame))
         self.written += 1
 
     def close(self) -> None:
-        self._frames.close()
+        if self._frames is not None:
+            self._frames.close()
 
 
-def annotate(screen: np.ndarray, box: Sequence[int], goal_name: str, score: float,
+def annotate(screen: np.ndarray, box: Sequence[int] | None, goal_name: str, score: float,
              episode: int, step: int, scale: int) -> np.ndarray:
     """The RGB screen upscaled, the goal's box in red, and a text strip below the play."""
     height, width = screen.shape[:2]
     big = cv2.resize(screen, (width * scale, height * scale), interpolation=cv2.INTER_NEAREST)
-    frame = np.zeros((big.shape[0] + STRIP_HEIGHT * scale, big.shape[1], 3), np.uint8)
+    strip = max(14 * scale, big.shape[1] // 12)
+    frame = np.zeros((big.shape[0] + strip, big.shape[1], 3), np.uint8)
     frame[:big.shape[0]] = big
-    top, left, bottom, right = (int(v) * scale for v in box)
-    thickness = max(1, scale)
-    cv2.rectangle(frame, (left - thickness, top - thickness),
-                  (right - 1 + thickness, bottom - 1 + thickness), GOAL_RED, thickness)
-    font, font_scale = cv2.FONT_HERSHEY_SIMPLEX, 0.2 * scale
-    baseline = big.shape[0] + int(STRIP_HEIGHT * scale * 0.72)
-    text_x = 2 * scale
+    if box is not None:
+        top, left, bottom, right = (int(v) * scale for v in box)
+        thickness = max(1, scale)
+        cv2.rectangle(frame, (left - thickness, top - thickness),
+                      (right - 1 + thickness, bottom - 1 + thickness), GOAL_RED, thickness)
+    font, font_scale = cv2.FONT_HERSHEY_SIMPLEX, strip / 70
+    baseline = big.shape[0] + int(strip * 0.72)
+    text_x = strip // 7
     cv2.putText(frame, "goal:", (text_x, baseline), font, font_scale, TEXT_WHITE, 1,
                 cv2.LINE_AA)
     offset = cv2.getTextSize("goal: ", font, font_scale, 1)[0][0]
     cv2.putText(frame, goal_name.replace("_", " "), (text_x + offset, baseline), font,
                 font_scale, GOAL_RED, 1, cv2.LINE_AA)
-    right_text = f"score {score:.0f}   episode {episode + 1}  step {step + 1}"
+    right_text = f"score {score:.2f}".rstrip("0").rstrip(".") + \
+        f"   episode {episode + 1}  step {step + 1}"
     text_width = cv2.getTextSize(right_text, font, font_scale, 1)[0][0]
     cv2.putText(frame, right_text, (frame.shape[1] - text_width - text_x, baseline), font,
                 font_scale, TEXT_WHITE, 1, cv2.LINE_AA)
@@ -180,12 +192,13 @@ def annotate(screen: np.ndarray, box: Sequence[int], goal_name: str, score: floa
 class EvalRecorder:
     """The loop's sink: keeps episode summaries and, with a video, draws every step's screen.
 
-    The loop calls `controller_transition` right after each env.step, so `render()` then shows
-    the screen that step produced, under the goal that was being pursued.
+    The loop calls `controller_transition` right after each env.step, so the domain's
+    `render` then shows the screen that step produced, under the goal that was being pursued.
     """
 
-    def __init__(self, goals: GoalSet, video: VideoWriter | None, scale: int) -> None:
-        self.goals, self.video, self.scale = goals, video, scale
+    def __init__(self, domain: Domain, flat: bool, video: VideoWriter | None,
+                 scale: int | None) -> None:
+        self.domain, self.flat, self.video, self.scale = domain, flat, video, scale
         self.envs: Sequence[Any] = ()
         self.summaries: list[EpisodeSummary] = []
         self._scores: dict[int, float] = {}
@@ -197,11 +210,18 @@ class EvalRecorder:
         index = transition.env_index
         score = self._scores.get(index, 0.0) + transition.extrinsic
         self._scores[index] = score
-        if self.video is not None:
-            self.video.write(annotate(self.envs[index].render(),
-                                      self.goals.entity_boxes[transition.goal],
-                                      self.goals.names[transition.goal], score,
-                                      transition.episode, transition.step, self.scale))
+        if self.video is None:
+            return
+        env = self.envs[index]
+        screen = self.domain.render(env)
+        scale = self.scale or max(1, round(VIDEO_WIDTH / screen.shape[1]))
+        if self.flat:
+            box, name = None, f"none ({FLAT_LABEL})"
+        else:
+            box = self.domain.goal_box(env, transition.goal)
+            name = self.domain.goal_names[transition.goal]
+        self.video.write(annotate(screen, box, name, score, transition.episode,
+                                  transition.step, scale))
 
     def meta_transition(self, transition: MetaTransition) -> None:
         """Nothing is learned in an evaluation."""
@@ -212,12 +232,15 @@ class EvalRecorder:
 
 
 def play(agent: Agent, episodes: int, epsilon: float, seed: int,
-         video: VideoWriter | None = None, scale: int = 3) -> list[EpisodeSummary]:
+         video: VideoWriter | None = None, scale: int | None = None,
+         max_steps: int | None = None) -> list[EpisodeSummary]:
     """Play `episodes` episodes through the hierarchical loop; returns their summaries."""
-    recorder = EvalRecorder(agent.goals, video, scale)
-    loop = montezuma_loop(agent.config, agent.goals, agent.controller, agent.meta, recorder,
-                          epsilon2=lambda _step: epsilon, seed=seed, n_envs=1,
-                          epsilon1=AnnealedGoalEpsilon(lambda _step: epsilon))
+    flat = agent.config.run.agent == "dqn"
+    recorder = EvalRecorder(agent.domain, flat, video, scale)
+    loop = make_loop(agent.config, agent.domain, agent.networks, recorder,
+                     epsilon=lambda _step: epsilon, seed=seed, n_envs=1,
+                     epsilon1=AnnealedGoalEpsilon(lambda _step: epsilon),
+                     max_episode_steps=max_steps)
     recorder.watch(loop.envs)
     try:
         loop.run(max_episodes=episodes)
@@ -227,28 +250,29 @@ def play(agent: Agent, episodes: int, epsilon: float, seed: int,
     return recorder.summaries[:episodes]
 
 
-def format_table(summaries: Sequence[EpisodeSummary], goals: GoalSet) -> str:
+def format_table(summaries: Sequence[EpisodeSummary], domain: Domain) -> str:
     """Per episode and on average; then how often each goal was chosen and reached."""
+    events = domain.events
     header = (f"{'episode':>7}  {'steps':>6}  {'return':>7}  {'goals chosen':>12}  "
-              f"{'goals reached':>13}  {'key':>4}  {'door':>4}")
+              f"{'goals reached':>13}" + "".join(f"  {event:>5}" for event in events))
     lines = [header, "-" * len(header)]
     rows = []
     for number, summary in enumerate(summaries, start=1):
         row = (summary.steps, summary.extrinsic_return, len(summary.goals_chosen),
-               len(summary.goals_reached), summary.events.get("key", 0) > 0,
-               summary.events.get("door", 0) > 0)
+               len(summary.goals_reached),
+               *(summary.events.get(event, 0) > 0 for event in events))
         rows.append(row)
-        steps, ret, chosen, reached, key, door = row
-        lines.append(f"{number:>7}  {steps:>6}  {ret:>7.1f}  {chosen:>12}  {reached:>13}  "
-                     f"{'yes' if key else 'no':>4}  {'yes' if door else 'no':>4}")
+        steps, ret, chosen, reached, *happened = row
+        lines.append(f"{number:>7}  {steps:>6}  {ret:>7.2f}  {chosen:>12}  {reached:>13}"
+                     + "".join(f"  {'yes' if h else 'no':>5}" for h in happened))
     if rows:
         mean = np.mean(np.array(rows, dtype=np.float64), axis=0)
         lines.append("-" * len(header))
-        lines.append(f"{'mean':>7}  {mean[0]:>6.1f}  {mean[1]:>7.1f}  {mean[2]:>12.2f}  "
-                     f"{mean[3]:>13.2f}  {mean[4]:>4.0%}  {mean[5]:>4.0%}")
-    width = max(len(name) for name in goals.names)
+        lines.append(f"{'mean':>7}  {mean[0]:>6.1f}  {mean[1]:>7.2f}  {mean[2]:>12.2f}  "
+                     f"{mean[3]:>13.2f}" + "".join(f"  {m:>5.0%}" for m in mean[4:]))
+    width = max(len(name) for name in domain.goal_names)
     lines += ["", f"{'goal':<{width}}  {'chosen':>6}  {'reached':>7}  {'success':>7}"]
-    for goal, name in enumerate(goals.names):
+    for goal, name in enumerate(domain.goal_names):
         chosen = sum(s.goals_chosen.count(goal) for s in summaries)
         reached = sum(s.goals_reached.count(goal) for s in summaries)
         success = f"{reached / chosen:.0%}" if chosen else "-"
@@ -261,10 +285,14 @@ def _check_arguments(args: argparse.Namespace) -> str | None:
         return f"--episodes must be at least 1, got {args.episodes}"
     if not 0.0 <= args.epsilon <= 1.0:
         return f"--epsilon must lie in [0, 1], got {args.epsilon}"
-    if not 1 <= args.scale <= 8:
+    if args.scale is not None and not 1 <= args.scale <= 8:
         return f"--scale must lie in [1, 8], got {args.scale}"
     if not 1 <= args.fps <= 120:
         return f"--fps must lie in [1, 120], got {args.fps}"
+    if args.gif_stride < 1:
+        return f"--gif-stride must be at least 1, got {args.gif_stride}"
+    if args.max_steps is not None and args.max_steps < 1:
+        return f"--max-steps must be at least 1, got {args.max_steps}"
     if args.video:
         video = Path(args.video)
         if video.suffix.lower() not in VIDEO_SUFFIXES:
@@ -286,22 +314,27 @@ def run(args: argparse.Namespace) -> int:
         return 2
     torch.set_num_threads(agent.config.actor.torch_threads)
     counters = agent.counters
-    print(f"{agent.path}: parameters v{counters.get('param_version', 0)}, "
-          f"{counters.get('env_steps', 0)} env steps, "
-          f"{counters.get('controller_updates', 0)} controller / "
-          f"{counters.get('meta_updates', 0)} meta updates; playing {args.episodes} episode(s) "
-          f"at epsilon {args.epsilon:g}, seed {args.seed}", flush=True)
+    updates = " / ".join(f"{counters.get(f'{name}_updates', 0)} {name}"
+                         for name in agent.networks)
+    print(f"{agent.path}: {agent.config.run.agent} on {agent.domain.name}, parameters "
+          f"v{counters.get('param_version', 0)}, {counters.get('env_steps', 0)} env steps, "
+          f"{updates} updates; playing {args.episodes} episode(s) at epsilon "
+          f"{args.epsilon:g}, seed {args.seed}", flush=True)
     video = None
     if args.video:
-        height, width = SCREEN_SHAPE
-        video = VideoWriter(Path(args.video), width * args.scale,
-                            (height + STRIP_HEIGHT) * args.scale, args.fps)
+        video = VideoWriter(Path(args.video), args.fps, stride=args.gif_stride)
+        if video.gif:
+            print(f"video: a GIF keeps every {video.stride}th frame and at most "
+                  f"{GIF_MAX_FRAMES} frames (.mp4 keeps them all, far smaller)", flush=True)
     try:
-        summaries = play(agent, args.episodes, args.epsilon, args.seed, video, args.scale)
+        summaries = play(agent, args.episodes, args.epsilon, args.seed, video, args.scale,
+                         args.max_steps)
     finally:
         if video is not None:
             video.close()
-    print(format_table(summaries, agent.goals))
+    print(format_table(summaries, agent.domain))
     if video is not None:
-        print(f"video: {video.path} ({video.written} frames at {args.fps} fps)")
+        size = video.path.stat().st_size if video.path.exists() else 0
+        print(f"video: {video.path} ({video.written} frames at "
+              f"{max(1, args.fps // video.stride)} fps, {size / 2**20:.1f} MiB)")
     return 0

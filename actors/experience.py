@@ -3,7 +3,8 @@
 Controller steps accumulate per environment into D1 segments (each frame sent once: the reset
 frame opens an episode's first segment, then one new frame per step); meta transitions are sent
 in small D2 batches and at every episode end. The writer knows nothing of Zenoh: `publish`
-receives (table, payload), so the same code feeds a benchmark or a test.
+receives (table, payload), so the same code feeds a benchmark or a test. Flat DQN sends no
+meta transitions (`meta=False`): it learns from D1 alone.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from hdqn.common import wire
-from hdqn.common.hierarchy import ControllerTransition, EpisodeSummary, MetaTransition
+from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary, MetaTransition
+from hdqn.common.transport import codec
+from hdqn.common.transport.messages import D1Segment, D2Transitions, Sender
 
 RECENT = 100  # episodes and options behind the running means
 D2_BATCH = 16  # meta transitions per D2 message at most
@@ -49,10 +51,11 @@ class _Segment:
 class ExperienceWriter:
     """A `TransitionSink` that encodes D1 segments and D2 batches and hands them to `publish`."""
 
-    def __init__(self, sender: wire.Sender, limits: wire.WireLimits, n_envs: int,
-                 segment_steps: int, publish: Callable[[str, bytes], None],
-                 on_episode: Callable[[EpisodeSummary], None] = lambda summary: None) -> None:
-        self.sender, self.limits, self.segment_steps = sender, limits, segment_steps
+    def __init__(self, sender: Sender, n_envs: int, segment_steps: int,
+                 publish: Callable[[str, bytes], None],
+                 on_episode: Callable[[EpisodeSummary], None] = lambda summary: None,
+                 meta: bool = True) -> None:
+        self.sender, self.segment_steps, self.meta = sender, segment_steps, meta
         self.publish, self.on_episode = publish, on_episode
         self.segments = [_Segment(segment_steps) for _ in range(n_envs)]
         self.d2_buffer: list[MetaTransition] = []
@@ -69,7 +72,7 @@ class ExperienceWriter:
             segment.begin_episode(self.episode_base + t.episode)
             segment.add_frame(t.state[-1])
         segment.add_frame(t.next_state[-1])
-        segment.steps.append((t.action, t.goal, t.reward, t.extrinsic, t.goal_reached,
+        segment.steps.append((t.action, t.goal, t.intrinsic, t.extrinsic, t.goal_reached,
                               t.terminal))
         episode_end = t.terminal or t.truncated
         if t.goal_reached or episode_end:
@@ -79,19 +82,20 @@ class ExperienceWriter:
 
     def _send_segment(self, segment: _Segment, episode_end: bool) -> None:
         action, goal, intrinsic, extrinsic, reached, terminal = zip(*segment.steps, strict=True)
-        message = wire.D1Segment(
-            sender=self.sender, actor=self.sender.id, episode=segment.episode,
-            first_step=segment.first_step, frames=segment.frames[:segment.n_frames],
-            action=np.array(action, np.uint8), goal=np.array(goal, np.uint8),
-            intrinsic=np.array(intrinsic, np.float32), extrinsic=np.array(extrinsic, np.float32),
-            goal_reached=np.array(reached, bool), terminal=np.array(terminal, bool),
-            episode_end=episode_end)
-        self.publish("d1", wire.encode_d1_segment(message, self.limits))
+        message = D1Segment(
+            sender=self.sender, episode=segment.episode, first_step=segment.first_step,
+            frames=segment.frames[:segment.n_frames], action=np.array(action, np.uint8),
+            goal=np.array(goal, np.uint8), intrinsic=np.array(intrinsic, np.float32),
+            extrinsic=np.array(extrinsic, np.float32), goal_reached=np.array(reached, bool),
+            terminal=np.array(terminal, bool), episode_end=episode_end)
+        self.publish("d1", codec.encode(message))
         self.steps_sent += len(segment.steps)
         segment.first_step += len(segment.steps)
         segment.n_frames, segment.steps = 0, []
 
     def meta_transition(self, t: MetaTransition) -> None:
+        if not self.meta:
+            return
         # The environment returns a fresh stack each step: holding references copies nothing.
         self.d2_buffer.append(t)
         if len(self.d2_buffer) >= D2_BATCH:
@@ -101,14 +105,15 @@ class ExperienceWriter:
         if not self.d2_buffer:
             return
         batch, self.d2_buffer = self.d2_buffer, []
-        message = wire.D2Transitions(
-            sender=self.sender, s0=np.stack([t.start_state for t in batch]),
+        message = D2Transitions(
+            sender=self.sender, start_state=np.stack([t.start_state for t in batch]),
             goal=np.array([t.goal for t in batch], np.uint8),
-            F=np.array([t.extrinsic_return for t in batch], np.float32),
-            sN=np.stack([t.end_state for t in batch]),
+            extrinsic_return=np.array([t.extrinsic_return for t in batch], np.float32),
+            end_state=np.stack([t.end_state for t in batch]),
             terminal=np.array([t.terminal for t in batch], bool),
-            steps=np.array([t.steps for t in batch], np.int32))
-        self.publish("d2", wire.encode_d2_transitions(message, self.limits))
+            steps=np.array([t.steps for t in batch], np.int32),
+            next_goals=np.stack([t.next_goals for t in batch]))
+        self.publish("d2", codec.encode(message))
 
     def episode_end(self, summary: EpisodeSummary) -> None:
         self._send_d2()

@@ -35,12 +35,12 @@ import torch
 
 from hdqn.actors.experience import ExperienceWriter
 from hdqn.actors.policy import montezuma_loop
-from hdqn.common import wire
+from hdqn.common.algo.loop import AnnealedGoalEpsilon, HierarchicalLoop
 from hdqn.common.config import Config
-from hdqn.common.goals import goal_set
-from hdqn.common.hierarchy import AnnealedGoalEpsilon, HierarchicalLoop
-from hdqn.common.montezuma import N_ACTIONS, make_atari
-from hdqn.common.networks import ControllerQ, MetaQ
+from hdqn.common.domains.montezuma.env import N_ACTIONS, make_atari
+from hdqn.common.domains.montezuma.goals import goal_set
+from hdqn.common.model.networks import ControllerQ, MetaQ
+from hdqn.common.transport import codec as wire
 
 TARGET_RATIO = 0.4
 NETWORK_SEED = 2

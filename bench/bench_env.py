@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from hdqn.common.config import MontezumaConfig
-from hdqn.common.montezuma import make_atari, make_montezuma_env
+from hdqn.common.domains.montezuma.env import make_atari, make_montezuma_env
 
 TARGET_RATIO = 0.6
 BLOCK_STEPS = 100

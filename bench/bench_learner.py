@@ -25,10 +25,10 @@ import torch
 from bench_replay import HDQN, free_port, stop_all
 from bench_update import bare_update_rate, goal_mask_table
 
-from hdqn.common import wire
 from hdqn.common.config import LearnerConfig
-from hdqn.common.logs import process_logger
-from hdqn.common.zenoh_util import Keys, ZenohSettings, declare_data_publisher, open_session
+from hdqn.common.runtime import process_logger
+from hdqn.common.transport import codec as wire
+from hdqn.common.transport.session import Keys, ZenohSettings, declare_data_publisher, open_session
 from hdqn.learner.dqn import ControllerLearner
 from hdqn.learner.process import Fetcher
 

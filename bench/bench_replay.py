@@ -38,8 +38,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from hdqn.common import wire
-from hdqn.common.zenoh_util import (
+from hdqn.common.transport import codec as wire
+from hdqn.common.transport.session import (
     Keys,
     ZenohSettings,
     declare_data_publisher,

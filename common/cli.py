@@ -11,19 +11,25 @@ import importlib
 import logging
 import sys
 
-from hdqn.common.config import Config, ConfigError, load_config
+from hdqn.common.config import Config, ConfigError, load_config, run_choices
+
+DOMAIN_NAMES, AGENT_NAMES = run_choices("domain"), run_choices("agent")
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "mdp": ("hdqn.common.mdp_experiment", "the paper's six-state experiment, h-DQN vs Q-learning"),
-    "entities": ("hdqn.common.entities_cmd", "draw and list the detected entities of room 1"),
-    "router": ("hdqn.common.router", "a Zenoh router for single-host runs"),
+    "mdp": ("hdqn.common.mdp.experiment",
+            "the paper's six-state experiment, h-DQN vs Q-learning"),
+    "entities": ("hdqn.common.commands.entities",
+                 "draw and list the detected entities of Montezuma's room 1"),
+    "router": ("hdqn.common.commands.router", "a Zenoh router for single-host runs"),
     "replay": ("hdqn.replay_server.server", "the replay server holding D1 and D2"),
-    "learner": ("hdqn.learner.process", "the learner: updates Q1 and Q2, broadcasts parameters"),
-    "actor": ("hdqn.actors.actor", "an actor: plays Montezuma's Revenge, publishes D1 and D2"),
-    "train": ("hdqn.common.launcher", "a whole run on this host: router, replay, learner, actors"),
-    "status": ("hdqn.common.status_cmd", "the processes alive in a run and their counters"),
-    "health": ("hdqn.common.health", "exit 0 while a process of a run is alive (containers)"),
+    "learner": ("hdqn.learner.process", "the learner: updates the networks, broadcasts them"),
+    "actor": ("hdqn.actors.actor", "an actor: plays the run's game, publishes D1 and D2"),
+    "train": ("hdqn.common.commands.train",
+              "a whole run on this host: router, replay, learner, actors"),
+    "status": ("hdqn.common.commands.status", "the processes alive in a run and their counters"),
+    "health": ("hdqn.common.commands.health",
+               "exit 0 while a process of a run is alive (containers)"),
     "eval": ("hdqn.actors.evaluate", "play a checkpoint: scores table, optional gameplay video"),
     "plot": ("hdqn.learner.plots", "the paper's Figure 6 and learner plots from a run's metrics"),
 }
@@ -33,12 +39,19 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
     """The options every config-driven subcommand takes."""
     parser.add_argument("--config", metavar="FILE", help="a TOML file of overrides")
     parser.add_argument("--profile", default="paper", help="named defaults: paper (default), test")
+    parser.add_argument("--domain", choices=DOMAIN_NAMES,
+                        help="the game: montezuma (the paper's; default run.domain) or minigrid")
+    parser.add_argument("--agent", choices=AGENT_NAMES,
+                        help="hdqn (default run.agent) or dqn, the flat baseline")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.NAME=VALUE", help="override one value (repeatable)")
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
-    return load_config(args.config, args.overrides, args.profile)
+    """The config of a subcommand's options: --domain and --agent come before every --set."""
+    chosen = [f"run.{name}={getattr(args, name)}" for name in ("domain", "agent")
+              if getattr(args, name, None)]
+    return load_config(args.config, [*chosen, *args.overrides], args.profile)
 
 
 def main(argv: list[str] | None = None) -> int:

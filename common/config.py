@@ -41,6 +41,10 @@ class RunConfig:
     name: str = _f("default", doc="run name: every Zenoh key lives under hdqn/<name>/")
     run_dir: str = _f("", doc="where checkpoints, snapshots and metrics go; '' means runs/<name>")
     seed: int = _f(0, lo=0)
+    domain: str = _f("montezuma", choices=("montezuma", "minigrid"),
+                     doc="the game: montezuma (the paper's) or minigrid (DoorKey and friends)")
+    agent: str = _f("hdqn", choices=("hdqn", "dqn"),
+                    doc="hdqn: meta-controller and controller; dqn: the flat baseline (Fig. 6a)")
 
     def directory(self) -> Path:
         return Path(self.run_dir) if self.run_dir else Path("runs") / self.name
@@ -74,6 +78,11 @@ class MontezumaConfig:
     include_rope: bool = _f(False, doc="the rope as a seventh goal")
     template_threshold: float = _f(0.8, lo=0.0, hi=1.0,
                                    doc="static entities: least normalised correlation accepted")
+    reward_scale: float = _f(0.01, lo=0.0, doc="the extrinsic reward is learnt times this: "
+                             "key 100 and door 300 become 1 and 3 (DQN clipped to 1, losing "
+                             "which is worth more; the Huber loss is quadratic below 1)")
+    max_option_steps: int = _f(0, lo=0, doc="an option ends unreached after this many steps; "
+                               "0: only at the goal or the episode's end (the authors')")
 
 
 @dataclass
@@ -85,6 +94,8 @@ class ExplorationConfig:
     epsilon1_mode: str = _f("adaptive", choices=("adaptive", "anneal"))
     success_window: int = _f(100, lo=1, doc="adaptive epsilon1: attempts remembered per goal")
     epsilon1_floor: float = _f(0.1, lo=0.0, hi=1.0, doc="adaptive: 1 - min(1 - floor, rate)")
+    dqn_anneal_steps: int = _f(1_000_000, lo=1, doc="flat DQN: epsilon annealed over these "
+                               "steps (DQN's final exploration frame)")
 
 
 @dataclass
@@ -93,8 +104,10 @@ class ReplayConfig:
     d2_capacity: int = _f(50_000, lo=16)
     d1_min_size: int = _f(50_000, lo=1, doc="rate limiter MinSize for D1")
     d2_min_size: int = _f(1_000, lo=1, doc="rate limiter MinSize for D2")
-    samples_per_insert: float = _f(8.0, lo=0.0, doc="sampled transitions per inserted one")
-    error_buffer: float = _f(100_000.0, lo=0.0, doc="slack of the SampleToInsertRatio limiter")
+    rate_limit: bool = _f(True, doc="hold sampling to learner.updates_per_env_step batches per "
+                          "env step, per table (Reverb's SampleToInsertRatio); false: MinSize only")
+    error_buffer: float = _f(1_024.0, lo=0.0, doc="samples a table may run ahead of (or behind) "
+                             "that ratio; counted from the moment the table is ready")
     sampler: str = _f("uniform", choices=("uniform", "prioritized"))
     priority_alpha: float = _f(0.6, lo=0.0, hi=1.0)
     priority_beta: float = _f(0.4, lo=0.0, hi=1.0)
@@ -102,6 +115,7 @@ class ReplayConfig:
     ingest_queue: int = _f(256, lo=1, doc="messages waiting to be inserted, at most")
     ingest_queue_mib: int = _f(256, lo=1, doc="bytes of messages waiting to be inserted, at most")
     max_actors: int = _f(256, lo=1)
+    reply_workers: int = _f(2, lo=1, hi=64, doc="threads sampling and answering queries")
 
 
 @dataclass
@@ -111,8 +125,12 @@ class LearnerConfig:
     gamma: float = _f(0.99, lo=0.0, hi=1.0)
     batch_size: int = _f(32, lo=1, hi=4096)
     updates_per_env_step: float = _f(0.25, lo=0.0, doc="one update per 4 env steps per network")
-    target_update_every: int = _f(10_000, lo=1, doc="hard target copy every C updates")
-    soft_target_tau: float = _f(0.0, lo=0.0, hi=1.0, doc="> 0: soft updates instead")
+    target_update: str = _f("soft", choices=("soft", "hard"),
+                            doc="soft: Polyak averaging after every update (the authors'); "
+                            "hard: a copy every target_every_env_steps")
+    target_tau: float = _f(0.001, lo=0.0, hi=1.0, doc="soft target: the authors' 0.001")
+    target_every_env_steps: int = _f(40_000, lo=1, doc="hard target: DQN's 10,000 updates "
+                                     "at one update per 4 env steps")
     double_dqn: bool = _f(False)
     optimizer: str = _f("rmsprop", choices=("rmsprop", "adam"))
     rmsprop_alpha: float = _f(0.95, lo=0.0, hi=1.0, doc="RMSprop squared-gradient decay (DQN)")
@@ -178,13 +196,17 @@ PROFILES: dict[str, dict[str, Any]] = {
         "replay.snapshot_interval_s": 30.0,
         "exploration.phase1_steps": 2_000,
         "exploration.anneal_steps": 20_000,
-        "learner.target_update_every": 200,
         "learner.broadcast_every": 10,
         "learner.checkpoint_every_s": 30.0,
         "learner.prefetch": 2,
         "actor.segment_steps": 50,
     },
 }
+
+
+def run_choices(name: str) -> tuple[str, ...]:
+    """The values `run.<name>` may take (for the command line's choices)."""
+    return next(f for f in dataclasses.fields(RunConfig) if f.name == name).metadata["choices"]
 
 
 def _is_type(value: Any, annotation: Any) -> bool:
@@ -317,13 +339,18 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),
             raise ConfigError(f"config file {path} is not valid TOML: {error}") from None
         for key, value in _flatten(table):
             set_value(config, key, value)
+    apply_overrides(config, overrides)
+    return config
+
+
+def apply_overrides(config: Config, overrides: Iterable[str]) -> None:
+    """`--set SECTION.NAME=VALUE` items, in order, then the cross-field rules."""
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep:
             raise ConfigError(f"--set {item!r}: expected SECTION.NAME=VALUE")
         set_value(config, key.strip(), text.strip(), from_text=True)
     check_consistency(config)
-    return config
 
 
 def to_dict(config: Config) -> dict[str, dict[str, Any]]:

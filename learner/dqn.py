@@ -1,16 +1,21 @@
-"""The DQN update of Q1 (controller) and Q2 (meta-controller), the maths in one place.
+"""The DQN updates of the controller Q1, the meta-controller Q2 and flat DQN, in one place.
 
-    controller:  y = r + gamma * (1 - done) * max_a' Q1_target(s', a'; g)
-    meta:        y = scale * F + gamma_N * (1 - terminal) * max_g' Q2_target(s_N, g')
-                 gamma_N = gamma (the paper's equation) or gamma**N (meta_discount_by_steps)
-                 scale = meta_reward_scale (1, the paper, by default)
+    controller:  y = intrinsic + gamma * (1 - done) * max_a' Q1_target(s', a'; g)
+    meta:        y = scale * F + gamma_N * (1 - terminal) * max_{g' allowed} Q2_target(s_N, g')
+                 gamma_N = gamma (the paper's equation) or gamma**N (meta_discount_by_steps);
+                 the max runs over the goals the meta-controller may choose at s_N
+    flat DQN:    y = scale * extrinsic + gamma * (1 - terminal) * max_a' Q_target(s', a')
+                 scale = the domain's reward_scale
     Double DQN:  max_x Q_target(s', x)  becomes  Q_target(s', argmax_x Q_online(s', x))
     loss:        mean Huber_delta(Q_online(s, chosen) - y)  (delta 0: mean squared error)
-    target net:  a hard copy every C updates, or Polyak averaging with tau after every update
+    target net:  Polyak averaging with tau after every update (the authors'), or a hard copy
+                 every `target_every_env_steps` env steps, called by the trainer
+    optimiser:   DQN's RMSprop: g = a g + (1-a) grad, g2 = a g2 + (1-a) grad^2,
+                 w -= lr * grad / sqrt(g2 - g^2 + eps), eps inside the root; or Adam
 
-A `DQNLearner` holds one online network, its target network and its optimiser.
-`ControllerLearner` and `MetaLearner` only differ in how a replay batch (numpy arrays, as the
-replay server sends them) becomes network inputs, chosen indices, rewards and discounts.
+A `DQNLearner` holds one online network, its target network and its optimiser. Its subclasses
+only differ in how a batch (as the codec decoded it, trusted) becomes network inputs, chosen
+indices, rewards and discounts; stacks are rebuilt from the batch's frames on the device.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from __future__ import annotations
 import abc
 import copy
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,14 +33,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from hdqn.common.config import LearnerConfig
-from hdqn.common.networks import FRAME_SIZE, FRAME_STACK, N_ACTIONS, ControllerQ, MetaQ
-
-# goal ids (B,) int64 -> goal masks (B, 84, 84) uint8 0/1, built by the Montezuma side.
-MaskBuilder = Callable[[np.ndarray], np.ndarray]
-
-
-class BatchError(ValueError):
-    """A replay batch whose keys, shapes, dtypes or values the update cannot use."""
+from hdqn.common.domains import Domain
+from hdqn.common.transport.messages import D1Batch, D2Batch
 
 
 @dataclass(frozen=True)
@@ -45,9 +44,10 @@ class TDBatch:
     inputs: tuple[torch.Tensor, ...]  # the online network's arguments for s
     next_inputs: tuple[torch.Tensor, ...]  # the same for s' (s_N for the meta-controller)
     chosen: torch.Tensor  # int64 (B,): the action, or the goal, taken in s
-    reward: torch.Tensor  # float32 (B,): r, or F summed over the option
-    discount: torch.Tensor  # float32 (B,): gamma-power times (1 - terminal)
-    weights: torch.Tensor | None = None  # float32 (B,): importance weights (prioritized replay)
+    reward: torch.Tensor  # float32 (B,)
+    discount: torch.Tensor  # float32 (B,): gamma-power times (1 - end)
+    weights: torch.Tensor | None = None  # float32 (B,): importance weights (prioritized)
+    next_allowed: torch.Tensor | None = None  # bool (B, choices): the max runs over these
 
 
 def td_targets(online: nn.Module, target: nn.Module, batch: TDBatch,
@@ -55,11 +55,17 @@ def td_targets(online: nn.Module, target: nn.Module, batch: TDBatch,
     """y = reward + discount * value of s' under the target network (no gradient)."""
     with torch.no_grad():
         next_q = target(*batch.next_inputs)
+        if batch.next_allowed is not None:
+            next_q = next_q.masked_fill(~batch.next_allowed, -torch.inf)
         if double_dqn:
-            best = online(*batch.next_inputs).argmax(dim=1, keepdim=True)
-            next_value = next_q.gather(1, best).squeeze(1)
+            chooser = online(*batch.next_inputs)
+            if batch.next_allowed is not None:
+                chooser = chooser.masked_fill(~batch.next_allowed, -torch.inf)
+            next_value = next_q.gather(1, chooser.argmax(dim=1, keepdim=True)).squeeze(1)
         else:
             next_value = next_q.max(dim=1).values
+        # A terminal s' needs no value (and may allow nothing): its discount is 0.
+        next_value = torch.where(batch.discount > 0, next_value, torch.zeros_like(next_value))
         return batch.reward + batch.discount * next_value
 
 
@@ -74,19 +80,45 @@ def td_loss(q_chosen: torch.Tensor, targets: torch.Tensor, huber_delta: float,
     return (per_item * weights).mean() if weights is not None else per_item.mean()
 
 
+class DQNRMSprop(torch.optim.Optimizer):
+    """RMSprop as DQN (Mnih et al. 2015) and the authors' code have it: centred, the epsilon
+    inside the square root, no momentum. torch's centred RMSprop adds epsilon outside the root,
+    which makes steps up to 1/sqrt(eps) times larger where gradients are small."""
+
+    def __init__(self, params: Iterable[nn.Parameter], lr: float, alpha: float = 0.95,
+                 eps: float = 0.01) -> None:
+        super().__init__(params, {"lr": lr, "alpha": alpha, "eps": eps})
+
+    @torch.no_grad()
+    def step(self, closure: Any = None) -> None:
+        for group in self.param_groups:
+            lr, alpha, eps = group["lr"], group["alpha"], group["eps"]
+            for param in group["params"]:
+                if param.grad is None:
+                    continue
+                state = self.state[param]
+                if not state:
+                    state["square_avg"] = torch.zeros_like(param)
+                    state["grad_avg"] = torch.zeros_like(param)
+                grad, square, mean = param.grad, state["square_avg"], state["grad_avg"]
+                square.mul_(alpha).addcmul_(grad, grad, value=1 - alpha)
+                mean.mul_(alpha).add_(grad, alpha=1 - alpha)
+                denominator = square.addcmul(mean, mean, value=-1).add_(eps).sqrt_()
+                param.addcdiv_(grad, denominator, value=-lr)
+
+
 def make_optimizer(parameters: Iterable[nn.Parameter], config: LearnerConfig,
                    lr: float) -> torch.optim.Optimizer:
-    """DQN's centred RMSprop, or Adam, as the config says."""
+    """DQN's RMSprop, or Adam, as the config says."""
     if config.optimizer == "rmsprop":
-        return torch.optim.RMSprop(parameters, lr=lr, alpha=config.rmsprop_alpha,
-                                   eps=config.rmsprop_eps, centered=True)
-    if config.optimizer == "adam":
-        return torch.optim.Adam(parameters, lr=lr, eps=config.adam_eps)
-    raise ValueError(f"learner.optimizer must be rmsprop or adam, got {config.optimizer!r}")
+        return DQNRMSprop(parameters, lr=lr, alpha=config.rmsprop_alpha, eps=config.rmsprop_eps)
+    return torch.optim.Adam(parameters, lr=lr, eps=config.adam_eps)
 
 
 class DQNLearner(abc.ABC):
     """One Q-function's online network, target network, optimiser and update counter."""
+
+    table: str  # the replay table it learns from
 
     def __init__(self, online: nn.Module, config: LearnerConfig, lr: float,
                  device: torch.device) -> None:
@@ -99,15 +131,15 @@ class DQNLearner(abc.ABC):
         self.double_dqn = config.double_dqn
         self.huber_delta = config.huber_delta
         self.grad_clip = config.grad_clip
-        self.target_update_every = config.target_update_every
-        self.soft_target_tau = config.soft_target_tau
+        self.soft_tau = config.target_tau if config.target_update == "soft" else 0.0
         self.updates = 0
+        self.target_copies = 0
 
     @abc.abstractmethod
-    def td_batch(self, batch: Mapping[str, np.ndarray]) -> TDBatch:
-        """Validate a replay batch (BatchError if unusable) and move it to the device."""
+    def td_batch(self, batch: Any) -> TDBatch:
+        """The batch on the device, in the terms of the TD target."""
 
-    def update(self, batch: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    def update(self, batch: Any) -> dict[str, Any]:
         """One gradient step on a replay batch; returns loss, mean_q, mean_target, grad_norm,
         and td_errors (|y - Q|, numpy (B,)) for the priorities of a prioritized table."""
         return self.update_td(self.td_batch(batch))
@@ -131,19 +163,19 @@ class DQNLearner(abc.ABC):
                 f"{norm} at update {self.updates + 1}; the step was not taken")
         self.optimizer.step()
         self.updates += 1
-        self._refresh_target()
+        if self.soft_tau > 0:
+            with torch.no_grad():
+                for target, online in zip(self.target.parameters(), self.online.parameters(),
+                                          strict=True):
+                    target.lerp_(online, self.soft_tau)
         return {"loss": loss_value, "mean_q": mean_q, "mean_target": mean_target,
                 "grad_norm": norm, "updates": self.updates,
                 "td_errors": (targets - q_chosen.detach()).abs().cpu().numpy()}
 
-    def _refresh_target(self) -> None:
-        if self.soft_target_tau > 0:
-            with torch.no_grad():
-                for target, online in zip(self.target.parameters(), self.online.parameters(),
-                                          strict=True):
-                    target.lerp_(online, self.soft_target_tau)
-        elif self.updates % self.target_update_every == 0:
-            self.target.load_state_dict(self.online.state_dict())
+    def copy_target(self) -> None:
+        """The hard refresh: the target network becomes the online one."""
+        self.target.load_state_dict(self.online.state_dict())
+        self.target_copies += 1
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to resume: both networks, the optimiser and the counter."""
@@ -169,79 +201,77 @@ class DQNLearner(abc.ABC):
             raise ValueError(f"state does not fit {type(self.online).__name__}: {error}") from None
         self.updates = updates
 
+    def _tensor(self, array: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
+        return to_device(array, self.device, dtype)
+
+
 
 class ControllerLearner(DQNLearner):
-    """Q1 from D1 batches: s, s_next (uint8 stacks), action, reward, done, and goal or mask.
+    """Q1 from D1 batches: intrinsic reward; the goal's mask from the domain, for s and s'."""
 
-    The goal mask is taken from the batch's `mask` when present, else built from `goal` with
-    `mask_builder`; s and s' share it, since the goal stays fixed within an option.
-    """
+    table = "d1"
 
-    def __init__(self, config: LearnerConfig, *, n_goals: int, device: torch.device,
-                 mask_builder: MaskBuilder | None = None, n_actions: int = N_ACTIONS,
-                 frame_stack: int = FRAME_STACK) -> None:
-        super().__init__(ControllerQ(n_actions, frame_stack), config, config.controller_lr,
-                         device)
-        self.n_goals = n_goals
-        self.n_actions = n_actions
-        self.frame_stack = frame_stack
-        self.mask_builder = mask_builder
+    def __init__(self, config: LearnerConfig, domain: Domain, device: torch.device) -> None:
+        super().__init__(domain.controller_network(), config, config.controller_lr, device)
+        self.domain = domain
 
-    def td_batch(self, batch: Mapping[str, np.ndarray]) -> TDBatch:
-        where = "controller batch"
-        size = _batch_size(batch, "s", where)
-        s = _frames(batch, "s", size, self.frame_stack, where)
-        s_next = _frames(batch, "s_next", size, self.frame_stack, where)
-        if "mask" in batch:
-            mask = _mask(batch["mask"], size, f"{where}: 'mask'")
-        elif self.mask_builder is None:
-            raise BatchError(f"{where}: no 'mask', and no mask builder to make one from 'goal'")
-        else:
-            goal = _indices(batch, "goal", size, self.n_goals, where)
-            mask = _mask(self.mask_builder(goal), size, "the mask builder's output")
-        action = _indices(batch, "action", size, self.n_actions, where)
-        reward = _values(batch, "reward", size, where)
-        done = _flags(batch, "done", size, where)
-        discount = (self.gamma * (1.0 - done)).astype(np.float32)
-        mask_on_device = _to_device(mask, self.device)
-        return TDBatch(inputs=(_to_device(s, self.device), mask_on_device),
-                       next_inputs=(_to_device(s_next, self.device), mask_on_device),
-                       chosen=_to_device(action, self.device),
-                       reward=_to_device(reward, self.device),
-                       discount=_to_device(discount, self.device),
-                       weights=_weights(batch, size, where, self.device))
+    def td_batch(self, batch: D1Batch) -> TDBatch:
+        frames = self._tensor(batch.frames)
+        state = frames[self._tensor(batch.state, torch.int64)]
+        next_state = frames[self._tensor(batch.next_state, torch.int64)]
+        goal = self._tensor(batch.goal, torch.int64)
+        discount = (self.gamma * (1.0 - batch.done)).astype(np.float32)
+        return TDBatch(inputs=(state, self.domain.goal_masks(state, goal)),
+                       next_inputs=(next_state, self.domain.goal_masks(next_state, goal)),
+                       chosen=self._tensor(batch.action, torch.int64),
+                       reward=self._tensor(batch.intrinsic), discount=self._tensor(discount),
+                       weights=self._tensor(batch.weights))
 
 
 class MetaLearner(DQNLearner):
-    """Q2 from D2 batches: s0, goal, F, sN (uint8 stacks), terminal, steps (N)."""
+    """Q2 from D2 batches: the option's scaled extrinsic return; the max at s_N runs over the
+    goals choosable there."""
 
-    def __init__(self, config: LearnerConfig, *, n_goals: int, device: torch.device,
-                 frame_stack: int = FRAME_STACK) -> None:
-        super().__init__(MetaQ(n_goals, frame_stack), config, config.meta_lr, device)
-        self.n_goals = n_goals
-        self.frame_stack = frame_stack
+    table = "d2"
+
+    def __init__(self, config: LearnerConfig, domain: Domain, device: torch.device) -> None:
+        super().__init__(domain.state_network(domain.n_goals), config, config.meta_lr, device)
         self.discount_by_steps = config.meta_discount_by_steps
-        self.reward_scale = config.meta_reward_scale
+        self.reward_scale = domain.reward_scale
 
-    def td_batch(self, batch: Mapping[str, np.ndarray]) -> TDBatch:
-        where = "meta batch"
-        size = _batch_size(batch, "s0", where)
-        s0 = _frames(batch, "s0", size, self.frame_stack, where)
-        s_n = _frames(batch, "sN", size, self.frame_stack, where)
-        goal = _indices(batch, "goal", size, self.n_goals, where)
-        extrinsic = _values(batch, "F", size, where) * np.float32(self.reward_scale)
-        terminal = _flags(batch, "terminal", size, where)
-        steps = _indices(batch, "steps", size, None, where)
-        if (steps < 1).any():
-            raise BatchError(f"{where}: 'steps' must be >= 1, got {int(steps.min())}")
-        power = steps if self.discount_by_steps else 1
-        discount = (np.power(self.gamma, power) * (1.0 - terminal)).astype(np.float32)
-        return TDBatch(inputs=(_to_device(s0, self.device),),
-                       next_inputs=(_to_device(s_n, self.device),),
-                       chosen=_to_device(goal, self.device),
-                       reward=_to_device(extrinsic, self.device),
-                       discount=_to_device(discount, self.device),
-                       weights=_weights(batch, size, where, self.device))
+    def td_batch(self, batch: D2Batch) -> TDBatch:
+        frames = self._tensor(batch.frames)
+        power = batch.steps if self.discount_by_steps else 1
+        discount = (np.power(self.gamma, power) * (1.0 - batch.terminal)).astype(np.float32)
+        reward = batch.extrinsic_return * np.float32(self.reward_scale)
+        return TDBatch(inputs=(frames[self._tensor(batch.start_state, torch.int64)],),
+                       next_inputs=(frames[self._tensor(batch.end_state, torch.int64)],),
+                       chosen=self._tensor(batch.goal, torch.int64),
+                       reward=self._tensor(reward), discount=self._tensor(discount),
+                       weights=self._tensor(batch.weights),
+                       next_allowed=self._tensor(batch.next_goals))
+
+
+class FlatLearner(DQNLearner):
+    """Flat DQN (the paper's Figure 6a baseline) from D1 batches: the scaled extrinsic reward,
+    bootstrapping until the episode's end."""
+
+    table = "d1"
+
+    def __init__(self, config: LearnerConfig, domain: Domain, device: torch.device) -> None:
+        super().__init__(domain.state_network(domain.shapes.n_actions), config,
+                         config.controller_lr, device)
+        self.reward_scale = domain.reward_scale
+
+    def td_batch(self, batch: D1Batch) -> TDBatch:
+        frames = self._tensor(batch.frames)
+        discount = (self.gamma * (1.0 - batch.terminal)).astype(np.float32)
+        reward = batch.extrinsic * np.float32(self.reward_scale)
+        return TDBatch(inputs=(frames[self._tensor(batch.state, torch.int64)],),
+                       next_inputs=(frames[self._tensor(batch.next_state, torch.int64)],),
+                       chosen=self._tensor(batch.action, torch.int64),
+                       reward=self._tensor(reward), discount=self._tensor(discount),
+                       weights=self._tensor(batch.weights))
 
 
 def _check_module_state(state: Any, module: nn.Module, part: str) -> None:
@@ -257,99 +287,29 @@ def _check_module_state(state: Any, module: nn.Module, part: str) -> None:
                              f"{type(module).__name__} needs {tuple(tensor.shape)}")
 
 
-_TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.int64): torch.int64,
-                 np.dtype(np.float32): torch.float32}
+_TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.int32): torch.int32,
+                 np.dtype(np.int64): torch.int64, np.dtype(np.float32): torch.float32,
+                 np.dtype(np.bool_): torch.bool}
 
 
-def _weights(batch: Mapping[str, np.ndarray], size: int, where: str,
-             device: torch.device) -> torch.Tensor | None:
-    """Importance weights of a prioritized batch (None for a uniform one)."""
-    if "weights" not in batch:
-        return None
-    weights = _values(batch, "weights", size, where)
-    if (weights < 0).any():
-        raise BatchError(f"{where}: 'weights' must be >= 0")
-    return _to_device(weights, device)
-
-
-def _to_device(array: np.ndarray, device: torch.device) -> torch.Tensor:
-    """A tensor on device; through pinned memory with a non-blocking copy on CUDA."""
+def to_device(array: np.ndarray, device: torch.device,
+              dtype: torch.dtype | None = None) -> torch.Tensor:
+    """A tensor on device (optionally converted there); through pinned memory with a
+    non-blocking copy on CUDA."""
     if device.type == "cuda":
         pinned = torch.empty(array.shape, dtype=_TORCH_DTYPES[array.dtype], pin_memory=True)
         pinned.numpy()[...] = array
-        return pinned.to(device, non_blocking=True)
-    # Arrays decoded from the wire are read-only views, which torch must not share.
-    return torch.from_numpy(np.require(array, requirements=("C", "W")))
+        tensor = pinned.to(device, non_blocking=True)
+    else:
+        # Arrays decoded from the wire are read-only views, which torch must not share.
+        tensor = torch.from_numpy(np.require(array, requirements=("C", "W")))
+    return tensor if dtype is None else tensor.to(dtype)
 
 
-def _get(batch: Mapping[str, np.ndarray], key: str, where: str) -> np.ndarray:
-    if key not in batch:
-        raise BatchError(f"{where}: missing {key!r} (has {', '.join(sorted(batch)) or 'nothing'})")
-    array = batch[key]
-    if not isinstance(array, np.ndarray):
-        raise BatchError(f"{where}: {key!r} must be a numpy array, got {type(array).__name__}")
-    return array
-
-
-def _batch_size(batch: Mapping[str, np.ndarray], key: str, where: str) -> int:
-    array = _get(batch, key, where)
-    if array.ndim == 0 or array.shape[0] < 1:
-        raise BatchError(f"{where}: {key!r} holds no transitions (shape {array.shape})")
-    return int(array.shape[0])
-
-
-def _frames(batch: Mapping[str, np.ndarray], key: str, size: int, stack: int,
-            where: str) -> np.ndarray:
-    array = _get(batch, key, where)
-    expected = (size, stack, FRAME_SIZE, FRAME_SIZE)
-    if array.dtype != np.uint8 or array.shape != expected:
-        raise BatchError(f"{where}: {key!r} must be uint8 {expected}, got {array.dtype} "
-                         f"{array.shape}")
-    return array
-
-
-def _mask(array: Any, size: int, what: str) -> np.ndarray:
-    expected = (size, FRAME_SIZE, FRAME_SIZE)
-    if not isinstance(array, np.ndarray) or array.dtype != np.uint8 or array.shape != expected:
-        got = f"{array.dtype} {array.shape}" if isinstance(array, np.ndarray) else type(array)
-        raise BatchError(f"{what} must be uint8 {expected}, got {got}")
-    if array.max() > 1:
-        raise BatchError(f"{what} must hold only 0 and 1, found {int(array.max())}")
-    return array
-
-
-def _column(batch: Mapping[str, np.ndarray], key: str, size: int, where: str) -> np.ndarray:
-    array = _get(batch, key, where)
-    if array.shape != (size,):
-        raise BatchError(f"{where}: {key!r} must have shape ({size},), got {array.shape}")
-    return array
-
-
-def _indices(batch: Mapping[str, np.ndarray], key: str, size: int, limit: int | None,
-             where: str) -> np.ndarray:
-    array = _column(batch, key, size, where)
-    if array.dtype.kind not in "iu":
-        raise BatchError(f"{where}: {key!r} must be integers, got {array.dtype}")
-    if (array < 0).any() or (limit is not None and (array >= limit).any()):
-        bound = f"[0, {limit})" if limit is not None else ">= 0"
-        raise BatchError(f"{where}: {key!r} must lie in {bound}, got {int(array.min())}.."
-                         f"{int(array.max())}")
-    return array.astype(np.int64)
-
-
-def _values(batch: Mapping[str, np.ndarray], key: str, size: int, where: str) -> np.ndarray:
-    array = _column(batch, key, size, where)
-    if array.dtype.kind not in "iuf":
-        raise BatchError(f"{where}: {key!r} must be numbers, got {array.dtype}")
-    if not np.isfinite(array).all():
-        raise BatchError(f"{where}: {key!r} holds NaN or infinite values")
-    return array.astype(np.float32)
-
-
-def _flags(batch: Mapping[str, np.ndarray], key: str, size: int, where: str) -> np.ndarray:
-    array = _column(batch, key, size, where)
-    if array.dtype.kind != "b" and (array.dtype.kind not in "iu"
-                                    or not ((array == 0) | (array == 1)).all()):
-        raise BatchError(f"{where}: {key!r} must be booleans or 0/1, got {array.dtype} with "
-                         f"values {np.unique(array)[:5].tolist()}")
-    return array.astype(np.float32)
+def make_learners(agent: str, config: LearnerConfig, domain: Domain,
+                  device: torch.device) -> dict[str, DQNLearner]:
+    """The networks an agent trains, by name: h-DQN's controller and meta, or flat DQN's q."""
+    if agent == "dqn":
+        return {"q": FlatLearner(config, domain, device)}
+    return {"controller": ControllerLearner(config, domain, device),
+            "meta": MetaLearner(config, domain, device)}

@@ -13,7 +13,8 @@ learner is half way through writing it, is left out. It draws
 
 Actor rows are means (or sums, for goal counts) over the episodes reported in one second, so
 curves are episode-weighted means over equal spans of environment steps. A dashed line marks
-the start of joint training (phase 2), where epsilon2 starts to fall.
+the start of joint training (phase 2), where epsilon2 starts to fall. Runs of flat DQN show
+their reward and their network's loss (it chooses no goals).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 HEADER = ["wall_time", "step", "tag", "value"]
+NETWORK_COLOURS = (("controller", "tab:blue"), ("meta", "tab:orange"), ("q", "tab:green"))
 CHOSEN, SUCCESS = "goals/chosen/", "goals/success/"
 FIGURES = ("fig6a_extrinsic_reward.png", "fig6b_key_success.png", "fig6c_goal_success.png",
            "learner.png")
@@ -158,9 +160,9 @@ def binned_mean(series: Series, edges: np.ndarray,
 
 
 def joint_training_start(scalars: Scalars) -> float | None:
-    """The env step where epsilon2 first drops below its first value, if it has."""
-    epsilon2, env_steps = scalars.get("learner/epsilon2"), scalars.get("learner/env_steps")
-    if epsilon2 is None or env_steps is None or not len(epsilon2):
+    """The env step where h-DQN's epsilon2 first drops below its first value, if it has."""
+    epsilon2, env_steps = scalars.get("learner/epsilon"), scalars.get("learner/env_steps")
+    if epsilon2 is None or env_steps is None or not len(epsilon2) or not scalars.goal_names():
         return None
     steps = env_steps.at(epsilon2)
     falling = np.flatnonzero(epsilon2.value < epsilon2.value[0] - 1e-9)
@@ -282,7 +284,7 @@ def plot_learner(scalars: Scalars, bins: int, path: Path) -> Path:
             (axes[0, 0], "loss", "TD loss", "loss"),
             (axes[0, 1], "mean_q", "mean Q", "Q of the chosen action or goal")):
         drawn = False
-        for net, colour in (("controller", "tab:blue"), ("meta", "tab:orange")):
+        for net, colour in NETWORK_COLOURS:
             series = scalars.get(f"{net}/{figure}")
             if series is None or not len(series):
                 continue
@@ -292,12 +294,12 @@ def plot_learner(scalars: Scalars, bins: int, path: Path) -> Path:
             drawn = True
         if drawn:
             if figure == "loss" and all(s is None or not len(s) or s.value.min() > 0 for s in (
-                    scalars.get("controller/loss"), scalars.get("meta/loss"))):
+                    scalars.get(f"{net}/loss") for net, _ in NETWORK_COLOURS)):
                 ax.set_yscale("log")
             ax.legend(fontsize=8)
         else:
             _no_data(ax, "updates")
-        ax.set(title=f"{title} (Q1 controller, Q2 meta)",
+        ax.set(title=f"{title} (Q1 controller, Q2 meta; q: flat DQN)",
                xlabel="updates of that network", ylabel=ylabel)
     rate = scalars.get("learner/updates_per_s")
     ax = axes[1, 0]
@@ -306,7 +308,7 @@ def plot_learner(scalars: Scalars, bins: int, path: Path) -> Path:
     else:
         start = min(float(s.wall_time.min()) for s in scalars.series.values() if len(s))
         ax.plot((rate.wall_time - start) / 60.0, rate.value, color="tab:green")
-    ax.set(title="learner updates per second (both networks)", xlabel="minutes into the run",
+    ax.set(title="learner updates per second (all networks)", xlabel="minutes into the run",
            ylabel="updates/s")
     lag = scalars.get("actors/param_lag")
     ax = axes[1, 1]

@@ -14,7 +14,10 @@ it (action, goal, rewards, flags of step j-1). Beside each slot:
   count of sampleable transitions stays exact as frames are overwritten.
 
 That is 23 bytes beside each 84x84 frame (7056 bytes); the prioritized sampler adds a float64
-sum tree (about 16 bytes a slot). The table is not thread-safe: the server serialises access.
+sum tree (about 16 bytes a slot). A sampled batch carries each frame once with the indices that
+make its stacks (`D1Batch`). Segments come from the codec, which checked their arrays; what
+this table checks are its own invariants: episodes continue where they stopped, and a segment
+fits the ring. It is not thread-safe: the server serialises access.
 """
 
 from __future__ import annotations
@@ -24,10 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hdqn.common.transport.messages import D1Batch, D1Segment
 from hdqn.replay_server.sampling import (
     SlotSampler,
-    check_array,
-    check_batch_size,
     check_state_kind,
     live_slots,
     ring_counters,
@@ -40,8 +42,7 @@ from hdqn.replay_server.sampling import (
 _HAS_STEP = 1  # the frame ends a step, so a transition is stored in this slot
 _GOAL_REACHED = 2
 _TERMINAL = 4
-_STATE_VERSION = 1
-_MAX_ID = 2**63 - 1
+_STATE_VERSION = 2
 
 EpisodeKey = tuple[str, int]
 
@@ -108,32 +109,19 @@ class D1Table:
     def _filled(self) -> int:
         return min(self._written, self.capacity)
 
-    def add_segment(self, actor: str, episode: int, first_step: int, frames: np.ndarray,
-                    action: np.ndarray, goal: np.ndarray, intrinsic: np.ndarray,
-                    extrinsic: np.ndarray, goal_reached: np.ndarray, terminal: np.ndarray,
-                    episode_end: bool) -> int:
+    def add(self, segment: D1Segment) -> int:
         """Store one segment and return its number of steps; ValueError stores nothing."""
-        key = self._check_key(actor, episode, first_step)
-        where = f"segment of actor {actor!r} episode {episode} at step {first_step}"
+        key = (segment.sender.id, segment.episode)
+        first_step, n = segment.first_step, segment.n_steps
+        count = n + 1 if first_step == 0 else n
         try:
-            action = check_array("action", action, "byte", (None,))
-            n = len(action)
-            if n == 0:
-                raise ValueError("a segment holds at least one step")
-            count = n + 1 if first_step == 0 else n
-            frames = check_array("frames", frames, "uint8", (count, *self.frame_shape))
-            goal = check_array("goal", goal, "byte", (n,))
-            intrinsic = check_array("intrinsic", intrinsic, "float", (n,))
-            extrinsic = check_array("extrinsic", extrinsic, "float", (n,))
-            goal_reached = check_array("goal_reached", goal_reached, "bool", (n,))
-            terminal = check_array("terminal", terminal, "bool", (n,))
-            if not isinstance(episode_end, (bool, np.bool_)):
-                raise ValueError(f"episode_end: expected a bool, got {type(episode_end).__name__}")
             if count > self.capacity:
                 raise ValueError(f"{count} frames do not fit a ring of {self.capacity}")
             known = self._continued_frames(key, first_step)
         except ValueError as error:
-            raise ValueError(f"{where}: {error}") from None
+            raise ValueError(f"segment of actor {key[0]!r} episode {key[1]} at step "
+                             f"{first_step}: {error}") from None
+        goal_reached, terminal = segment.goal_reached, segment.terminal
 
         written, capacity = self._written, self.capacity
         first_index = first_step + 1 if first_step else 0  # episode index of the first new frame
@@ -154,12 +142,13 @@ class D1Table:
         pad = count - n
         flags = np.zeros(count, np.uint8)
         flags[pad:] = _HAS_STEP | goal_reached * _GOAL_REACHED | terminal * _TERMINAL
-        ring_put(self._frames, start, frames)
+        ring_put(self._frames, start, segment.frames)
         ring_put(self._prev, start, (prev % capacity).astype(np.int32))
         ring_put(self._oldest, start, oldest)
         ring_put(self._flags, start, flags)
-        for column, values in ((self._action, action), (self._goal, goal),
-                               (self._intrinsic, intrinsic), (self._extrinsic, extrinsic)):
+        for column, values in ((self._action, segment.action), (self._goal, segment.goal),
+                               (self._intrinsic, segment.intrinsic),
+                               (self._extrinsic, segment.extrinsic)):
             ring_put(column, start, np.concatenate([np.zeros(pad, column.dtype), values]))
 
         intact = (flags != 0) & (oldest >= floor)
@@ -167,17 +156,8 @@ class D1Table:
         np.add.at(self._dependents, oldest[intact] % capacity, 1)
         self._sampler.on_write(slots, intact)
         self._written = written + count
-        self._remember(key, first_step + n, chain, bool(episode_end))
+        self._remember(key, first_step + n, chain, segment.episode_end)
         return n
-
-    def _check_key(self, actor: object, episode: object, first_step: object) -> EpisodeKey:
-        if not isinstance(actor, str) or not actor:
-            raise ValueError(f"actor: expected a non-empty string, got {actor!r}")
-        for name, value in (("episode", episode), ("first_step", first_step)):
-            if not isinstance(value, (int, np.integer)) or isinstance(value, bool) \
-                    or not 0 <= value <= _MAX_ID:
-                raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
-        return actor, int(episode)
 
     def _continued_frames(self, key: EpisodeKey, first_step: int) -> np.ndarray:
         """Write counts of the stored frames a segment at `first_step` builds on, or ValueError."""
@@ -220,13 +200,10 @@ class D1Table:
         floor = self._written - self.capacity
         return ((self._flags[slots] & _HAS_STEP) != 0) & (self._oldest[slots] >= floor)
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """A minibatch: stacks (B, stack, *frame_shape) for s and s', and the step's data.
-
-        `reward` is the intrinsic reward; `done` is goal reached or terminal; `indices`
-        identify the items for `update_priorities`; `weights` are importance weights.
-        """
-        batch_size = check_batch_size(batch_size)
+    def sample(self, batch_size: int, rng: np.random.Generator) -> D1Batch:
+        """A minibatch: each frame its stacks need once, and per transition the frames of s and
+        s' (oldest first), the step's data, `indices` for `update_priorities` and importance
+        `weights`."""
         if self._valid == 0:
             raise ValueError("d1 holds no sampleable transition yet")
         slots, weights = self._sampler.draw(batch_size, rng, self._filled, self._valid,
@@ -235,18 +212,15 @@ class D1Table:
         for _ in range(self.stack):
             columns.append(self._prev[columns[-1]])
         chain = np.stack(columns[::-1], axis=1)
+        unique, rows = np.unique(chain, return_inverse=True)
+        rows = rows.reshape(chain.shape).astype(np.int32)
         flags = self._flags[slots]
-        return {
-            "s": self._frames[chain[:, :-1]],
-            "s_next": self._frames[chain[:, 1:]],
-            "action": self._action[slots],
-            "goal": self._goal[slots],
-            "reward": self._intrinsic[slots],
-            "extrinsic": self._extrinsic[slots],
-            "done": (flags & (_GOAL_REACHED | _TERMINAL)) != 0,
-            "indices": ring_counters(slots, self._written, self.capacity),
-            "weights": weights,
-        }
+        return D1Batch(
+            frames=self._frames[unique], state=rows[:, :-1], next_state=rows[:, 1:],
+            action=self._action[slots], goal=self._goal[slots],
+            intrinsic=self._intrinsic[slots], extrinsic=self._extrinsic[slots],
+            goal_reached=(flags & _GOAL_REACHED) != 0, terminal=(flags & _TERMINAL) != 0,
+            indices=ring_counters(slots, self._written, self.capacity), weights=weights)
 
     def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
         """New priorities for sampled items (prioritized only); overwritten items are skipped."""

@@ -1,19 +1,19 @@
 """D2, the meta-controller's replay memory: whole option transitions in a FIFO ring.
 
-D2 keeps its own s0 and sN stacks rather than pointing into D1's frames, because a meta
+D2 keeps its own start and end stacks rather than pointing into D1's frames, because a meta
 transition outlives the frames of D1 (the paper's D2 holds 5e4 options, D1 1e6 steps). The
-arrays are allocated zeroed, so memory pages are only touched as the ring fills. Not
-thread-safe: the server serialises access.
+arrays are allocated zeroed, so memory pages are only touched as the ring fills. It stores the
+`D2Transitions` the codec checked and answers with a `D2Batch`. Not thread-safe: the server
+serialises access.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from hdqn.common.transport.messages import D2Batch, D2Transitions
 from hdqn.replay_server.sampling import (
     SlotSampler,
-    check_array,
-    check_batch_size,
     check_state_kind,
     live_slots,
     ring_counters,
@@ -23,15 +23,18 @@ from hdqn.replay_server.sampling import (
     state_value,
 )
 
-_STATE_VERSION = 1
-_COLUMNS = ("s0", "goal", "F", "sN", "terminal", "steps")
+_STATE_VERSION = 2
+_COLUMNS = ("start_state", "goal", "extrinsic_return", "end_state", "terminal", "steps",
+            "next_goals")
 
 
 class D2Table:
-    """Meta transitions (s0, goal, F, sN, terminal, steps); the oldest is evicted first."""
+    """Meta transitions (start_state, goal, extrinsic_return, end_state, terminal, steps,
+    next_goals); the oldest is evicted first."""
 
     def __init__(self, capacity: int, stack_shape: tuple[int, ...] = (4, 84, 84),
-                 sampler: str = "uniform", alpha: float = 0.6, beta: float = 0.4) -> None:
+                 n_goals: int = 6, sampler: str = "uniform", alpha: float = 0.6,
+                 beta: float = 0.4) -> None:
         if not isinstance(capacity, int) or isinstance(capacity, bool) \
                 or not 1 <= capacity < 2**31:
             raise ValueError(f"capacity: expected a positive integer, got {capacity!r}")
@@ -40,13 +43,15 @@ class D2Table:
             raise ValueError(f"stack_shape: expected positive integers, got {stack_shape!r}")
         self.capacity = capacity
         self.stack_shape = stack_shape
+        self.n_goals = n_goals
         self._sampler = SlotSampler(capacity, sampler, alpha, beta)
-        self._s0 = np.zeros((capacity, *stack_shape), np.uint8)
-        self._sN = np.zeros((capacity, *stack_shape), np.uint8)
+        self._start_state = np.zeros((capacity, *stack_shape), np.uint8)
+        self._end_state = np.zeros((capacity, *stack_shape), np.uint8)
         self._goal = np.zeros(capacity, np.uint8)
-        self._F = np.zeros(capacity, np.float32)
+        self._extrinsic_return = np.zeros(capacity, np.float32)
         self._terminal = np.zeros(capacity, np.bool_)
         self._steps = np.zeros(capacity, np.int32)
+        self._next_goals = np.zeros((capacity, n_goals), np.bool_)
         self._written = 0
 
     def __len__(self) -> int:
@@ -60,27 +65,14 @@ class D2Table:
     def nbytes(self) -> int:
         return sum(getattr(self, f"_{name}").nbytes for name in _COLUMNS) + self._sampler.nbytes
 
-    def add(self, s0: np.ndarray, goal: np.ndarray, F: np.ndarray, sN: np.ndarray,
-            terminal: np.ndarray, steps: np.ndarray) -> int:
-        """Store N transitions and return N; ValueError stores nothing."""
-        try:
-            goal = check_array("goal", goal, "byte", (None,))
-            n = len(goal)
-            if not 1 <= n <= self.capacity:
-                raise ValueError(f"expected 1..{self.capacity} transitions, got {n}")
-            values = {
-                "s0": check_array("s0", s0, "uint8", (n, *self.stack_shape)),
-                "goal": goal,
-                "F": check_array("F", F, "float", (n,)),
-                "sN": check_array("sN", sN, "uint8", (n, *self.stack_shape)),
-                "terminal": check_array("terminal", terminal, "bool", (n,)),
-                "steps": check_array("steps", steps, "count", (n,)),
-            }
-        except ValueError as error:
-            raise ValueError(f"d2 transitions: {error}") from None
+    def add(self, transitions: D2Transitions) -> int:
+        """Store the transitions and return how many; ValueError stores nothing."""
+        n = len(transitions)
+        if n > self.capacity:
+            raise ValueError(f"d2 transitions: {n} do not fit a table of {self.capacity}")
         start = self._written % self.capacity
-        for name, column in values.items():
-            ring_put(getattr(self, f"_{name}"), start, column)
+        for name in _COLUMNS:
+            ring_put(getattr(self, f"_{name}"), start, getattr(transitions, name))
         slots = (start + np.arange(n)) % self.capacity
         self._sampler.on_write(slots, np.ones(n, np.bool_))
         self._written += n
@@ -90,17 +82,23 @@ class D2Table:
     def _is_valid(slots: np.ndarray) -> np.ndarray:
         return np.ones(len(slots), np.bool_)
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-        """A minibatch of stored transitions with `indices` and importance `weights`."""
-        batch_size = check_batch_size(batch_size)
+    def sample(self, batch_size: int, rng: np.random.Generator) -> D2Batch:
+        """A minibatch of stored transitions with `indices` and importance `weights`; its
+        frames are the start stacks, then the end stacks."""
         if self._written == 0:
             raise ValueError("d2 holds no transition yet")
         slots, weights = self._sampler.draw(batch_size, rng, len(self), len(self),
                                             self._is_valid)
-        batch = {name: getattr(self, f"_{name}")[slots] for name in _COLUMNS}
-        batch["indices"] = ring_counters(slots, self._written, self.capacity)
-        batch["weights"] = weights
-        return batch
+        stack = self.stack_shape[0]
+        per_table = np.arange(batch_size * stack, dtype=np.int32).reshape(batch_size, stack)
+        frames = np.concatenate([self._start_state[slots], self._end_state[slots]]).reshape(
+            2 * batch_size * stack, *self.stack_shape[1:])
+        return D2Batch(
+            frames=frames, start_state=per_table, end_state=per_table + batch_size * stack,
+            goal=self._goal[slots], extrinsic_return=self._extrinsic_return[slots],
+            terminal=self._terminal[slots], steps=self._steps[slots],
+            next_goals=self._next_goals[slots],
+            indices=ring_counters(slots, self._written, self.capacity), weights=weights)
 
     def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
         """New priorities for sampled items (prioritized only); overwritten items are skipped."""
@@ -114,7 +112,8 @@ class D2Table:
         filled = len(self)
         state: dict[str, np.ndarray | int | float | str] = {
             "kind": "d2", "version": _STATE_VERSION, "capacity": self.capacity,
-            "stack_shape": np.array(self.stack_shape, np.int64), "sampler": self.sampler,
+            "stack_shape": np.array(self.stack_shape, np.int64), "n_goals": self.n_goals,
+            "sampler": self.sampler,
             "alpha": self._sampler.alpha, "beta": self._sampler.beta, "written": self._written,
         }
         for name in _COLUMNS:
@@ -128,7 +127,8 @@ class D2Table:
         """The table `state_dict` described; ValueError says what does not fit."""
         check_state_kind(state, "d2", _STATE_VERSION)
         table = cls(state_value(state, "capacity", int), state_shape(state, "stack_shape"),
-                    state_value(state, "sampler", str), state_value(state, "alpha", float),
+                    state_value(state, "n_goals", int), state_value(state, "sampler", str),
+                    state_value(state, "alpha", float),
                     state_value(state, "beta", float))
         written = state_value(state, "written", int)
         if written < 0:
@@ -139,8 +139,8 @@ class D2Table:
             values = state_array(state, name, column.dtype, (filled, *column.shape[1:]))
             if name == "steps" and filled and values.min() < 1:
                 raise ValueError("state: 'steps' must be >= 1")
-            if name == "F" and not np.isfinite(values).all():
-                raise ValueError("state: 'F' must be finite")
+            if name == "extrinsic_return" and not np.isfinite(values).all():
+                raise ValueError("state: 'extrinsic_return' must be finite")
             if filled == table.capacity and values.ndim > 1 and values.flags.c_contiguous \
                     and values.flags.writeable:
                 setattr(table, f"_{name}", values)  # adopt the loaded stacks: no second copy

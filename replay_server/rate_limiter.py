@@ -2,9 +2,12 @@
 
 Reverb's `MinSize` lets nothing be sampled before a table holds enough items; its
 `SampleToInsertRatio` keeps samples near `samples_per_insert` times the inserts made after that
-minimum, give or take `error_buffer` sampled items. Reverb also blocks inserts that run too far
-ahead; here actors are never held back (an actor must keep stepping its emulator), so only
-sampling waits, and a waiting request is told why.
+minimum, give or take `error_buffer` sampled items. Here an insert is weighed in environment
+steps: a D1 transition is one step, a D2 transition (an option) is the N steps it lasted, so
+both tables allow the same samples per step of experience, as Algorithm 1 updates both networks
+at every step. The count starts when the table first reaches its minimum, so readiness brings
+no burst beyond `error_buffer`. Actors are never held back (an actor must keep stepping its
+emulator); only sampling waits, and a waiting request is told why.
 """
 
 from __future__ import annotations
@@ -13,16 +16,18 @@ import threading
 
 
 class RateLimiter:
-    """Counts inserts and samples of one table and says whether a batch may be sampled now.
+    """Counts the inserts (in env steps) and samples of one table; says whether a batch may be
+    sampled now.
 
     A batch of B may be sampled when the table holds at least `min_size` items and
-    samples + B <= samples_per_insert * (inserts - min_size) + error_buffer.
-    `samples_per_insert` 0 keeps only the minimum size. The counters are thread-safe; pass
-    `inserts` and `samples` to carry the counts of a restored table over.
+    samples + B <= samples_per_insert * (inserts - inserts_when_ready) + error_buffer, where
+    samples count from the moment the table was ready. `samples_per_insert` 0 keeps only the
+    minimum size. Pass the saved counts to carry them over a restart.
     """
 
     def __init__(self, min_size: int, samples_per_insert: float, error_buffer: float,
-                 name: str = "table", inserts: int = 0, samples: int = 0) -> None:
+                 name: str = "table", inserts: int = 0, samples: int = 0,
+                 ready_at: int | None = None) -> None:
         if not isinstance(min_size, int) or isinstance(min_size, bool) or min_size < 1:
             raise ValueError(f"min_size: expected an integer >= 1, got {min_size!r}")
         for what, value in (("samples_per_insert", samples_per_insert),
@@ -36,6 +41,7 @@ class RateLimiter:
         self.name = name
         self._inserts = int(inserts)
         self._samples = int(samples)
+        self._ready_at = ready_at
         self._lock = threading.Lock()
 
     @property
@@ -46,9 +52,17 @@ class RateLimiter:
     def samples(self) -> int:
         return self._samples
 
-    def on_insert(self, count: int) -> None:
+    @property
+    def ready_at(self) -> int | None:
+        """The insert count at which the table first held `min_size` items (None: not yet)."""
+        return self._ready_at
+
+    def on_insert(self, env_steps: int, size: int) -> None:
+        """`env_steps` of experience went in; the table now holds `size` items."""
         with self._lock:
-            self._inserts += count
+            self._inserts += env_steps
+            if self._ready_at is None and size >= self.min_size:
+                self._ready_at = self._inserts
 
     def on_sample(self, count: int) -> None:
         with self._lock:
@@ -62,14 +76,15 @@ class RateLimiter:
             return None
         with self._lock:
             inserts, samples = self._inserts, self._samples
-        if inserts < self.min_size:
-            return (f"{self.name} counted {inserts} of the {self.min_size} inserts after which "
-                    "sampling starts")
-        allowed = self.samples_per_insert * (inserts - self.min_size) + self.error_buffer
+            since = inserts - (inserts if self._ready_at is None else self._ready_at)
+        allowed = self.samples_per_insert * since + self.error_buffer
         if samples + batch_size <= allowed:
             return None
-        ratio = samples / max(1, inserts - self.min_size)
-        return (f"{self.name} sampling ahead of inserts: {samples} samples for "
-                f"{inserts - self.min_size} inserts past the minimum of {self.min_size} "
-                f"(ratio {ratio:.1f}), and a batch of {batch_size} would pass "
-                f"{self.samples_per_insert:g} per insert with buffer {self.error_buffer:g}")
+        return (f"{self.name} sampling ahead of experience: {samples} samples for {since} env "
+                f"steps since it was ready, and a batch of {batch_size} would pass "
+                f"{self.samples_per_insert:g} per step with a buffer of {self.error_buffer:g}")
+
+    def state(self) -> dict[str, int | None]:
+        with self._lock:
+            return {"inserts": self._inserts, "samples": self._samples,
+                    "ready_at": self._ready_at}

@@ -9,7 +9,7 @@ back to listing the valid slots, so a draw always succeeds in bounded time.
 
 The helpers below it are what both tables share about a ring: writing across its end, the
 write counts that serve as sample indices (so an index goes stale when its item is
-overwritten), and checking input arrays and state dicts with errors that name the field.
+overwritten), and checking the state dicts of snapshots with errors that name the field.
 """
 
 from __future__ import annotations
@@ -218,43 +218,6 @@ def live_slots(indices: np.ndarray, priorities: np.ndarray, written: int,
         raise ValueError("priorities: values must be finite and >= 0")
     live = indices >= written - capacity
     return (indices[live] % capacity).astype(np.int64), priorities[live]
-
-
-def check_array(name: str, value: object, kind: str,
-                shape: tuple[int | None, ...]) -> np.ndarray:
-    """`value` as an array of `kind` ("uint8", "byte", "float", "bool", "count"), or ValueError.
-
-    "uint8" demands the dtype (frames are big: no silent copy); "byte" takes any integers in
-    0..255, "count" integers in 1..2**31-1, "float" finite numbers; each returns the stored dtype.
-    """
-    if not isinstance(value, np.ndarray):
-        raise ValueError(f"{name}: expected a numpy array, got {type(value).__name__}")
-    if len(value.shape) != len(shape) or any(
-            want is not None and got != want for got, want in zip(value.shape, shape, strict=True)):
-        wanted = "(" + ", ".join("n" if want is None else str(want) for want in shape) + ")"
-        raise ValueError(f"{name}: expected shape {wanted}, got {value.shape}")
-    dtype = value.dtype
-    if (kind == "uint8" and dtype == np.uint8) or (kind == "bool" and dtype == np.bool_):
-        return value
-    if kind in ("byte", "count") and dtype.kind in "iu":
-        lo, hi, stored = (0, 255, np.uint8) if kind == "byte" else (1, 2**31 - 1, np.int32)
-        if value.size and (value.min() < lo or value.max() > hi):
-            raise ValueError(f"{name}: values must lie in {lo}..{hi}")
-        return value.astype(stored)
-    if kind == "float" and dtype.kind in "fiu":
-        if value.size and not np.isfinite(value).all():
-            raise ValueError(f"{name}: values must be finite")
-        return value.astype(np.float32)
-    wanted = {"uint8": "uint8", "bool": "bool", "byte": "integers", "count": "integers",
-              "float": "numbers"}[kind]
-    raise ValueError(f"{name}: expected {wanted}, got dtype {dtype}")
-
-
-def check_batch_size(batch_size: object) -> int:
-    if not isinstance(batch_size, (int, np.integer)) or isinstance(batch_size, bool) \
-            or batch_size < 1:
-        raise ValueError(f"batch_size: expected a positive integer, got {batch_size!r}")
-    return int(batch_size)
 
 
 def check_state_kind(state: dict, kind: str, version: int) -> None:

@@ -2,26 +2,25 @@
 
 A snapshot is one uncompressed .npz: every array of every table's state dict, plus a JSON
 manifest (scalars, which arrays belong to which table, and the caller's `extra`). It is written
-to a temporary file in the same directory, fsynced, then renamed over the old one, so a crash
-leaves either the old snapshot or the new one, never a torn file. Zip's CRC-32 of every member
-catches corruption on reading.
+with `atomic_write`, so a crash leaves either the old snapshot or the new one, never a torn
+file. Zip's CRC-32 of every member catches corruption on reading.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from hdqn.common.runtime import atomic_write
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
 
 FORMAT = "hdqn-replay-snapshot"
-VERSION = 1
+VERSION = 2
 _MANIFEST = "manifest"
 _TABLE_KINDS: dict[str, type[D1Table] | type[D2Table]] = {"d1": D1Table, "d2": D2Table}
 
@@ -49,20 +48,8 @@ def save_snapshot(path: Path, tables: dict[str, D1Table | D2Table], extra: dict)
     except (TypeError, ValueError) as error:
         raise ValueError(f"snapshot: extra must be plain JSON data: {error}") from None
     arrays[_MANIFEST] = np.frombuffer(text.encode(), np.uint8)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(temporary, "wb") as handle:
-            np.savez(handle, **arrays)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
-    directory = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(directory)
-    finally:
-        os.close(directory)
+    with atomic_write(path) as handle:
+        np.savez(handle, **arrays)
 
 
 def load_snapshot(path: Path) -> tuple[dict[str, D1Table | D2Table], dict]:

@@ -15,9 +15,13 @@ from importlib import resources
 import cv2
 
 from hdqn.common.config import MontezumaConfig
-from hdqn.common.detector import box_centre, load_templates, template_specs
-from hdqn.common.goals import room1_entities
-from hdqn.common.montezuma import make_atari
+from hdqn.common.domains.montezuma.detector import (
+    box_centre,
+    load_templates,
+    room1_entities,
+    template_specs,
+)
+from hdqn.common.domains.montezuma.env import make_atari
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -30,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
         screen = atari.ale.getScreenRGB()
     finally:
         atari.close()
-    assets = resources.files("hdqn.common").joinpath("assets")
+    assets = resources.files("hdqn.common.domains.montezuma").joinpath("assets")
     for spec in template_specs().values():
         top, left, bottom, right = spec["cut_from"]
         bgr = cv2.cvtColor(screen[top:bottom, left:right], cv2.COLOR_RGB2BGR)

@@ -17,32 +17,39 @@ import pytest
 import torch
 
 from hdqn.actors.experience import ExperienceWriter
-from hdqn.actors.policy import NetworkQ, montezuma_loop
-from hdqn.common import wire
+from hdqn.actors.policy import NetworkQ, make_loop
+from hdqn.common.algo.exploration import AnnealedGoalEpsilon
+from hdqn.common.algo.loop import (
+    ControllerTransition,
+    EpisodeSummary,
+    HierarchicalLoop,
+    MetaTransition,
+)
 from hdqn.common.config import Config
-from hdqn.common.critic import InternalCritic
-from hdqn.common.detector import (
+from hdqn.common.domains import make_domain
+from hdqn.common.domains.montezuma import MontezumaDomain
+from hdqn.common.domains.montezuma.detector import (
     AGENT_FACE_RGB,
     PLAY_ROWS,
     SKULL_RGB,
     DetectionError,
     Palette,
 )
-from hdqn.common.goals import GoalMasks, GoalSet, goal_set
-from hdqn.common.hierarchy import (
-    AnnealedGoalEpsilon,
-    ControllerTransition,
-    EpisodeSummary,
-    HierarchicalLoop,
-    MetaTransition,
-)
-from hdqn.common.montezuma import (
+from hdqn.common.domains.montezuma.env import (
     N_ACTIONS,
     FramePreprocessor,
     make_montezuma_env,
     preprocess,
 )
-from hdqn.common.networks import ControllerInference, ControllerQ, MetaQ, load_arrays, to_arrays
+from hdqn.common.model.networks import (
+    ControllerInference,
+    check_arrays,
+    load_arrays,
+    to_arrays,
+)
+from hdqn.common.transport import codec
+from hdqn.common.transport.messages import D1Segment, D2Transitions, Sender
+from tests.conftest import LIMITS
 from tests.test_montezuma import DOOR_ROUTE, expand
 
 # float32 convolutions summed in another order: differences of a few ulps of the values.
@@ -57,9 +64,32 @@ def _one_torch_thread():
     torch.set_num_threads(threads)
 
 
+DOMAIN: MontezumaDomain = make_domain(Config())
+
+
+def ControllerQ():
+    return DOMAIN.controller_network()
+
+
+def MetaQ():
+    return DOMAIN.state_network(DOMAIN.n_goals)
+
+
+class Masks:
+    """The domain's goal masks, by goal id."""
+
+    all = DOMAIN.static_goal_masks()
+
+    def __len__(self) -> int:
+        return len(self.all)
+
+    def masks(self, goal_ids: np.ndarray) -> np.ndarray:
+        return self.all[goal_ids]
+
+
 @pytest.fixture(scope="module")
-def goals() -> GoalSet:
-    return goal_set(Config().montezuma)
+def goals() -> Masks:
+    return Masks()
 
 
 def _frames(batch: int, seed: int = 0) -> torch.Tensor:
@@ -67,7 +97,7 @@ def _frames(batch: int, seed: int = 0) -> torch.Tensor:
     return torch.randint(0, 256, (batch, 4, 84, 84), dtype=torch.uint8, generator=generator)
 
 
-def _plain(controller: ControllerQ, masks: GoalMasks, frames: torch.Tensor,
+def _plain(controller, masks: Masks, frames: torch.Tensor,
            goal_ids: torch.Tensor) -> torch.Tensor:
     with torch.inference_mode():
         return controller(frames, torch.from_numpy(masks.masks(goal_ids.numpy())))
@@ -80,9 +110,9 @@ def _fast(inference: ControllerInference, frames: torch.Tensor,
 
 
 @pytest.mark.parametrize("batch", [1, 8, 13])
-def test_q_values_match_the_controller_for_every_goal(goals: GoalSet, batch: int) -> None:
+def test_q_values_match_the_controller_for_every_goal(goals: Masks, batch: int) -> None:
     torch.manual_seed(batch)
-    controller, masks = ControllerQ().eval(), GoalMasks(goals)
+    controller, masks = ControllerQ().eval(), goals
     inference = ControllerInference(controller, masks.all)
     frames = _frames(batch, seed=batch)
     goal_ids = torch.arange(batch, dtype=torch.int64) % len(goals)
@@ -92,8 +122,8 @@ def test_q_values_match_the_controller_for_every_goal(goals: GoalSet, batch: int
     assert torch.equal(fast.argmax(dim=1), plain.argmax(dim=1))
 
 
-def test_q_values_follow_every_parameter_load_and_optimiser_step(goals: GoalSet) -> None:
-    masks = GoalMasks(goals)
+def test_q_values_follow_every_parameter_load_and_optimiser_step(goals: Masks) -> None:
+    masks = goals
     torch.manual_seed(0)
     controller = ControllerQ()
     inference = ControllerInference(controller, masks.all)
@@ -101,7 +131,9 @@ def test_q_values_follow_every_parameter_load_and_optimiser_step(goals: GoalSet)
     before = _fast(inference, frames, goal_ids)
 
     torch.manual_seed(1)
-    load_arrays(controller, to_arrays(ControllerQ()))  # as the actor applies a broadcast
+    arrays = to_arrays(ControllerQ())
+    check_arrays(controller, arrays)  # as the actor applies a broadcast
+    load_arrays(controller, arrays)
     loaded = _fast(inference, frames, goal_ids)
     assert not torch.allclose(loaded, before)
     torch.testing.assert_close(loaded, _plain(controller, masks, frames, goal_ids), rtol=0,
@@ -117,8 +149,8 @@ def test_q_values_follow_every_parameter_load_and_optimiser_step(goals: GoalSet)
 
 
 @pytest.mark.parametrize("name", [name for name, _ in ControllerQ().named_parameters()])
-def test_q_values_follow_a_change_of_any_single_parameter(goals: GoalSet, name: str) -> None:
-    masks = GoalMasks(goals)
+def test_q_values_follow_a_change_of_any_single_parameter(goals: Masks, name: str) -> None:
+    masks = goals
     torch.manual_seed(3)
     controller = ControllerQ()
     inference = ControllerInference(controller, masks.all)
@@ -132,8 +164,8 @@ def test_q_values_follow_a_change_of_any_single_parameter(goals: GoalSet, name: 
                                atol=ATOL)
 
 
-def test_the_controller_loads_and_trains_exactly_as_without_it(goals: GoalSet) -> None:
-    masks = GoalMasks(goals)
+def test_the_controller_loads_and_trains_exactly_as_without_it(goals: Masks) -> None:
+    masks = goals
     frames, goal_ids = _frames(6, seed=3), torch.tensor([0, 1, 2, 3, 4, 5])
     mask_batch = torch.from_numpy(masks.masks(goal_ids.numpy()))
     states = []
@@ -155,8 +187,8 @@ def test_the_controller_loads_and_trains_exactly_as_without_it(goals: GoalSet) -
 
 
 def test_it_answers_inside_and_outside_inference_mode_and_for_growing_batches(
-        goals: GoalSet) -> None:
-    controller, masks = ControllerQ().eval(), GoalMasks(goals)
+        goals: Masks) -> None:
+    controller, masks = ControllerQ().eval(), goals
     inference = ControllerInference(controller, masks.all)
     for batch, inference_mode in ((2, True), (2, False), (5, False), (3, True), (9, True)):
         frames, goal_ids = _frames(batch, seed=batch), torch.arange(batch) % len(goals)
@@ -166,33 +198,10 @@ def test_it_answers_inside_and_outside_inference_mode_and_for_growing_batches(
                                    atol=ATOL)
 
 
-@pytest.mark.parametrize("goal_ids, fragment", [
-    (torch.tensor([0, 1], dtype=torch.int32), "int64"),
-    (torch.tensor([0]), r"\(2,\)"),
-    (torch.tensor([0, 6]), r"\[0, 6\)"),
-    (torch.tensor([-1, 0]), r"\[0, 6\)"),
-])
-def test_bad_goals_are_refused_with_a_clear_message(goals: GoalSet, goal_ids: torch.Tensor,
-                                                     fragment: str) -> None:
-    inference = ControllerInference(ControllerQ(), GoalMasks(goals).all)
-    with pytest.raises(ValueError, match=fragment):
-        inference(_frames(2), goal_ids)
-
-
-def test_bad_frames_and_masks_are_refused(goals: GoalSet) -> None:
-    inference = ControllerInference(ControllerQ(), GoalMasks(goals).all)
-    with pytest.raises(ValueError, match="frames"):
-        inference(_frames(2).float(), torch.tensor([0, 1]))
-    with pytest.raises(ValueError, match="goal masks"):
-        ControllerInference(ControllerQ(), np.full((6, 84, 84), 2, np.uint8))
-    with pytest.raises(ValueError, match="goal masks"):
-        ControllerInference(ControllerQ(), np.zeros((6, 42, 42), np.uint8))
-
-
 class _PlainNetworkQ:
     """The loop's Q-functions through the networks' own forward, as a reference."""
 
-    def __init__(self, controller: ControllerQ, meta: MetaQ, masks: GoalMasks) -> None:
+    def __init__(self, controller, meta, masks: Masks) -> None:
         self.controller, self.meta, self.masks = controller, meta, masks
 
     @torch.inference_mode()
@@ -210,7 +219,7 @@ class _Recorder:
         self.steps: list[tuple] = []
 
     def controller_transition(self, t: ControllerTransition) -> None:
-        self.steps.append((t.env_index, t.step, t.goal, t.action, t.reward, t.extrinsic,
+        self.steps.append((t.env_index, t.step, t.goal, t.action, t.intrinsic, t.extrinsic,
                            t.goal_reached, t.terminal, t.next_state.tobytes()))
 
     def meta_transition(self, t: MetaTransition) -> None:
@@ -221,19 +230,18 @@ class _Recorder:
 
 
 @pytest.mark.slow
-def test_the_actor_plays_the_same_game_with_the_fast_path(goals: GoalSet) -> None:
-    cfg = Config().montezuma
-    masks = GoalMasks(goals)
+def test_the_actor_plays_the_same_game_with_the_fast_path(goals: Masks) -> None:
     torch.manual_seed(11)
-    controller, meta = ControllerQ().eval(), MetaQ(len(goals)).eval()
+    controller, meta = ControllerQ().eval(), MetaQ().eval()
     with torch.no_grad():  # a controller whose greedy action depends on the goal
         controller.torso[0].weight[:, -1] *= 100
     records = []
-    for q_type in (_PlainNetworkQ, NetworkQ):
-        envs = [make_montezuma_env(cfg) for _ in range(2)]
+    for q in (_PlainNetworkQ(controller, meta, goals),
+              NetworkQ(DOMAIN, {"controller": controller, "meta": meta})):
+        envs = [DOMAIN.make_env() for _ in range(2)]
         recorder = _Recorder()
-        loop = HierarchicalLoop(envs, [InternalCritic(goals, cfg) for _ in envs],
-                                q_type(controller, meta, masks), len(goals), N_ACTIONS,
+        loop = HierarchicalLoop(envs, [DOMAIN.make_critic() for _ in envs],
+                                q, DOMAIN.n_goals, N_ACTIONS,
                                 epsilon2=lambda _step: 0.5,
                                 epsilon1=AnnealedGoalEpsilon(lambda _step: 0.3), sink=recorder,
                                 rng=np.random.default_rng(5), seed=5)
@@ -315,25 +323,26 @@ class _Tee:
 
 
 @pytest.mark.slow
-def test_the_writer_sends_each_frame_once_as_the_loop_saw_it(goals: GoalSet) -> None:
+def test_the_writer_sends_each_frame_once_as_the_loop_saw_it(goals: Masks) -> None:
     config = Config()
     config.montezuma.max_episode_steps = 70  # several episodes, segments cut by episode ends
     sent: list[tuple[str, bytes]] = []
-    writer = ExperienceWriter(wire.Sender("t", "actor", "a0"), wire.WireLimits(), 2, 30,
+    writer = ExperienceWriter(Sender("t", "actor", "a0"), 2, 30,
                               lambda table, payload: sent.append((table, payload)))
     tee = _Tee(writer)
     torch.manual_seed(0)
-    loop = montezuma_loop(config, goals, ControllerQ().eval(), MetaQ(len(goals)).eval(), tee,
-                          lambda _step: 1.0, seed=3, n_envs=2,
-                          epsilon1=AnnealedGoalEpsilon(lambda _step: 1.0))
+    loop = make_loop(config, make_domain(config), {"controller": ControllerQ().eval(),
+                                                   "meta": MetaQ().eval()}, tee,
+                     lambda _step: 1.0, seed=3, n_envs=2,
+                     epsilon1=AnnealedGoalEpsilon(lambda _step: 1.0))
     try:
         loop.run(max_steps=400)
     finally:
         for env in loop.envs:
             env.close()
     writer.flush()
-    segments = [wire.decode_d1_segment(p) for table, p in sent if table == "d1"]
-    batches = [wire.decode_d2_transitions(p) for table, p in sent if table == "d2"]
+    segments = [codec.decode(p, LIMITS, D1Segment) for table, p in sent if table == "d1"]
+    batches = [codec.decode(p, LIMITS, D2Transitions) for table, p in sent if table == "d2"]
     assert all(s.n_steps <= 30 for s in segments) and len(segments) > 10
     # Per environment and episode, the frames sent are the newest frame of each state seen.
     expected: dict[tuple[int, int], list[np.ndarray]] = {}
@@ -350,10 +359,12 @@ def test_the_writer_sends_each_frame_once_as_the_loop_saw_it(goals: GoalSet) -> 
     assert sorted(received) == sorted(writer.episode_base + episode for _, episode in expected)
     for (_, episode), want in expected.items():
         assert np.array_equal(np.stack(received[writer.episode_base + episode]), np.stack(want))
-    s0 = np.concatenate([b.s0 for b in batches])
-    assert np.array_equal(s0, np.stack([o.start_state for o in tee.options]))
-    assert np.array_equal(np.concatenate([b.sN for b in batches]),
+    start = np.concatenate([b.start_state for b in batches])
+    assert np.array_equal(start, np.stack([o.start_state for o in tee.options]))
+    assert np.array_equal(np.concatenate([b.end_state for b in batches]),
                           np.stack([o.end_state for o in tee.options]))
+    assert np.array_equal(np.concatenate([b.next_goals for b in batches]),
+                          np.stack([o.next_goals for o in tee.options]))
 
 
 def _centroid(rgb: np.ndarray, colour: tuple[int, int, int]) -> tuple[float, float] | None:

@@ -11,48 +11,43 @@ import pytest
 import torch
 
 from hdqn.common.config import LearnerConfig, load_config, to_dict
-from hdqn.learner.checkpoint import (
+from hdqn.common.domains import make_domain
+from hdqn.common.model.checkpoint import (
     SCHEMA_VERSION,
     CheckpointError,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
+from hdqn.common.transport.messages import stacks
 from hdqn.learner.dqn import ControllerLearner, MetaLearner
+from tests.conftest import d1_batch, d2_batch
 
 CPU = torch.device("cpu")
 GOALS = ["left door", "right door", "middle ladder", "bottom-left ladder",
          "bottom-right ladder", "key"]
-CONFIG = LearnerConfig(target_update_every=2)
+CONFIG = LearnerConfig(target_update="soft", target_tau=0.5)
+DOMAIN = make_domain(load_config())
+ROPE_DOMAIN = make_domain(load_config(None, ["montezuma.include_rope=true"]))
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _batches(seed: int = 0) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+def _batches(seed: int = 0):
     rng = np.random.default_rng(seed)
-    frames = [rng.integers(0, 256, (4, 4, 84, 84), dtype=np.uint8) for _ in range(2)]
-    mask = np.zeros((4, 84, 84), dtype=np.uint8)
-    mask[:, 10:20, 30:40] = 1
-    controller = {"s": frames[0], "s_next": frames[1], "mask": mask,
-                  "action": rng.integers(0, 18, 4), "reward": rng.random(4),
-                  "done": rng.random(4) < 0.5}
-    meta = {"s0": frames[0], "sN": frames[1], "goal": rng.integers(0, 6, 4),
-            "F": rng.random(4) * 100, "terminal": rng.random(4) < 0.5,
-            "steps": rng.integers(1, 20, 4)}
-    return controller, meta
+    return d1_batch(rng, 4), d2_batch(rng, 4)
 
 
-def _learners(seed: int, n_goals: int = 6) -> tuple[ControllerLearner, MetaLearner]:
+def _learners(seed: int, domain=DOMAIN) -> tuple[ControllerLearner, MetaLearner]:
     torch.manual_seed(seed)
-    return (ControllerLearner(CONFIG, n_goals=n_goals, device=CPU),
-            MetaLearner(CONFIG, n_goals=n_goals, device=CPU))
+    return ControllerLearner(CONFIG, domain, CPU), MetaLearner(CONFIG, domain, CPU)
 
 
 def _trained() -> tuple[ControllerLearner, MetaLearner]:
     controller, meta = _learners(seed=0)
     controller_batch, meta_batch = _batches()
-    for _ in range(3):  # odd, so the targets lag one update behind the online networks
+    for _ in range(3):  # the soft targets lag behind the online networks
         controller.update(controller_batch)
         meta.update(meta_batch)
     return controller, meta
@@ -60,11 +55,12 @@ def _trained() -> tuple[ControllerLearner, MetaLearner]:
 
 def _save(directory, controller, meta, keep: int = 3, version: int = 7, **extra):
     arguments = {"counters": {"env_steps": 1234, "param_version": version},
-                 "schedule": {"phase": 2, "epsilon2": 0.55},
+                 "schedule": {"phase": 2, "epsilon": 0.55},
                  "config": to_dict(load_config(profile="test")), "goal_names": GOALS,
                  **extra}
-    return save_checkpoint(directory, controller=controller.state_dict(),
-                           meta=meta.state_dict(), keep=keep, **arguments)
+    return save_checkpoint(directory, networks={"controller": controller.state_dict(),
+                                                "meta": meta.state_dict()},
+                           keep=keep, **arguments)
 
 
 def _params(module: torch.nn.Module) -> list[torch.Tensor]:
@@ -76,17 +72,17 @@ def test_a_resumed_learner_has_the_same_networks_counters_and_next_update(tmp_pa
     path = _save(tmp_path, controller, meta)
     state = load_checkpoint(path, goal_names=GOALS)
     restored_controller, restored_meta = _learners(seed=1)
-    restored_controller.load_state_dict(state["controller"])
-    restored_meta.load_state_dict(state["meta"])
+    restored_controller.load_state_dict(state["networks"]["controller"])
+    restored_meta.load_state_dict(state["networks"]["meta"])
 
     assert (restored_controller.updates, restored_meta.updates) == (3, 3)
     assert state["counters"] == {"env_steps": 1234, "param_version": 7}
-    assert state["schedule"] == {"phase": 2, "epsilon2": 0.55}
+    assert state["schedule"] == {"phase": 2, "epsilon": 0.55}
     assert state["config"] == to_dict(load_config(profile="test"))
     assert state["goal_names"] == GOALS
     controller_batch, meta_batch = _batches(seed=5)
-    frames, mask = torch.from_numpy(controller_batch["s"]), torch.from_numpy(
-        controller_batch["mask"])
+    frames = torch.from_numpy(stacks(controller_batch.frames, controller_batch.state))
+    mask = DOMAIN.goal_masks(frames, torch.from_numpy(controller_batch.goal.astype(np.int64)))
     for original, restored in ((controller, restored_controller), (meta, restored_meta)):
         for network in ("online", "target"):
             inputs = (frames, mask) if original is controller else (frames,)
@@ -107,7 +103,7 @@ def test_only_the_newest_checkpoints_are_kept_and_the_latest_is_found(tmp_path):
     controller, meta = _learners(seed=0)
     assert latest_checkpoint(tmp_path / "missing") is None
     assert latest_checkpoint(tmp_path) is None
-    (tmp_path / ".checkpoint-00000009.pt.tmp").write_bytes(b"a save that crashed")
+    (tmp_path / ".checkpoint-00000009.pt.1234.partial").write_bytes(b"a save that crashed")
     paths = [_save(tmp_path, controller, meta, keep=2, version=v) for v in range(3)]
     assert sorted(p.name for p in tmp_path.iterdir()) == [p.name for p in paths[1:]]
     assert latest_checkpoint(tmp_path) == paths[-1]
@@ -174,25 +170,25 @@ def test_a_checkpoint_of_another_goal_set_is_refused(tmp_path):
 def test_a_learner_of_another_shape_refuses_the_state_and_stays_as_it_was(tmp_path):
     controller, meta = _learners(seed=0)
     state = load_checkpoint(_save(tmp_path, controller, meta))
-    _, seven_goals = _learners(seed=1, n_goals=7)
+    _, seven_goals = _learners(seed=1, domain=ROPE_DOMAIN)
     before = _params(seven_goals.online)
     with pytest.raises(ValueError, match=re.escape("head.weight")):
-        seven_goals.load_state_dict(state["meta"])
+        seven_goals.load_state_dict(state["networks"]["meta"])
     assert seven_goals.updates == 0
     assert all(torch.equal(a, b) for a, b in zip(before, _params(seven_goals.online),
                                                  strict=True))
-    adam = MetaLearner(LearnerConfig(optimizer="adam"), n_goals=6, device=CPU)
+    adam = MetaLearner(LearnerConfig(optimizer="adam"), DOMAIN, CPU)
     with pytest.raises(ValueError, match="optimiser 'rmsprop'"):
-        adam.load_state_dict(state["meta"])
+        adam.load_state_dict(state["networks"]["meta"])
 
 
 def test_numpy_numbers_in_the_schedule_are_stored_as_plain_numbers(tmp_path):
     controller, meta = _learners(seed=0)
     path = _save(tmp_path, controller, meta,
-                 schedule={"phase": np.int64(1), "epsilon2": np.float32(0.5)})
+                 schedule={"phase": np.int64(1), "epsilon": np.float32(0.5)})
     schedule = load_checkpoint(path)["schedule"]
-    assert schedule == {"phase": 1, "epsilon2": 0.5}
-    assert type(schedule["phase"]) is int and type(schedule["epsilon2"]) is float
+    assert schedule == {"phase": 1, "epsilon": 0.5}
+    assert type(schedule["phase"]) is int and type(schedule["epsilon"]) is float
 
 
 @pytest.mark.parametrize("extra, fragment", [

@@ -24,11 +24,15 @@ import pytest
 import yaml
 
 from hdqn.common.cli import SUBCOMMANDS, config_from_args
+from hdqn.common.commands.train import GRACE_S, STOP_ORDER
 from hdqn.common.config import load_config, to_dict
-from hdqn.common.health import host_actor_prefix
-from hdqn.common.launcher import GRACE_S, STOP_ORDER
-from hdqn.common.status_cmd import collect_status
-from hdqn.common.zenoh_util import ZenohSettings, check_key_chunk, open_session, zenoh_settings
+from hdqn.common.transport.keys import Keys, check_key_chunk, host_actor_prefix
+from hdqn.common.transport.session import (
+    ZenohSettings,
+    collect_status,
+    open_session,
+    zenoh_settings,
+)
 from tests.conftest import free_port, hdqn_command, wait_until
 from tests.test_faults import launcher_commands
 
@@ -244,7 +248,7 @@ def test_compose_services_started_as_local_processes_form_a_working_run(tmp_path
     settings = ZenohSettings(run=run, connect=(endpoint,), connect_timeout_s=30)
     with open_session(settings) as session:
         def working() -> dict | None:
-            status = collect_status(session, run, timeout_s=1.0)
+            status = collect_status(session, Keys(run), timeout_s=1.0)
             learner, replay = status.get("learner/0", {}), status.get("replay/0", {})
             actors = replay.get("actors", {})
             ok = (learner.get("controller_updates", 0) > 0 and learner.get("meta_updates", 0) > 0

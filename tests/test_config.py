@@ -15,7 +15,7 @@ def test_defaults_are_the_papers_values():
     assert cfg.learner.gamma == 0.99 and cfg.learner.batch_size == 32
     assert cfg.montezuma.frameskip == 4 and cfg.montezuma.goal_radius_px == 9.0
     assert cfg.exploration.epsilon_start == 1.0 and cfg.exploration.epsilon_end == 0.1
-    assert cfg.learner.target_update_every == 10_000
+    assert cfg.learner.target_update == "soft" and cfg.learner.target_tau == 0.001
     assert cfg.mdp.anneal_steps == 50_000
 
 

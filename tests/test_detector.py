@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 
 from hdqn.common.config import MontezumaConfig
-from hdqn.common.detector import (
+from hdqn.common.domains.montezuma.detector import (
     PLAY_ROWS,
     SKULL_RGB,
     DetectionError,
     box_centre,
     load_templates,
+    room1_entities,
 )
-from hdqn.common.goals import room1_entities
-from hdqn.common.montezuma import make_montezuma_env
+from hdqn.common.domains.montezuma.env import make_montezuma_env
 
 # RAM ground truth (tests only): byte 3 room, 42/43 player x/y.
 RAM_ROOM, RAM_X, RAM_Y = 3, 42, 43
@@ -131,7 +131,8 @@ def test_boxes_enclose_the_entity_pixels(first_screen: np.ndarray) -> None:
 
 
 def test_shipped_templates_are_cut_from_the_first_frame(first_screen: np.ndarray) -> None:
-    with resources.files("hdqn.common").joinpath("assets", "templates.json").open() as handle:
+    assets = resources.files("hdqn.common.domains.montezuma").joinpath("assets")
+    with assets.joinpath("templates.json").open() as handle:
         index = json.load(handle)
     templates = load_templates()
     assert set(templates) == set(index["templates"]) == {"door", "ladder", "key", "rope"}

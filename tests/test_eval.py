@@ -10,34 +10,34 @@ import numpy as np
 import pytest
 import torch
 
-from hdqn.actors.evaluate import STRIP_HEIGHT
+from hdqn.actors.evaluate import GIF_MAX_FRAMES
 from hdqn.common.cli import main
 from hdqn.common.config import load_config, to_dict
-from hdqn.common.goals import goal_set
-from hdqn.learner.checkpoint import save_checkpoint
-from hdqn.learner.dqn import ControllerLearner, MetaLearner
+from hdqn.common.domains import make_domain
+from hdqn.common.model.checkpoint import save_checkpoint
+from hdqn.learner.dqn import make_learners
 from tests.conftest import hdqn_command
 
-SCALE = 3
+SCALE = 3  # the default: Montezuma's 160-pixel screen about 480 pixels wide
+STRIP = 14  # screen pixels of text below the play
 SHORT = ("--set", "montezuma.max_episode_steps=200")
+DOMAIN = make_domain(load_config(profile="test"))
+BOXES = np.array(DOMAIN.goals.entity_boxes)
 
 
-def _checkpoint(directory, goal_names=None, **config_changes):
-    config = to_dict(load_config(profile="test"))
+def _checkpoint(directory, goal_names=None, agent="hdqn", **config_changes):
+    config = to_dict(load_config(None, [f"run.agent={agent}"], profile="test"))
     for key, value in config_changes.items():
         section, name = key.split("__")
         config[section][name] = value
-    goals = goal_set(load_config(profile="test").montezuma)
     torch.manual_seed(0)
-    cpu = torch.device("cpu")
-    learner_config = load_config(profile="test").learner
-    controller = ControllerLearner(learner_config, n_goals=len(goals), device=cpu)
-    meta = MetaLearner(learner_config, n_goals=len(goals), device=cpu)
-    return save_checkpoint(directory, controller=controller.state_dict(),
-                           meta=meta.state_dict(),
+    learners = make_learners(agent, load_config(profile="test").learner, DOMAIN,
+                             torch.device("cpu"))
+    return save_checkpoint(directory, networks={name: learner.state_dict()
+                                                for name, learner in learners.items()},
                            counters={"env_steps": 1000, "param_version": 3},
-                           schedule={"phase": 1, "epsilon2": 1.0}, config=config,
-                           goal_names=goal_names or goals.names)
+                           schedule={"phase": 1, "epsilon": 1.0}, config=config,
+                           goal_names=goal_names or DOMAIN.goal_names)
 
 
 @pytest.fixture(scope="module")
@@ -88,14 +88,13 @@ def test_eval_plays_and_its_video_shows_the_chosen_goals_boxes(checkpoint, tmp_p
     steps = sum(int(row[1]) for row in episodes)
     assert all(1 <= int(row[1]) <= 200 for row in episodes)
 
-    goals = goal_set(load_config(profile="test").montezuma)
     frames = iio.imread(video, index=None)
-    assert frames.shape == (steps, (210 + STRIP_HEIGHT) * SCALE, 160 * SCALE, 3)
-    drawn_per_frame = [_boxes_drawn(frame, goals.boxes) for frame in frames]
+    assert frames.shape == (steps, (210 + STRIP) * SCALE, 160 * SCALE, 3)
+    drawn_per_frame = [_boxes_drawn(frame, BOXES) for frame in frames]
     assert all(len(drawn) == 1 for drawn in drawn_per_frame)  # one red goal box on each frame
-    chosen = {name for name, (times, _) in _goal_rows(result.stdout, goals.names).items()
+    chosen = {name for name, (times, _) in _goal_rows(result.stdout, DOMAIN.goal_names).items()
               if times}
-    assert {goals.names[d[0]] for d in drawn_per_frame} == chosen
+    assert {DOMAIN.goal_names[d[0]] for d in drawn_per_frame} == chosen
     strip = frames[:, 210 * SCALE:]
     assert (strip.max(axis=(1, 2, 3)) > 200).all()  # the goal's name and the score
 
@@ -106,16 +105,25 @@ def test_eval_plays_and_its_video_shows_the_chosen_goals_boxes(checkpoint, tmp_p
 
 
 @pytest.mark.slow
-def test_eval_writes_a_gif_too(checkpoint, tmp_path):
+def test_a_gif_keeps_every_nth_frame_and_max_steps_ends_a_stalled_episode(checkpoint, tmp_path):
     video = tmp_path / "play.gif"
-    result = _eval(str(checkpoint.parent), "--episodes", "1", "--epsilon", "0", *SHORT,
-                   "--video", str(video))
+    result = _eval(str(checkpoint.parent), "--episodes", "2", "--epsilon", "0",
+                   "--max-steps", "60", "--video", str(video))
     assert result.returncode == 0, result.stderr
-    steps = int(_episode_rows(result.stdout)[0][1])
+    steps = [int(row[1]) for row in _episode_rows(result.stdout)]
+    assert len(steps) == 2 and max(steps) <= 60  # greedy at v0 stalls: --max-steps ends it
     frames = iio.imread(video, index=None)[..., :3]
-    goals = goal_set(load_config(profile="test").montezuma)
-    assert len(frames) == steps
-    assert all(len(_boxes_drawn(frame, goals.boxes)) == 1 for frame in frames)
+    assert len(frames) == -(-sum(steps) // 4) <= GIF_MAX_FRAMES  # every 4th (the default)
+    assert all(len(_boxes_drawn(frame, BOXES)) == 1 for frame in frames)
+    assert "every 4th frame" in result.stdout
+
+
+def test_a_flat_dqn_checkpoint_plays_without_goals(tmp_path):
+    flat = _checkpoint(tmp_path / "flat", agent="dqn")
+    result = _eval(str(flat), "--episodes", "1", "--max-steps", "30")
+    assert result.returncode == 0, result.stderr
+    assert "dqn on montezuma" in result.stdout
+    assert len(_episode_rows(result.stdout)) == 1
 
 
 def _refusal(capsys, *args: str) -> str:
@@ -166,4 +174,5 @@ def test_bad_options_are_refused_before_playing(checkpoint, capsys):
     assert "must end in .mp4 or .gif" in _refusal(capsys, str(checkpoint), "--video", "a.avi")
     assert "--epsilon" in _refusal(capsys, str(checkpoint), "--epsilon", "1.5")
     assert "--episodes" in _refusal(capsys, str(checkpoint), "--episodes", "0")
+    assert "--max-steps" in _refusal(capsys, str(checkpoint), "--max-steps", "0")
     assert "unknown config key" in _refusal(capsys, str(checkpoint), "--set", "replay.nope=1")

@@ -19,14 +19,13 @@ from pathlib import Path
 
 import pytest
 
-from hdqn.actors.actor import OUTBOX_LIMIT
-from hdqn.common import launcher
+from hdqn.actors.outbox import OUTBOX_LIMIT
 from hdqn.common.cli import config_from_args
+from hdqn.common.commands import train as launcher
 from hdqn.common.config import load_config
-from hdqn.common.health import host_actor_prefix
-from hdqn.common.status_cmd import collect_status
-from hdqn.common.zenoh_util import ZenohSettings, open_session
-from hdqn.learner.checkpoint import latest_checkpoint, load_checkpoint
+from hdqn.common.model.checkpoint import latest_checkpoint, load_checkpoint
+from hdqn.common.transport.keys import Keys, host_actor_prefix
+from hdqn.common.transport.session import ZenohSettings, collect_status, open_session
 from tests.conftest import Processes, free_port, hdqn_command, wait_until
 
 pytestmark = pytest.mark.slow
@@ -91,7 +90,7 @@ class LiveRun:
                           f"{pattern!r} in the log of {role}/{ident}", every_s=0.5)
 
     def status(self) -> dict[str, dict]:
-        return collect_status(self.session, RUN, timeout_s=1.0)
+        return collect_status(self.session, Keys(RUN), timeout_s=1.0)
 
     def wait_status(self, what: str, predicate: Callable[[dict], bool],
                     timeout_s: float = 60) -> dict:
@@ -197,7 +196,7 @@ def test_learner_killed_resumes_from_its_newest_checkpoint(live_run):
 def test_learner_stopped_resumes_from_the_saved_update_count_and_version(live_run):
     live_run.wait_status("the learner updating", lambda s: learner_updates(s) > 0)
     assert live_run.stop("learner", "0", signal.SIGTERM) == 0
-    final = re.findall(r"checkpoint (\S+) \(v(\d+), (\d+) controller updates\)",
+    final = re.findall(r"checkpoint (\S+) \(v(\d+), (\d+) controller / \d+ meta updates\)",
                        live_run.log("learner", "0"))[-1]
     saved = load_checkpoint(final[0])["counters"]
     assert (saved["param_version"], saved["controller_updates"]) == (int(final[1]),
@@ -237,7 +236,8 @@ def test_replay_server_restarted_restores_its_snapshot_while_actors_hold_data(li
         and d1(s).get("inserted", 0) > 0
         and s["actor/actor-0"]["env_steps"] > paused["env_steps"]), timeout_s=60)
     # The rate limiter goes on from the snapshot's counts (a full D1 stays about full).
-    assert d1(status)["limiter_inserts"] >= d1(before)["limiter_inserts"] + d1(status)["inserted"]
+    assert d1(status)["limiter_env_steps"] >= d1(before)["limiter_env_steps"] \
+        + d1(status)["inserted"]
     updates = learner_updates(status)
     live_run.wait_status("the learner sampling the restarted server", lambda s: (
         learner_updates(s) > updates + 5), timeout_s=60)

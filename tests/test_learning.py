@@ -1,5 +1,6 @@
-"""The DQN maths of both learners on real networks: targets as the paper writes them, the loss
-falling, target networks moving only when they should, and a controller that learns a path."""
+"""The DQN maths of every learner on real networks: targets as the paper writes them, the loss
+falling, target networks moving only when they should, DQN's RMSprop step, and a controller
+that learns a path."""
 
 from __future__ import annotations
 
@@ -9,63 +10,59 @@ import numpy as np
 import pytest
 import torch
 
-from hdqn.common.config import LearnerConfig
+from hdqn.common.config import LearnerConfig, load_config
+from hdqn.common.domains import Domain, StaticGoalMasks, make_domain
+from hdqn.common.model.networks import atari_torso
+from hdqn.common.transport.messages import D1Batch, D2Batch, stacks
 from hdqn.learner.dqn import (
-    BatchError,
     ControllerLearner,
-    DQNLearner,
+    DQNRMSprop,
+    FlatLearner,
     MetaLearner,
+    td_loss,
     td_targets,
 )
+from tests.conftest import MONTEZUMA, d1_batch, d2_batch
 
 CPU = torch.device("cpu")
-N_GOALS = 6
-
+MONTEZUMA_DOMAIN = make_domain(load_config())
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _read_only(array: np.ndarray) -> np.ndarray:
-    """The array as the wire codec delivers it: a read-only view over received bytes."""
-    return np.frombuffer(array.tobytes(), dtype=array.dtype).reshape(array.shape)
+def _read_only(batch):
+    """The batch as the wire codec delivers it: read-only views over received bytes."""
+    fields = {name: np.frombuffer(value.tobytes(), value.dtype).reshape(value.shape)
+              for name, value in vars(batch).items()}
+    return type(batch)(**fields)
 
 
-def _masks(goal_ids: np.ndarray) -> np.ndarray:
-    """One 8x8 box per goal along the top of the screen, as a mask builder would draw it."""
-    masks = np.zeros((len(goal_ids), 84, 84), dtype=np.uint8)
-    for row, goal in enumerate(goal_ids):
-        masks[row, 4:12, 4 + 12 * goal:12 + 12 * goal] = 1
-    return masks
-
-
-def _controller_batch(size: int, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return {"s": rng.integers(0, 256, (size, 4, 84, 84), dtype=np.uint8),
-            "s_next": rng.integers(0, 256, (size, 4, 84, 84), dtype=np.uint8),
-            "goal": rng.integers(0, N_GOALS, size), "action": rng.integers(0, 18, size),
-            "reward": rng.choice([0.0, 1.0], size).astype(np.float32),
-            "done": rng.random(size) < 0.3}
-
-
-def _meta_batch(size: int, seed: int = 0) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return {"s0": rng.integers(0, 256, (size, 4, 84, 84), dtype=np.uint8),
-            "sN": rng.integers(0, 256, (size, 4, 84, 84), dtype=np.uint8),
-            "goal": rng.integers(0, N_GOALS, size),
-            "F": rng.choice([0.0, 1.0, 3.0], size).astype(np.float32),
-            "terminal": (rng.random(size) < 0.3).astype(np.uint8),
-            "steps": rng.integers(1, 40, size)}
-
-
-def _controller(config: LearnerConfig | None = None, seed: int = 0) -> ControllerLearner:
+def _controller(config: LearnerConfig | None = None, seed: int = 0,
+                domain: Domain = MONTEZUMA_DOMAIN) -> ControllerLearner:
     torch.manual_seed(seed)
-    return ControllerLearner(config or LearnerConfig(), n_goals=N_GOALS, device=CPU,
-                             mask_builder=_masks)
+    return ControllerLearner(config or LearnerConfig(), domain, CPU)
 
 
 def _meta(config: LearnerConfig | None = None, seed: int = 0) -> MetaLearner:
     torch.manual_seed(seed)
-    return MetaLearner(config or LearnerConfig(), n_goals=N_GOALS, device=CPU)
+    return MetaLearner(config or LearnerConfig(), MONTEZUMA_DOMAIN, CPU)
+
+
+def _flat(config: LearnerConfig | None = None, seed: int = 0) -> FlatLearner:
+    torch.manual_seed(seed)
+    return FlatLearner(config or LearnerConfig(), MONTEZUMA_DOMAIN, CPU)
+
+
+def _d1(size: int, seed: int = 0) -> D1Batch:
+    rng = np.random.default_rng(seed)
+    return d1_batch(rng, size, intrinsic=rng.choice([0.0, 1.0], size).astype(np.float32),
+                    extrinsic=rng.choice([0.0, 100.0], size).astype(np.float32))
+
+
+def _d2(size: int, seed: int = 0) -> D2Batch:
+    rng = np.random.default_rng(seed)
+    return d2_batch(rng, size,
+                    extrinsic_return=rng.choice([0.0, 100.0, 300.0], size).astype(np.float32))
 
 
 def _params(module: torch.nn.Module) -> list[torch.Tensor]:
@@ -76,54 +73,77 @@ def _same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
     return all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
 
 
-@pytest.mark.parametrize("make_learner, make_batch", [(_controller, _controller_batch),
-                                                      (_meta, _meta_batch)],
-                         ids=["controller", "meta"])
+def _masks(goal: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(MONTEZUMA_DOMAIN.static_goal_masks()[goal])
+
+
+@pytest.mark.parametrize("make_learner, make_batch", [(_controller, _d1), (_meta, _d2),
+                                                      (_flat, _d1)],
+                         ids=["controller", "meta", "flat"])
 def test_the_loss_falls_on_a_fixed_batch_with_the_default_optimiser(make_learner, make_batch):
-    learner = make_learner(LearnerConfig(target_update_every=1_000_000))
-    batch = {key: _read_only(value) for key, value in make_batch(16).items()}
+    # DQN's RMSprop at ten times the paper's rate: its steps are small where gradients are.
+    learner = make_learner(LearnerConfig(target_update="hard", controller_lr=2.5e-3,
+                                         meta_lr=2.5e-3))
+    batch = _read_only(make_batch(16))
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # read-only wire arrays must not upset torch
-        losses = [learner.update(batch)["loss"] for _ in range(30)]
-    assert losses[-1] < 0.5 * losses[0], losses
-    assert learner.updates == 30
+        losses = [learner.update(batch)["loss"] for _ in range(40)]
+    assert losses[-1] < 0.7 * losses[0] and losses == sorted(losses, reverse=True), losses
+    assert learner.updates == 40
 
 
-def test_the_controller_target_is_r_plus_gamma_max_q_target_unless_done():
+def test_the_controller_target_is_intrinsic_plus_gamma_max_q_target_unless_done():
     learner = _controller(LearnerConfig(gamma=0.9))
-    batch = _controller_batch(8)
+    batch = _d1(8)
     with torch.no_grad():
-        next_q = learner.target(torch.from_numpy(batch["s_next"]),
-                                torch.from_numpy(_masks(batch["goal"])))
-    expected = batch["reward"] + 0.9 * (1 - batch["done"]) * next_q.max(dim=1).values.numpy()
+        next_q = learner.target(torch.from_numpy(stacks(batch.frames, batch.next_state)),
+                                _masks(batch.goal))
+    expected = batch.intrinsic + 0.9 * (1 - batch.done) * next_q.max(dim=1).values.numpy()
     got = td_targets(learner.online, learner.target, learner.td_batch(batch), double_dqn=False)
     np.testing.assert_allclose(got.numpy(), expected, rtol=1e-6)
-    assert np.allclose(got.numpy()[batch["done"]], batch["reward"][batch["done"]])
+    assert np.allclose(got.numpy()[batch.done], batch.intrinsic[batch.done])
 
 
-@pytest.mark.parametrize("by_steps, scale", [(False, 1.0), (True, 1.0), (False, 0.01)])
-def test_the_meta_target_discounts_by_gamma_or_by_gamma_to_the_option_length(by_steps, scale):
-    learner = _meta(LearnerConfig(gamma=0.9, meta_discount_by_steps=by_steps,
-                                  meta_reward_scale=scale))
-    batch = _meta_batch(8)
+@pytest.mark.parametrize("by_steps", [False, True])
+def test_the_meta_target_scales_f_discounts_by_gamma_or_gamma_to_n_and_maxes_over_allowed_goals(
+        by_steps):
+    learner = _meta(LearnerConfig(gamma=0.9, meta_discount_by_steps=by_steps))
+    batch = _d2(8)
     with torch.no_grad():
-        best_next = learner.target(torch.from_numpy(batch["sN"])).max(dim=1).values.numpy()
-    discount = 0.9 ** batch["steps"] if by_steps else 0.9
-    expected = scale * batch["F"] + discount * (1 - batch["terminal"]) * best_next
+        next_q = learner.target(torch.from_numpy(stacks(batch.frames, batch.end_state)))
+    best_next = next_q.masked_fill(~torch.from_numpy(batch.next_goals), -torch.inf).max(
+        dim=1).values.numpy()
+    discount = 0.9 ** batch.steps if by_steps else 0.9
+    scale = MONTEZUMA_DOMAIN.reward_scale
+    expected = scale * batch.extrinsic_return + discount * (1 - batch.terminal) * best_next
+    got = td_targets(learner.online, learner.target, learner.td_batch(batch), double_dqn=False)
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-5)
+    everything = td_targets(learner.online, learner.target, learner.td_batch(
+        D2Batch(**{**vars(batch), "next_goals": np.ones_like(batch.next_goals)})), False)
+    assert (everything >= got).all()
+
+
+def test_flat_dqn_learns_the_scaled_extrinsic_reward_until_the_episode_ends():
+    learner = _flat(LearnerConfig(gamma=0.9))
+    batch = _d1(8)
+    with torch.no_grad():
+        next_q = learner.target(torch.from_numpy(stacks(batch.frames, batch.next_state)))
+    expected = (MONTEZUMA_DOMAIN.reward_scale * batch.extrinsic
+                + 0.9 * (1 - batch.terminal) * next_q.max(dim=1).values.numpy())
     got = td_targets(learner.online, learner.target, learner.td_batch(batch), double_dqn=False)
     np.testing.assert_allclose(got.numpy(), expected, rtol=1e-5)
 
 
 def test_double_dqn_evaluates_the_online_argmax_with_the_target_network():
     learner = _meta(LearnerConfig(double_dqn=True))
-    torch.manual_seed(99)  # a target network that disagrees with the online one
-    learner.target.load_state_dict(MetaLearner(LearnerConfig(), n_goals=N_GOALS,
-                                               device=CPU).online.state_dict())
-    batch = _meta_batch(32)
+    learner.target.load_state_dict(_meta(seed=99).online.state_dict())  # one that disagrees
+    batch = _d2(32)
     td = learner.td_batch(batch)
+    allowed = torch.from_numpy(batch.next_goals)
     with torch.no_grad():
         next_target = learner.target(td.next_inputs[0])
-        online_choice = learner.online(td.next_inputs[0]).argmax(dim=1)
+        online_choice = learner.online(td.next_inputs[0]).masked_fill(~allowed, -torch.inf
+                                                                      ).argmax(dim=1)
     expected = td.reward + td.discount * next_target[torch.arange(32), online_choice]
     double = td_targets(learner.online, learner.target, td, double_dqn=True)
     plain = td_targets(learner.online, learner.target, td, double_dqn=False)
@@ -131,25 +151,19 @@ def test_double_dqn_evaluates_the_online_argmax_with_the_target_network():
     assert (double <= plain).all() and (double < plain).any()
 
 
-def test_the_hard_target_changes_only_at_every_copy():
-    learner, batch = _controller(LearnerConfig(target_update_every=3)), _controller_batch(4)
+def test_a_hard_target_changes_only_when_copied():
+    learner, batch = _controller(LearnerConfig(target_update="hard")), _d1(4)
     initial = _params(learner.target)
-    for _ in range(2):
+    for _ in range(3):
         learner.update(batch)
         assert _same(_params(learner.target), initial)
-        assert not _same(_params(learner.online), initial)
-    learner.update(batch)
-    copied = _params(learner.target)
-    assert _same(copied, _params(learner.online)) and not _same(copied, initial)
-    for _ in range(2):
-        learner.update(batch)
-        assert _same(_params(learner.target), copied)
-    learner.update(batch)
+    learner.copy_target()
     assert _same(_params(learner.target), _params(learner.online))
+    assert learner.target_copies == 1
 
 
 def test_the_soft_target_moves_tau_of_the_way_to_the_online_network_each_update():
-    learner, batch = _meta(LearnerConfig(soft_target_tau=0.1)), _meta_batch(4)
+    learner, batch = _meta(LearnerConfig(target_update="soft", target_tau=0.1)), _d2(4)
     for _ in range(2):
         before = _params(learner.target)
         learner.update(batch)
@@ -159,21 +173,46 @@ def test_the_soft_target_moves_tau_of_the_way_to_the_online_network_each_update(
         assert not _same(_params(learner.target), before)
 
 
-def test_a_mask_in_the_batch_and_one_built_from_goal_ids_give_the_same_update():
-    batch = _controller_batch(4)
-    with_goals = _controller()
-    with_mask = ControllerLearner(LearnerConfig(), n_goals=N_GOALS, device=CPU)
-    with_mask.online.load_state_dict(with_goals.online.state_dict())
-    with_mask.target.load_state_dict(with_goals.target.state_dict())
-    with_goals.update(batch)
-    with_mask.update({**{k: v for k, v in batch.items() if k != "goal"},
-                      "mask": _masks(batch["goal"])})
-    assert _same(_params(with_goals.online), _params(with_mask.online))
+def test_one_rmsprop_step_is_dqns_formula_with_epsilon_inside_the_root():
+    torch.manual_seed(0)
+    weight = torch.nn.Parameter(torch.randn(5))
+    start = weight.detach().clone()
+    optimizer = DQNRMSprop([weight], lr=0.1, alpha=0.95, eps=0.01)
+    gradients = [torch.randn(5), torch.randn(5)]
+    square = torch.zeros(5)
+    mean = torch.zeros(5)
+    expected = start.clone()
+    for gradient in gradients:
+        weight.grad = gradient.clone()
+        optimizer.step()
+        square = 0.95 * square + 0.05 * gradient ** 2
+        mean = 0.95 * mean + 0.05 * gradient
+        expected = expected - 0.1 * gradient / torch.sqrt(square - mean ** 2 + 0.01)
+        torch.testing.assert_close(weight.detach(), expected)
+    # torch's own centred RMSprop puts epsilon outside the root: a different step.
+    other = torch.nn.Parameter(start.clone())
+    torch_rms = torch.optim.RMSprop([other], lr=0.1, alpha=0.95, eps=0.01, centered=True)
+    other.grad = gradients[0].clone()
+    torch_rms.step()
+    weight.data.copy_(start)
+    fresh = DQNRMSprop([weight], lr=0.1, alpha=0.95, eps=0.01)
+    weight.grad = gradients[0].clone()
+    fresh.step()
+    assert not torch.allclose(weight.detach(), other.detach())
+
+
+def test_the_optimisers_are_dqns_rmsprop_or_adam():
+    rmsprop = _meta().optimizer
+    assert isinstance(rmsprop, DQNRMSprop)
+    group = rmsprop.param_groups[0]
+    assert (group["lr"], group["alpha"], group["eps"]) == (2.5e-4, 0.95, 0.01)
+    adam = _meta(LearnerConfig(optimizer="adam", meta_lr=1e-4)).optimizer
+    assert isinstance(adam, torch.optim.Adam) and adam.param_groups[0]["lr"] == 1e-4
 
 
 def test_gradients_are_clipped_to_the_configured_norm():
     learner = _meta(LearnerConfig(grad_clip=1e-3))
-    stats = learner.update(_meta_batch(8))
+    stats = learner.update(_d2(8))
     clipped = torch.linalg.vector_norm(
         torch.stack([torch.linalg.vector_norm(p.grad) for p in learner.online.parameters()]))
     assert stats["grad_norm"] > 1e-3
@@ -183,57 +222,10 @@ def test_gradients_are_clipped_to_the_configured_norm():
 def test_a_diverging_update_raises_before_it_reaches_the_parameters():
     learner = _meta(LearnerConfig(huber_delta=0.0))
     before = _params(learner.online)
-    batch = {**_meta_batch(4), "F": np.full(4, 3e38, np.float32)}
+    batch = D2Batch(**{**vars(_d2(4)), "extrinsic_return": np.full(4, 3e38, np.float32)})
     with pytest.raises(FloatingPointError, match="non-finite loss"):
         learner.update(batch)
     assert learner.updates == 0 and _same(_params(learner.online), before)
-
-
-def test_the_optimisers_are_dqns_centred_rmsprop_or_adam():
-    rmsprop = _meta().optimizer
-    assert isinstance(rmsprop, torch.optim.RMSprop)
-    group = rmsprop.param_groups[0]
-    assert (group["lr"], group["alpha"], group["eps"], group["centered"]) == (
-        2.5e-4, 0.95, 0.01, True)
-    adam = _meta(LearnerConfig(optimizer="adam", meta_lr=1e-4)).optimizer
-    assert isinstance(adam, torch.optim.Adam) and adam.param_groups[0]["lr"] == 1e-4
-
-
-def _without(batch: dict, key: str) -> dict:
-    return {k: v for k, v in batch.items() if k != key}
-
-
-@pytest.mark.parametrize("make_learner, change, fragment", [
-    (_controller, lambda b: _without(b, "s_next"), "missing 's_next'"),
-    (_controller, lambda b: {**b, "s": b["s"].astype(np.float32)}, "'s' must be uint8"),
-    (_controller, lambda b: {**b, "s": b["s"][:, :3]}, "'s' must be uint8"),
-    (_controller, lambda b: {**b, "action": np.full(4, 18)}, "'action' must lie in \\[0, 18\\)"),
-    (_controller, lambda b: {**b, "goal": np.full(4, N_GOALS)}, "'goal' must lie in \\[0, 6\\)"),
-    (_controller, lambda b: {**b, "action": np.zeros(3, np.int64)}, "'action' must have shape"),
-    (_controller, lambda b: {**b, "action": np.zeros(4)}, "'action' must be integers"),
-    (_controller, lambda b: {**b, "reward": np.full(4, np.nan)}, "'reward' holds NaN"),
-    (_controller, lambda b: {**b, "done": np.full(4, 2)}, "'done' must be booleans or 0/1"),
-    (_controller, lambda b: {**_without(b, "goal"), "mask": np.full((4, 84, 84), 2, np.uint8)},
-     "'mask' must hold only 0 and 1"),
-    (_controller, lambda b: {**b, "reward": [0.0] * 4}, "'reward' must be a numpy array"),
-    (_meta, lambda b: {**b, "steps": np.zeros(4, np.int64)}, "'steps' must be >= 1"),
-    (_meta, lambda b: {**b, "terminal": np.full(4, -1)}, "'terminal' must be booleans or 0/1"),
-    (_meta, lambda b: _without(b, "F"), "missing 'F'"),
-])
-def test_a_malformed_batch_is_refused_with_the_key_named_and_nothing_learned(make_learner,
-                                                                            change, fragment):
-    learner: DQNLearner = make_learner()
-    batch = (_controller_batch if make_learner is _controller else _meta_batch)(4)
-    before = _params(learner.online)
-    with pytest.raises(BatchError, match=fragment):
-        learner.update(change(batch))
-    assert learner.updates == 0 and _same(_params(learner.online), before)
-
-
-def test_a_controller_without_mask_builder_needs_masks_in_its_batches():
-    learner = ControllerLearner(LearnerConfig(), n_goals=N_GOALS, device=CPU)
-    with pytest.raises(BatchError, match="no 'mask', and no mask builder"):
-        learner.update(_controller_batch(4))
 
 
 # A hand-built D1: the agent's square sits at one of five places along a corridor. Goal 0 is
@@ -245,21 +237,40 @@ GOALS = {0: (PLACES - 1, RIGHT, +1), 1: (0, LEFT, -1)}
 
 
 def _corridor_frame(place: int) -> np.ndarray:
-    frame = np.zeros((4, 84, 84), dtype=np.uint8)
+    frame = np.zeros((84, 84), dtype=np.uint8)
     column = 4 + 19 * place
-    frame[:, 38:46, column:column + 8] = 255
+    frame[38:46, column:column + 8] = 255
     return frame
 
 
-def _corridor_masks(goal_ids: np.ndarray) -> np.ndarray:
-    masks = np.zeros((len(goal_ids), 84, 84), dtype=np.uint8)
-    for row, goal in enumerate(goal_ids):
-        column = 4 + 19 * GOALS[int(goal)][0]
-        masks[row, 36:48, max(column - 2, 0):column + 10] = 1
-    return masks
+class Corridor(Domain):
+    """Montezuma's frames and network, with the corridor's two ends as goals."""
+
+    name, pixel_scale, hidden, events = "corridor", 1 / 255, 512, ()
+    goal_names = ("right_end", "left_end")
+    shapes = MONTEZUMA
+    reward_scale, max_option_steps = 1.0, 0
+
+    def __init__(self) -> None:
+        masks = np.zeros((2, 84, 84), dtype=np.uint8)
+        for goal, (end, _, _) in GOALS.items():
+            column = 4 + 19 * end
+            masks[goal, 36:48, max(column - 2, 0):column + 10] = 1
+        self.masks = StaticGoalMasks(masks)
+
+    def torso(self, in_channels):
+        return atari_torso(in_channels)
+
+    def goal_masks(self, state, goals):
+        return self.masks(goals)
+
+    def make_env(self, seed=None):
+        raise NotImplementedError("only the learner's side of the corridor is built")
+
+    make_critic = render = goal_box = make_env
 
 
-def _corridor_d1() -> dict[str, np.ndarray]:
+def _corridor_d1() -> D1Batch:
     rows = []
     for goal, (end, toward, step) in GOALS.items():
         for place in range(1, PLACES - 1):
@@ -269,37 +280,45 @@ def _corridor_d1() -> dict[str, np.ndarray]:
             rows += [(place, goal, action, 0.0, True, place) for action in range(18)
                      if action != toward]
     place, goal, action, reward, done, place_next = (np.array(c) for c in zip(*rows, strict=True))
+    n = len(action)
     frames = np.stack([_corridor_frame(p) for p in range(PLACES)])
-    return {"s": frames[place], "s_next": frames[place_next], "goal": goal, "action": action,
-            "reward": reward.astype(np.float32), "done": done}
+    return D1Batch(frames=frames, state=np.repeat(place[:, None], 4, 1).astype(np.int32),
+                   next_state=np.repeat(place_next[:, None], 4, 1).astype(np.int32),
+                   action=action.astype(np.uint8), goal=goal.astype(np.uint8),
+                   intrinsic=reward.astype(np.float32), extrinsic=np.zeros(n, np.float32),
+                   goal_reached=done, terminal=np.zeros(n, bool),
+                   indices=np.arange(n, dtype=np.int64), weights=np.ones(n, np.float32))
+
+
+def _rows(batch: D1Batch, rows: np.ndarray) -> D1Batch:
+    return D1Batch(**{name: value if name == "frames" else value[rows]
+                      for name, value in vars(batch).items()})
 
 
 @pytest.mark.slow
 def test_a_controller_trained_on_one_deterministic_path_prefers_its_action_for_each_goal():
     d1 = _corridor_d1()
-    torch.manual_seed(0)
-    config = LearnerConfig(optimizer="adam", controller_lr=1e-3, target_update_every=10)
-    learner = ControllerLearner(config, n_goals=2, device=CPU, mask_builder=_corridor_masks)
+    config = LearnerConfig(optimizer="adam", controller_lr=1e-3, target_tau=0.1)
+    learner = _controller(config, domain=Corridor())
     rng = np.random.default_rng(0)
     for _ in range(150):
-        rows = rng.integers(0, len(d1["action"]), 16)
-        learner.update({key: value[rows] for key, value in d1.items()})
+        learner.update(_rows(d1, rng.integers(0, len(d1), 16)))
     places = np.arange(1, PLACES - 1)
-    frames = torch.from_numpy(np.stack([_corridor_frame(p) for p in places]))
+    state = torch.from_numpy(np.stack([np.stack([_corridor_frame(p)] * 4) for p in places]))
     for goal, (_, toward, _) in GOALS.items():
         with torch.no_grad():
-            q = learner.online(frames, torch.from_numpy(_corridor_masks(np.full(3, goal))))
+            q = learner.online(state, learner.domain.goal_masks(state, torch.full((3,), goal)))
         others = torch.cat([q[:, :toward], q[:, toward + 1:]], dim=1).max(dim=1).values
         assert (q.argmax(dim=1) == toward).all(), (goal, q)
         assert (q[:, toward] - others > 0.2).all(), (goal, q[:, toward], others)
 
 
 def test_importance_weights_scale_each_items_loss_and_td_errors_come_back():
-    from hdqn.learner.dqn import td_loss
-
     q = torch.tensor([1.0, 2.0, 3.0])
     y = torch.tensor([1.5, 2.0, 0.0])
     weights = torch.tensor([2.0, 1.0, 0.0])
     per_item = torch.nn.functional.huber_loss(q, y, delta=1.0, reduction="none")
     assert td_loss(q, y, 1.0, weights).item() == pytest.approx((per_item * weights).mean().item())
     assert td_loss(q, y, 1.0).item() == pytest.approx(per_item.mean().item())
+    figures = _meta().update(_d2(4))
+    assert figures["td_errors"].shape == (4,) and (figures["td_errors"] >= 0).all()

@@ -10,13 +10,20 @@ import sys
 import cv2
 import numpy as np
 import pytest
+import torch
 
-from hdqn.common.config import MontezumaConfig
-from hdqn.common.critic import InternalCritic
-from hdqn.common.detector import SCREEN_SHAPE
-from hdqn.common.goals import GOAL_NAMES, ROPE, GoalMasks, GoalSet, goal_set
-from hdqn.common.hierarchy import Assessment
-from hdqn.common.montezuma import N_ACTIONS, make_montezuma_env, preprocess
+from hdqn.common.algo.loop import Assessment
+from hdqn.common.config import Config, MontezumaConfig
+from hdqn.common.domains import make_domain
+from hdqn.common.domains.montezuma.critic import InternalCritic
+from hdqn.common.domains.montezuma.detector import ROPE, SCREEN_SHAPE
+from hdqn.common.domains.montezuma.env import N_ACTIONS, make_montezuma_env, preprocess
+from hdqn.common.domains.montezuma.goals import (
+    GOAL_NAMES,
+    GoalSet,
+    goal_mask_array,
+    goal_set,
+)
 
 NOOP, UP, RIGHT, LEFT, DOWN, RIGHTFIRE, LEFTFIRE = 0, 2, 3, 4, 5, 11, 12
 RAM_INVENTORY = 65
@@ -282,11 +289,11 @@ def test_goal_set_order_and_rebuild(goals: GoalSet) -> None:
 
 
 def test_goal_masks_cover_their_box_and_nothing_else(goals: GoalSet) -> None:
-    masks = GoalMasks(goals)
+    masks = goal_mask_array(goals)
     cell_h, cell_w = SCREEN_SHAPE[0] / 84, SCREEN_SHAPE[1] / 84
     rows = np.arange(84)
     for goal, (top, left, bottom, right) in enumerate(goals.entity_boxes):
-        mask = masks.mask(goal)
+        mask = masks[goal]
         assert mask.dtype == np.uint8 and mask.shape == (84, 84) and set(np.unique(mask)) == {0, 1}
         # A cell is set exactly when its stretch of the full screen overlaps the box.
         row_hits = (rows * cell_h < bottom) & ((rows + 1) * cell_h > top)
@@ -295,19 +302,12 @@ def test_goal_masks_cover_their_box_and_nothing_else(goals: GoalSet) -> None:
         # Drawn back onto the full screen, the mask covers every pixel of the box.
         full = cv2.resize(mask, SCREEN_SHAPE[::-1], interpolation=cv2.INTER_NEAREST)
         assert full[top:bottom, left:right].all()
-    ids = np.array([5, 0, 2, 2, 4], dtype=np.int64)
-    batch = masks.masks(ids)
-    assert batch.shape == (5, 84, 84) and batch.dtype == np.uint8
-    assert all(np.array_equal(batch[i], masks.mask(int(g))) for i, g in enumerate(ids))
-    assert np.array_equal(masks.masks(ids.astype(np.uint8)), batch)
-    assert masks.mask(0) is not None and not masks.mask(0).flags.writeable, "the cache is shared"
-
-
-@pytest.mark.parametrize("bad", [np.array([6]), np.array([-1]), np.array([0.5]),
-                                 np.array([[1, 2]])])
-def test_goal_masks_refuse_bad_ids(goals: GoalSet, bad: np.ndarray) -> None:
-    with pytest.raises(ValueError, match="goal ids"):
-        GoalMasks(goals).masks(bad)
+    assert not masks.flags.writeable, "the masks are shared"
+    domain = make_domain(Config())
+    ids = torch.tensor([5, 0, 2, 2, 4])
+    batch = domain.goal_masks(torch.zeros(5, 4, 84, 84, dtype=torch.uint8), ids)
+    assert batch.shape == (5, 84, 84) and batch.dtype == torch.uint8
+    assert np.array_equal(batch.numpy(), masks[ids.numpy()])
 
 
 def test_critic_ignores_a_stale_position_and_checks_its_input(goals: GoalSet) -> None:
@@ -323,10 +323,31 @@ def test_critic_ignores_a_stale_position_and_checks_its_input(goals: GoalSet) ->
     at_key = dict(info, agent=tuple(goals.centres[key]))
     assert critic.assess(key, at_key, False) == Assessment(1.0, True, ("goal:key",))
     assert critic.assess(key, dict(at_key, agent_visible=False), False).reached is False
-    with pytest.raises(ValueError, match="goal must be an integer"):
-        critic.assess(len(goals), info, False)
     with pytest.raises(KeyError, match="agent_visible"):
         critic.reset({"agent": (0.0, 0.0), "life_lost": False, "events": ()})
+
+
+def test_a_goal_the_agent_already_stands_at_cannot_be_chosen(goals: GoalSet) -> None:
+    """The authors' code forbade re-picking the goal just reached: otherwise the option ends
+    after one step of no effort and counts as a success for epsilon1."""
+    cfg = MontezumaConfig()
+    critic = InternalCritic(goals, cfg)
+    env = make_montezuma_env(cfg, seed=0)
+    try:
+        _, info = env.reset()
+        assert critic.available(info).all()  # the start is near no entity
+        ladder = goals.index("middle_ladder")
+        for action in WALK_TO_MIDDLE_LADDER:
+            _, _, _, _, info = env.step(action)
+            if critic.assess(ladder, info, False).reached:
+                break
+        else:
+            raise AssertionError("the walk never reached the middle ladder")
+    finally:
+        env.close()
+    allowed = critic.available(info)
+    assert not allowed[ladder] and allowed.sum() == len(goals) - 1
+    assert critic.available(dict(info, agent_visible=False)).all()
 
 
 def test_entities_command_draws_and_lists_the_goals(tmp_path) -> None:

@@ -1,5 +1,6 @@
 """Q1 and Q2 have the paper's architecture, read their inputs as documented, and travel as
-named arrays that load bit for bit or are refused with a message naming the tensor."""
+named arrays that load bit for bit or are refused with a message naming the tensor. (Their
+inputs are checked by the codec, where data arrives, not here.)"""
 
 from __future__ import annotations
 
@@ -9,15 +10,25 @@ import numpy as np
 import pytest
 import torch
 
-from hdqn.common.networks import (
-    ControllerQ,
-    MetaQ,
-    load_arrays,
-    pick_device,
-    to_arrays,
-)
+from hdqn.common.config import load_config
+from hdqn.common.domains import make_domain
+from hdqn.common.model.networks import check_arrays, load_arrays, pick_device, to_arrays
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
+DOMAIN = make_domain(load_config())
+
+
+def ControllerQ():
+    return DOMAIN.controller_network()
+
+
+def MetaQ(n_goals: int):
+    return DOMAIN.state_network(n_goals)
+
+
+def load(module: torch.nn.Module, arrays: dict) -> None:
+    check_arrays(module, arrays)
+    load_arrays(module, arrays)
 
 # The Nature DQN network for 18 actions has 1,693,362 parameters; the mask channel adds one
 # 8x8 filter plane per first-layer filter (32 * 64).
@@ -69,18 +80,6 @@ def test_the_controller_output_depends_on_the_goal_mask():
     assert not torch.allclose(left, right)
 
 
-@pytest.mark.parametrize("frames, mask, fragment", [
-    (torch.zeros(2, 4, 84, 84), torch.zeros(2, 84, 84, dtype=torch.uint8), "frames"),
-    (torch.zeros(2, 3, 84, 84, dtype=torch.uint8), torch.zeros(2, 84, 84, dtype=torch.uint8),
-     "frames"),
-    (torch.zeros(2, 4, 84, 84, dtype=torch.uint8), torch.zeros(2, 1, 84, 84, dtype=torch.uint8),
-     "mask"),
-])
-def test_malformed_inputs_are_refused_with_the_input_named(frames, mask, fragment):
-    with pytest.raises(ValueError, match=fragment):
-        ControllerQ()(frames, mask)
-
-
 def test_float32_arrays_load_bit_for_bit_into_a_fresh_network():
     torch.manual_seed(1)
     source = ControllerQ()
@@ -92,7 +91,7 @@ def test_float32_arrays_load_bit_for_bit_into_a_fresh_network():
     # As the wire delivers them: read-only views over received bytes.
     received = {name: np.frombuffer(a.tobytes(), dtype=a.dtype).reshape(a.shape)
                 for name, a in arrays.items()}
-    load_arrays(fresh, received)
+    load(fresh, received)
     for name, tensor in fresh.state_dict().items():
         assert torch.equal(tensor, source.state_dict()[name]), name
     frames, mask = _frames(4), _box_mask(4, 30, 30)
@@ -103,7 +102,7 @@ def test_float16_arrays_carry_the_half_precision_parameters():
     source, fresh = MetaQ(n_goals=6), MetaQ(n_goals=6)
     arrays = to_arrays(source, dtype="float16")
     assert all(a.dtype == np.float16 for a in arrays.values())
-    load_arrays(fresh, arrays)
+    load(fresh, arrays)
     for name, tensor in fresh.state_dict().items():
         assert torch.equal(tensor, source.state_dict()[name].half().float()), name
 
@@ -132,9 +131,8 @@ def _mutated(arrays: dict[str, np.ndarray], name: str, value) -> dict[str, np.nd
     (lambda a: _mutated(a, "head.weight", np.zeros((7, 512), np.float32)),
      "'head.weight': expected shape \\(6, 512\\)"),
     (lambda a: _mutated(a, "head.bias", a["head.bias"].astype(np.float64)),
-     "'head.bias': dtype must be one of float32, float16"),
+     "'head.bias': expected a numpy array of float32 or float16"),
     (lambda a: _mutated(a, "head.bias", a["head.bias"].astype(np.float16)), "mix dtypes"),
-    (lambda a: _mutated(a, "head.bias", np.full(6, np.nan, np.float32)), "'head.bias'.*NaN"),
     (lambda a: _mutated(a, "head.bias", [0.0] * 6), "'head.bias': expected a numpy array"),
 ])
 def test_parameters_of_another_shape_name_or_dtype_are_refused_and_nothing_loads(change,
@@ -143,14 +141,14 @@ def test_parameters_of_another_shape_name_or_dtype_are_refused_and_nothing_loads
     before = {name: t.clone() for name, t in target.state_dict().items()}
     arrays = to_arrays(MetaQ(n_goals=6))
     with pytest.raises(ValueError, match=fragment):
-        load_arrays(target, change(arrays))
+        load(target, change(arrays))
     for name, tensor in target.state_dict().items():
         assert torch.equal(tensor, before[name]), name
 
 
 def test_a_controller_refuses_meta_controller_parameters():
     with pytest.raises(ValueError, match=re.escape("torso.0.weight")):
-        load_arrays(ControllerQ(), to_arrays(MetaQ(n_goals=18)))
+        load(ControllerQ(), to_arrays(MetaQ(n_goals=18)))
 
 
 def test_device_choice():

@@ -43,7 +43,7 @@ def write_metrics(path, seconds: int = 120, steps_per_s: int = 500, seed: int = 
                 out.writerow([f"{now:.3f}", env_steps, tag, f"{value:.6g}"])
             updates += steps_per_s // 4
             epsilon2 = 1.0 if env_steps < PHASE1_STEPS else max(0.1, 1 - env_steps / 100_000)
-            for tag, value in {"learner/updates_per_s": 125.0, "learner/epsilon2": epsilon2,
+            for tag, value in {"learner/updates_per_s": 125.0, "learner/epsilon": epsilon2,
                                "learner/env_steps": float(env_steps),
                                "controller/loss": 1.0 / (1 + second),
                                "meta/loss": 2.0 / (1 + second),

@@ -21,10 +21,21 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hdqn.common import wire
 from hdqn.common.config import Config, ConfigError
-from hdqn.common.zenoh_util import (
-    Keys,
+from hdqn.common.transport import codec
+from hdqn.common.transport.keys import Keys
+from hdqn.common.transport.messages import (
+    D1Segment,
+    D2Transitions,
+    NotReady,
+    PriorityUpdate,
+    SampleReply,
+    SampleRequest,
+    Sender,
+    Status,
+    stacks,
+)
+from hdqn.common.transport.session import (
     ZenohSettings,
     add_zenoh_arguments,
     declare_data_publisher,
@@ -34,7 +45,7 @@ from hdqn.common.zenoh_util import (
     wait_for_subscribers,
     zenoh_settings,
 )
-from tests.conftest import free_port, wait_until
+from tests.conftest import LIMITS, free_port, wait_until
 
 HDQN = str(Path(sys.executable).with_name("hdqn"))
 FRAME = (84, 84)
@@ -127,7 +138,7 @@ class Server:
     def status(self, session: zenoh.Session, timeout: float = 5.0) -> dict | None:
         for reply in session.get(self.keys.status("replay", "0"), timeout=timeout):
             if reply.ok is not None:
-                return wire.decode_status(reply.ok.payload.to_bytes()).counters
+                return codec.decode(reply.ok.payload.to_bytes(), expected=Status).counters
         return None
 
 
@@ -139,24 +150,24 @@ def start_server(endpoint: str, run_dir: Path, session: zenoh.Session,
 
 
 def request_samples(session: zenoh.Session, keys: Keys, table: str, sizes: list[int]
-                    ) -> list[wire.SampleReply | wire.NotReady]:
+                    ) -> list[SampleReply | NotReady]:
     """Several sample queries in flight at once; replies matched back by request id."""
-    pending = {request_id: session.get(keys.sample, timeout=20, payload=wire.encode(
-        wire.SampleRequest(learner(keys), table, size, request_id)))
+    pending = {request_id: session.get(keys.sample, timeout=20, payload=codec.encode(
+        SampleRequest(learner(keys), table, size, request_id)))
         for request_id, size in enumerate(sizes)}
     answers = []
     for request_id, handler in pending.items():
         replies = [reply for reply in handler]
         assert len(replies) == 1, f"request {request_id}: {len(replies)} replies"
         assert replies[0].ok is not None, replies[0].err.payload.to_string()
-        answer = wire.decode(replies[0].ok.payload.to_bytes())
+        answer = codec.decode(replies[0].ok.payload.to_bytes(), LIMITS)
         assert answer.request_id == request_id and answer.table == table
         answers.append(answer)
     return answers
 
 
-def learner(keys: Keys) -> wire.Sender:
-    return wire.Sender(keys.run, "learner", "0")
+def learner(keys: Keys) -> Sender:
+    return Sender(keys.run, "learner", "0")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -187,7 +198,7 @@ class Episode:
 class D1Plan:
     """Segments of interleaved actors' episodes, in send order, with the expected contents."""
 
-    segments: list[wire.D1Segment]
+    segments: list[D1Segment]
     episodes: dict[tuple[str, int], Episode]
     by_uid: dict[int, tuple[str, int, int]]  # frame uid -> (actor, episode, frame index)
     capacity: int
@@ -206,7 +217,7 @@ class D1Plan:
         episode = self.episodes[(actor, number)]
         stack = [episode.frames[max(j, 0)] for j in range(t - 4, t + 2)]
         done = episode.steps["goal_reached"][t] or episode.steps["terminal"][t]
-        return {"s": np.stack(stack[1:5]), "s_next": np.stack(stack[2:6]),
+        return {"state": np.stack(stack[1:5]), "next_state": np.stack(stack[2:6]),
                 **{name: episode.steps[name][t] for name in
                    ("action", "goal", "intrinsic", "extrinsic")}, "done": done}
 
@@ -214,7 +225,7 @@ class D1Plan:
 def plan_d1(run: str, seed: int, actors: list[str], episodes_per_actor: int,
             capacity: int) -> D1Plan:
     rng = np.random.default_rng(seed)
-    pending: dict[str, list[wire.D1Segment]] = {}
+    pending: dict[str, list[D1Segment]] = {}
     episodes: dict[tuple[str, int], Episode] = {}
     by_uid: dict[int, tuple[str, int, int]] = {}
     for actor in actors:
@@ -244,9 +255,9 @@ def plan_d1(run: str, seed: int, actors: list[str], episodes_per_actor: int,
                 }
                 for name, values in steps.items():
                     episode.steps[name].extend(values.tolist())
-                pending[actor].append(wire.D1Segment(
-                    wire.Sender(run, "actor", actor), actor, episode.number, step,
-                    np.stack(frames), **steps, episode_end=last))
+                pending[actor].append(D1Segment(
+                    Sender(run, "actor", actor), episode.number, step, np.stack(frames),
+                    **steps, episode_end=last))
                 step += n
     # Interleave the actors at random, each actor's segments in order.
     segments = []
@@ -255,25 +266,27 @@ def plan_d1(run: str, seed: int, actors: list[str], episodes_per_actor: int,
         segments.append(pending[actor].pop(0))
     written = 0
     for segment in segments:
-        episode = episodes[(segment.actor, segment.episode)]
+        episode = episodes[(segment.sender.id, segment.episode)]
         for _ in range(len(segment.frames)):
             episode.written.append(written)
             written += 1
     return D1Plan(segments, episodes, by_uid, capacity)
 
 
-def plan_d2(run: str, seed: int, count: int) -> list[wire.D2Transitions]:
-    """D2 transitions in batches of 1..4, each s0 tagged with its transition number."""
+def plan_d2(run: str, seed: int, count: int) -> list[D2Transitions]:
+    """D2 transitions in batches of 1..4, each start state tagged with its transition number."""
     rng = np.random.default_rng(seed)
     batches, sent = [], 0
     while sent < count:
         n = min(int(rng.integers(1, 5)), count - sent)
-        s0 = np.stack([np.stack([tagged_frame(rng, sent + i)] * 4) for i in range(n)])
-        batches.append(wire.D2Transitions(
-            wire.Sender(run, "actor", f"a{sent % 2}"), s0,
-            rng.integers(0, 6, n, dtype=np.uint8), rng.standard_normal(n).astype(np.float32),
+        start = np.stack([np.stack([tagged_frame(rng, sent + i)] * 4) for i in range(n)])
+        next_goals = rng.random((n, 6)) < 0.5
+        next_goals[:, 2] = True
+        batches.append(D2Transitions(
+            Sender(run, "actor", f"a{sent % 2}"), start, rng.integers(0, 6, n, dtype=np.uint8),
+            rng.standard_normal(n).astype(np.float32),
             rng.integers(0, 256, (n, 4, *FRAME), dtype=np.uint8), rng.random(n) < 0.5,
-            rng.integers(1, 100, n, dtype=np.int32)))
+            rng.integers(1, 100, n, dtype=np.int32), next_goals))
         sent += n
     return batches
 
@@ -287,7 +300,7 @@ def publish(session: zenoh.Session, keys: Keys, messages: list, table: str) -> N
             key = keys.d1(actor) if table == "d1" else keys.d2(actor)
             publishers[actor] = declare_data_publisher(session, key)
             assert wait_for_subscribers(publishers[actor], 10), "no replay subscriber"
-        publishers[actor].put(wire.encode(message))
+        publishers[actor].put(codec.encode(message))
     for publisher in publishers.values():
         publisher.undeclare()
 
@@ -301,7 +314,7 @@ D2_SENT = 27
 class Filled:
     server: Server
     d1: D1Plan
-    d2: list[wire.D2Transitions]
+    d2: list[D2Transitions]
 
 
 @pytest.fixture(scope="module")
@@ -309,7 +322,7 @@ def filled(router, session, tmp_path_factory) -> Iterator[Filled]:
     """A server with a small D1 (it wraps) and D2 (it evicts), fed by three actors."""
     server = start_server(router, tmp_path_factory.mktemp("filled"), session, [
         f"replay.d1_capacity={D1_CAPACITY}", f"replay.d2_capacity={D2_CAPACITY}",
-        "replay.d1_min_size=1", "replay.d2_min_size=1", "replay.samples_per_insert=0",
+        "replay.d1_min_size=1", "replay.d2_min_size=1", "replay.rate_limit=false",
         "replay.snapshot_interval_s=0"])
     d1 = plan_d1(server.run, 1, ["a0", "a1", "a2"], 12, D1_CAPACITY)
     d2 = plan_d2(server.run, 2, D2_SENT)
@@ -334,18 +347,20 @@ def check_d1(session: zenoh.Session, filled: Filled) -> None:
     assert filled.server.status(session)["d1"]["size"] == len(expected)
     seen = set()
     for answer in request_samples(session, filled.server.keys, "d1", [512] * 8):
-        assert isinstance(answer, wire.SampleReply)
+        assert isinstance(answer, SampleReply)
         batch = answer.batch
-        for row in range(len(batch["s"])):
-            actor, number, t = plan.by_uid[frame_uid(batch["s"][row, -1])]
+        state, next_state = stacks(batch.frames, batch.state), stacks(batch.frames,
+                                                                      batch.next_state)
+        for row in range(len(batch)):
+            actor, number, t = plan.by_uid[frame_uid(state[row, -1])]
             want = plan.naive(actor, number, t)
-            assert batch["s"][row].tobytes() == want["s"].tobytes()
-            assert batch["s_next"][row].tobytes() == want["s_next"].tobytes()
-            assert batch["action"][row] == want["action"]
-            assert batch["goal"][row] == want["goal"]
-            assert batch["reward"][row] == np.float32(want["intrinsic"])
-            assert batch["extrinsic"][row] == np.float32(want["extrinsic"])
-            assert bool(batch["done"][row]) == want["done"]
+            assert state[row].tobytes() == want["state"].tobytes()
+            assert next_state[row].tobytes() == want["next_state"].tobytes()
+            assert batch.action[row] == want["action"]
+            assert batch.goal[row] == want["goal"]
+            assert batch.intrinsic[row] == np.float32(want["intrinsic"])
+            assert batch.extrinsic[row] == np.float32(want["extrinsic"])
+            assert bool(batch.done[row]) == want["done"]
             seen.add((actor, number, t))
     assert seen == expected
 
@@ -353,15 +368,21 @@ def check_d1(session: zenoh.Session, filled: Filled) -> None:
 def check_d2(session: zenoh.Session, filled: Filled) -> None:
     """D2 holds the last D2_CAPACITY transitions sent, each intact."""
     sent = [(batch, i) for batch in filled.d2 for i in range(len(batch))]
-    kept = {frame_uid(batch.s0[i, 0]): (batch, i) for batch, i in sent[-D2_CAPACITY:]}
+    kept = {frame_uid(batch.start_state[i, 0]): (batch, i)
+            for batch, i in sent[-D2_CAPACITY:]}
     assert filled.server.status(session)["d2"]["size"] == D2_CAPACITY
     seen = set()
     for answer in request_samples(session, filled.server.keys, "d2", [256, 256]):
-        for row in range(len(answer.batch["s0"])):
-            uid = frame_uid(answer.batch["s0"][row, 0])
+        got = answer.batch
+        rebuilt = {"start_state": stacks(got.frames, got.start_state),
+                   "end_state": stacks(got.frames, got.end_state)}
+        for row in range(len(got)):
+            uid = frame_uid(rebuilt["start_state"][row, 0])
             batch, i = kept[uid]
-            for name in ("s0", "goal", "F", "sN", "terminal", "steps"):
-                assert answer.batch[name][row].tobytes() == getattr(batch, name)[i].tobytes()
+            for name in ("start_state", "goal", "extrinsic_return", "end_state", "terminal",
+                         "steps", "next_goals"):
+                value = rebuilt[name] if name in rebuilt else getattr(got, name)
+                assert value[row].tobytes() == getattr(batch, name)[i].tobytes(), name
             seen.add(uid)
     assert seen == set(kept)
 
@@ -385,10 +406,10 @@ def test_status_names_the_attached_actors_sizes_and_memory(session, filled):
     assert status["ingest"]["queued"] == 0
 
 
-def _expected_reason(payload: bytes, decoder) -> str:
+def _expected_reason(payload: bytes, kind: type) -> str:
     try:
-        decoder(payload)
-    except wire.WireError as error:
+        codec.decode(payload, LIMITS, kind)
+    except codec.WireError as error:
         return error.reason
     raise AssertionError("the payload was expected to be invalid")
 
@@ -437,15 +458,14 @@ def bad_input(session, filled) -> Iterator[BadInput]:
     check_d2(session, filled)
 
 
-DECODERS = {"d1": wire.decode_d1_segment, "d2": wire.decode_d2_transitions,
-            "sample": wire.decode_sample_request}
+KINDS = {"d1": D1Segment, "d2": D2Transitions, "sample": SampleRequest}
 
 
 @pytest.mark.slow
 def test_malformed_messages_are_rejected_counted_by_reason_and_change_nothing(filled, bad_input):
     segment = filled.d1.segments[0]
-    good = {"d1": wire.encode(segment), "d2": wire.encode(filled.d2[0]),
-            "sample": wire.encode(wire.SampleRequest(learner(filled.server.keys), "d1", 32, 1))}
+    good = {"d1": codec.encode(segment), "d2": codec.encode(filled.d2[0]),
+            "sample": codec.encode(SampleRequest(learner(filled.server.keys), "d1", 32, 1))}
     body = {key: msgpack.unpackb(payload) for key, payload in good.items()}
 
     def pack(key: str, **changes) -> bytes:
@@ -462,7 +482,7 @@ def test_malformed_messages_are_rejected_counted_by_reason_and_change_nothing(fi
             (key, good[key][: len(good[key]) // 3], "truncated"),
             (key, b"\xc1not msgpack", "not_msgpack"),
             (key, b"\x00" * (64 * 2**20 + 1), "too_large"),
-            (key, pack(key, v=2), "bad_version"),
+            (key, pack(key, v=1), "bad_version"),
             (key, pack(key, kind="params"), "bad_kind"),
             (key, pack(key, run="elsewhere"), "wrong_run"),
             (key, pack(key, id="../x"), "bad_name"),
@@ -476,8 +496,8 @@ def test_malformed_messages_are_rejected_counted_by_reason_and_change_nothing(fi
         ("d1", good["sample"], "bad_kind"),
         # Valid on the wire, but step 0 of an episode the server already holds.
         ("d1", good["d1"], "inconsistent"),
-        ("d2", pack("d2", s0=array(np.zeros((len(filled.d2[0]), 4, 84, 84), np.int32))),
-         "bad_dtype"),
+        ("d2", pack("d2", start_state=array(np.zeros((len(filled.d2[0]), 4, 84, 84),
+                                                     np.int32))), "bad_dtype"),
         ("d2", pack("d2", steps=array(np.zeros(len(filled.d2[0]), np.int32))), "out_of_range"),
         ("sample", pack("sample", batch_size=0), "out_of_range"),
         ("sample", pack("sample", batch_size=4097), "out_of_range"),
@@ -488,7 +508,7 @@ def test_malformed_messages_are_rejected_counted_by_reason_and_change_nothing(fi
     for key, payload, reason in sends:
         if reason not in ("wrong_run", "inconsistent") and not (key == "sample" and
                                                                 reason == "too_large"):
-            assert _expected_reason(payload, DECODERS[key]) == reason, (key, reason)
+            assert _expected_reason(payload, KINDS[key]) == reason, (key, reason)
     bad_input.expect(sends)
 
 
@@ -497,7 +517,7 @@ def test_malformed_messages_are_rejected_counted_by_reason_and_change_nothing(fi
           suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(payload=st.binary(max_size=3000))
 def test_garbage_on_every_key_is_rejected_and_counted(filled, bad_input, payload):
-    sends = [(key, payload, _expected_reason(payload, DECODERS[key]))
+    sends = [(key, payload, _expected_reason(payload, KINDS[key]))
              for key in ("d1", "d2", "sample")]
     bad_input.expect(sends)
 
@@ -511,7 +531,7 @@ def test_a_snapshot_survives_sigterm_and_restart(session, filled):
     after = filled.server.status(session)
     for table in ("d1", "d2"):
         assert after[table]["size"] == before[table]["size"]
-        assert after[table]["limiter_inserts"] == before[table]["limiter_inserts"]
+        assert after[table]["limiter_env_steps"] == before[table]["limiter_env_steps"]
     check_d1(session, filled)
     check_d2(session, filled)
 
@@ -523,12 +543,14 @@ def test_a_snapshot_survives_sigterm_and_restart(session, filled):
 @pytest.mark.slow
 def test_not_ready_until_min_size_then_the_ratio_holds_and_a_flood_loses_nothing(
         router, session, tmp_path):
+    # 2 samples per env step: updates_per_env_step 1/16 of batches of 32.
     server = start_server(router, tmp_path, session, [
-        "replay.d1_min_size=200", "replay.samples_per_insert=2", "replay.error_buffer=64",
-        "replay.ingest_queue=2", "replay.ingest_queue_mib=1", "replay.snapshot_interval_s=0"])
+        "replay.d1_min_size=200", "learner.updates_per_env_step=0.0625",
+        "replay.error_buffer=64", "replay.ingest_queue=2", "replay.ingest_queue_mib=1",
+        "replay.snapshot_interval_s=0"])
     try:
         [early] = request_samples(session, server.keys, "d1", [32])
-        assert isinstance(early, wire.NotReady) and "holds 0 of the 200" in early.reason
+        assert isinstance(early, NotReady) and "holds 0 of the 200" in early.reason
 
         plan = plan_d1(server.run, 3, ["b0", "b1"], 40, 20_000)
         steps = sum(segment.n_steps for segment in plan.segments)
@@ -540,15 +562,18 @@ def test_not_ready_until_min_size_then_the_ratio_holds_and_a_flood_loses_nothing
         wait_until(lambda: server.status(session)["d1"]["inserts_per_s"] > 0, 5,
                    "the insert rate to show")
 
+        # Counted from the insert that made D1 ready, whose size is not known here: at most
+        # one segment (14 steps) of slack.
         allowed = 2 * (steps - 200) + 64
         sampled = 0
         for _ in range(allowed // 32 + 2):
             [answer] = request_samples(session, server.keys, "d1", [32])
-            if isinstance(answer, wire.NotReady):
-                assert "sampling ahead of inserts" in answer.reason
+            assert answer.progress.env_steps == steps
+            if isinstance(answer, NotReady):
+                assert "sampling ahead of experience" in answer.reason
                 break
             sampled += 32
-        assert allowed - 32 < sampled <= allowed
+        assert allowed - 32 - 2 * 14 < sampled <= allowed
     finally:
         assert server.stop(signal.SIGINT) == 0, server.log.read_text()
 
@@ -557,24 +582,24 @@ def test_not_ready_until_min_size_then_the_ratio_holds_and_a_flood_loses_nothing
 def test_priority_updates_steer_prioritized_sampling(router, session, tmp_path):
     server = start_server(router, tmp_path, session, [
         "replay.sampler=prioritized", "replay.d2_capacity=16", "replay.d2_min_size=1",
-        "replay.samples_per_insert=0", "replay.snapshot_interval_s=0"])
+        "replay.rate_limit=false", "replay.snapshot_interval_s=0"])
     try:
         publish(session, server.keys, plan_d2(server.run, 4, 16), "d2")
         wait_until(lambda: server.status(session)["d2"]["size"] == 16, 20, "16 d2 transitions")
         [first] = request_samples(session, server.keys, "d2", [512])
-        indices = np.unique(first.batch["indices"])
+        indices = np.unique(first.batch.indices)
         assert len(indices) == 16
         favourite = int(indices[3])
         priorities = np.where(indices == favourite, 1e4, 1e-4).astype(np.float32)
         updates = declare_data_publisher(session, server.keys.priorities("0"))
         assert wait_for_subscribers(updates, 10)
         sender = learner(server.keys)
-        updates.put(wire.encode(wire.PriorityUpdate(sender, "d2", indices, priorities)))
-        updates.put(wire.encode(wire.PriorityUpdate(sender, "d1", indices, priorities)))
+        updates.put(codec.encode(PriorityUpdate(sender, "d2", indices, priorities)))
+        updates.put(codec.encode(PriorityUpdate(sender, "d1", indices, priorities)))
 
         def mostly_favourite() -> bool:
             [answer] = request_samples(session, server.keys, "d2", [256])
-            return (answer.batch["indices"] == favourite).mean() > 0.9
+            return (answer.batch.indices == favourite).mean() > 0.9
 
         wait_until(mostly_favourite, 10, "sampling to follow the new priorities")
         # d1 holds nothing with those indices: refused by the table, counted.

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from hdqn.common import stochastic_mdp as sdp
+from hdqn.common.mdp import env as sdp
 
 
 def test_passes_gymnasium_env_checker():
@@ -13,7 +13,7 @@ def test_passes_gymnasium_env_checker():
 
 
 def test_registered_id_makes_the_env():
-    env = gym.make("hdqn.common.stochastic_mdp:" + sdp.ENV_ID)
+    env = gym.make("hdqn.common.mdp.env:" + sdp.ENV_ID)
     state, _ = env.reset(seed=0)
     assert state == sdp.START
 

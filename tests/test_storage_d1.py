@@ -3,11 +3,13 @@
 A reference model keeps every episode's frames as sent and builds s_t and s'_t by plain
 indexing with f_0 repeated below 0; it knows nothing of the ring. It also tracks which
 transitions are still whole after the ring wrapped (all their frames not yet overwritten), so
-the table must sample exactly those and nothing else.
+the table must sample exactly those and nothing else. A batch carries each frame once: the
+stacks it indexes must equal the naive stacks bit for bit.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,7 +17,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hdqn.replay_server.storage import D1Table
+from hdqn.common.transport.messages import D1Batch, D1Segment, Sender, stacks
+from hdqn.replay_server.d1 import D1Table
 
 STACK = 4
 SMALL = (2, 4)  # 8 bytes: room for a unique 64-bit frame id
@@ -55,30 +58,29 @@ class Reference:
             return np.frombuffer(np.uint64(self.serial).tobytes(), np.uint8).reshape(SMALL).copy()
         return self.rng.integers(0, 256, self.frame_shape, dtype=np.uint8)
 
-    def segment(self, ep: Episode, n: int) -> dict:
-        """The next n steps of `ep` as add_segment's keyword arguments (not yet recorded)."""
+    def segment(self, ep: Episode, n: int) -> D1Segment:
+        """The next n steps of `ep` (not yet recorded)."""
         first_step = ep.sent
         count = n + 1 if first_step == 0 else n
         rng = self.rng
-        return {
-            "actor": ep.actor, "episode": ep.episode, "first_step": first_step,
-            "frames": np.stack([self.new_frame() for _ in range(count)]),
-            "action": rng.integers(0, 18, n).astype(np.uint8),
-            "goal": rng.integers(0, 6, n).astype(np.uint8),
-            "intrinsic": rng.normal(size=n).astype(np.float32),
-            "extrinsic": rng.normal(size=n).astype(np.float32),
-            "goal_reached": rng.random(n) < 0.2, "terminal": rng.random(n) < 0.1,
-            "episode_end": first_step + n == ep.length,
-        }
+        return D1Segment(
+            sender=Sender("r", "actor", ep.actor), episode=ep.episode, first_step=first_step,
+            frames=np.stack([self.new_frame() for _ in range(count)]),
+            action=rng.integers(0, 18, n).astype(np.uint8),
+            goal=rng.integers(0, 6, n).astype(np.uint8),
+            intrinsic=rng.normal(size=n).astype(np.float32),
+            extrinsic=rng.normal(size=n).astype(np.float32),
+            goal_reached=rng.random(n) < 0.2, terminal=rng.random(n) < 0.1,
+            episode_end=first_step + n == ep.length)
 
-    def record(self, ep: Episode, seg: dict) -> None:
-        for frame in seg["frames"]:
+    def record(self, ep: Episode, seg: D1Segment) -> None:
+        for frame in seg.frames:
             self.by_counter[self.written] = (ep, len(ep.frames))
             ep.frames.append(frame)
             ep.counters.append(self.written)
             self.written += 1
         for name in STEP_FIELDS:
-            ep.steps[name].extend(seg[name])
+            ep.steps[name].extend(getattr(seg, name))
         for stale in [c for c in self.by_counter if c < self.written - self.capacity]:
             del self.by_counter[stale]
 
@@ -94,27 +96,36 @@ class Reference:
         frame = lambda i: ep.frames[max(0, i)]  # noqa: E731 - f_0 repeated below the start
         step = {name: ep.steps[name][t] for name in STEP_FIELDS}
         return {
-            "s": np.stack([frame(t - 3 + i) for i in range(STACK)]),
-            "s_next": np.stack([frame(t - 2 + i) for i in range(STACK)]),
-            "action": step["action"], "goal": step["goal"], "reward": step["intrinsic"],
-            "extrinsic": step["extrinsic"], "done": step["goal_reached"] or step["terminal"],
+            "state": np.stack([frame(t - 3 + i) for i in range(STACK)]),
+            "next_state": np.stack([frame(t - 2 + i) for i in range(STACK)]),
+            **step, "done": step["goal_reached"] or step["terminal"],
         }
 
 
 def send(table: D1Table, ref: Reference, ep: Episode, n: int) -> None:
     seg = ref.segment(ep, n)
-    assert table.add_segment(**seg) == n
+    assert table.add(seg) == n
     ref.record(ep, seg)
 
 
-def assert_batch_matches(batch: dict, ref: Reference) -> None:
+def columns(batch: D1Batch) -> dict[str, np.ndarray]:
+    """The batch with its stacks rebuilt, as the learner rebuilds them."""
+    return {"state": stacks(batch.frames, batch.state),
+            "next_state": stacks(batch.frames, batch.next_state), "done": batch.done,
+            **{name: getattr(batch, name) for name in STEP_FIELDS}}
+
+
+def assert_batch_matches(batch: D1Batch, ref: Reference) -> None:
     whole = ref.whole()
-    indices = batch["indices"]
+    indices = batch.indices
+    rebuilt = columns(batch)
+    assert len(np.unique(batch.frames.reshape(len(batch.frames), -1), axis=0)) \
+        == len(batch.frames), "each frame of a batch is sent once"
     for counter in np.unique(indices).tolist():
         assert counter in whole, f"sampled {counter}, which is not a whole transition"
         rows = indices == counter
         for name, value in ref.expected(counter).items():
-            assert (batch[name][rows] == value).all(), (name, counter)
+            assert (rebuilt[name][rows] == value).all(), (name, counter)
 
 
 def check_table(table: D1Table, ref: Reference, rng: np.random.Generator,
@@ -126,10 +137,10 @@ def check_table(table: D1Table, ref: Reference, rng: np.random.Generator,
             table.sample(4, rng)
         return
     big = table.sample(40 * len(whole), rng)  # small tables: draws from the listed valid slots
-    assert big["s"].shape == (40 * len(whole), STACK, *ref.frame_shape)
-    assert big["s"].dtype == np.uint8 and big["done"].dtype == np.bool_
+    assert big.state.shape == (40 * len(whole), STACK) and big.frames.dtype == np.uint8
+    assert big.frames.shape[1:] == ref.frame_shape and big.done.dtype == np.bool_
     if coverage:
-        assert set(big["indices"].tolist()) == whole
+        assert set(big.indices.tolist()) == whole
     assert_batch_matches(big, ref)
     for _ in range(3):  # small batches: rejection of invalid candidate slots
         assert_batch_matches(table.sample(3, rng), ref)
@@ -177,7 +188,7 @@ def test_prioritized_table_samples_only_whole_transitions(program, seed):
         check_table(table, ref, rng, coverage=False)
         if len(table):
             batch = table.sample(8, rng)
-            table.update_priorities(batch["indices"], rng.uniform(0.0, 3.0, 8))
+            table.update_priorities(batch.indices, rng.uniform(0.0, 3.0, 8))
 
 
 def test_full_size_frames_of_three_actors_match_byte_for_byte():
@@ -203,7 +214,10 @@ def test_full_size_frames_of_three_actors_match_byte_for_byte():
     assert len(table) == len(whole)
     batch = table.sample(512, rng)
     assert_batch_matches(batch, ref)
-    assert np.all(batch["weights"] == 1.0)
+    assert np.all(batch.weights == 1.0)
+    # s and s' share three of their four frames, and transitions share more: far fewer than
+    # the 2 x 4 x 512 frames of whole stacks travel.
+    assert len(batch.frames) <= 5 * 512
 
 
 def test_first_transitions_repeat_f0_and_never_reach_into_another_episode():
@@ -215,9 +229,10 @@ def test_first_transitions_repeat_f0_and_never_reach_into_another_episode():
     batch = table.sample(400, np.random.default_rng(0))
     assert_batch_matches(batch, ref)
     first_ids = {frame.tobytes() for frame in first.frames}
-    for row, counter in enumerate(batch["indices"].tolist()):
+    rebuilt = columns(batch)
+    for row, counter in enumerate(batch.indices.tolist()):
         if ref.by_counter[counter][0] is second:
-            stacked = [*batch["s"][row], *batch["s_next"][row]]
+            stacked = [*rebuilt["state"][row], *rebuilt["next_state"][row]]
             assert not {frame.tobytes() for frame in stacked} & first_ids
 
 
@@ -235,36 +250,19 @@ def test_a_continuation_after_its_frames_were_overwritten_keeps_only_whole_stack
     assert kept == {9}
 
 
-def good_segment(ref: Reference, ep: Episode, n: int = 3) -> dict:
-    return ref.segment(ep, n)
-
-
 def bad_segments():
-    """(what is wrong, how to break a good next segment, words the error must contain)."""
+    """(what is wrong, how to break a good next segment, words the error must contain): what
+    the codec cannot know, the table's own invariants (the codec checks every array)."""
     def replace(**changes):
-        return lambda seg: {**seg, **changes}
+        return lambda seg: dataclasses.replace(seg, **changes)
 
     return [
         ("gap", replace(first_step=5), "steps 3..4 are missing"),
         ("duplicate", replace(first_step=1), "steps 1..2 were already stored"),
-        ("restart", lambda s: {**s, "first_step": 0, "frames": np.concatenate(
-            [s["frames"], s["frames"][:1]])}, "already started"),
+        ("restart", lambda s: dataclasses.replace(s, first_step=0, frames=np.concatenate(
+            [s.frames, s.frames[:1]])), "already started"),
         ("unknown episode", replace(episode=99), "unknown"),
-        ("one frame too many", lambda s: {**s, "frames": np.concatenate(
-            [s["frames"], s["frames"][:1]])}, "frames: expected shape (3, 2, 4)"),
-        ("float frames", lambda s: {**s, "frames": s["frames"].astype(np.float32)}, "uint8"),
-        ("wrong frame shape", lambda s: {**s, "frames": s["frames"].reshape(3, 4, 2)}, "shape"),
-        ("nan reward", lambda s: {**s, "intrinsic": np.array([0, np.nan, 0], np.float32)},
-         "finite"),
-        ("action out of range", replace(action=np.array([1, 300, 2])), "0..255"),
-        ("short goal", lambda s: {**s, "goal": s["goal"][:2]}, "goal: expected shape (3)"),
-        ("int flags", lambda s: {**s, "terminal": s["terminal"].astype(np.int64)}, "bool"),
-        ("list instead of array", lambda s: {**s, "extrinsic": [0.0, 0.0, 0.0]}, "numpy array"),
-        ("no steps", lambda s: {**s, **{k: s[k][:0] for k in STEP_FIELDS},
-                                "frames": s["frames"][:0]}, "at least one step"),
-        ("empty actor", replace(actor=""), "actor"),
-        ("negative episode", replace(episode=-1), "episode"),
-        ("episode_end not a bool", replace(episode_end="yes"), "episode_end"),
+        ("another actor's episode", replace(sender=Sender("r", "actor", "b")), "unknown"),
     ]
 
 
@@ -291,7 +289,7 @@ def test_a_bad_segment_is_rejected_and_nothing_is_stored(what, breaks, words):
     send(table, ref, ep, 3)
     before = snapshot_of(table)
     with pytest.raises(ValueError) as raised:
-        table.add_segment(**breaks(good_segment(ref, ep)))
+        table.add(breaks(ref.segment(ep, 3)))
     assert words in str(raised.value), str(raised.value)
     assert_same_state(before, snapshot_of(table))
     send(table, ref, ep, 3)  # the episode still continues where it was
@@ -303,19 +301,19 @@ def test_an_ended_episode_takes_no_more_segments():
     ref = Reference(32, SMALL, seed=5)
     ep = Episode("a", 0, 3)
     first = ref.segment(ep, 3)
-    table.add_segment(**first)
+    table.add(first)
     ref.record(ep, first)
     with pytest.raises(ValueError, match="already ended"):
-        table.add_segment(**{**first, "frames": first["frames"].copy()})
+        table.add(dataclasses.replace(first, frames=first.frames.copy()))
     with pytest.raises(ValueError, match="already ended"):
-        table.add_segment(**{**ref.segment(ep, 2), "first_step": 3})
+        table.add(dataclasses.replace(ref.segment(ep, 2), first_step=3))
 
 
 def test_a_segment_longer_than_the_ring_is_refused():
     table = D1Table(8, frame_shape=SMALL)
     ref = Reference(8, SMALL, seed=6)
     with pytest.raises(ValueError, match="do not fit a ring of 8"):
-        table.add_segment(**ref.segment(Episode("a", 0, 9), 9))
+        table.add(ref.segment(Episode("a", 0, 9), 9))
     assert len(table) == 0
 
 
@@ -328,7 +326,7 @@ def test_open_episodes_are_bounded_and_the_stalest_is_forgotten():
     for ep in episodes[1:]:
         send(table, ref, ep, 2)
     with pytest.raises(ValueError, match="unknown"):
-        table.add_segment(**ref.segment(episodes[0], 2))
+        table.add(ref.segment(episodes[0], 2))
     check_table(table, ref, np.random.default_rng(1))
 
 
@@ -344,8 +342,6 @@ def test_sampling_an_empty_table_and_bad_arguments_raise():
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match="no sampleable transition"):
         table.sample(4, rng)
-    with pytest.raises(ValueError, match="batch_size"):
-        table.sample(0, rng)
     with pytest.raises(ValueError, match="uniformly"):
         table.update_priorities(np.array([0]), np.array([1.0]))
     with pytest.raises(ValueError, match="capacity"):

@@ -9,42 +9,36 @@ import zipfile
 import numpy as np
 import pytest
 
-from hdqn.replay_server.storage import D1Table, D2Table, load_snapshot, save_snapshot
+from hdqn.common.transport.messages import Sender, Shapes
+from hdqn.replay_server.d1 import D1Table
+from hdqn.replay_server.d2 import D2Table
+from hdqn.replay_server.snapshot import load_snapshot, save_snapshot
+from tests.conftest import segment as random_segment
+from tests.conftest import transitions
 
-SMALL = (3, 3)
+SMALL_SHAPES = Shapes((3, 3), 4, 18, 6)
+SMALL = SMALL_SHAPES.frame
 
 
-def segment(rng, actor: str, episode: int, first_step: int, n: int, end: bool) -> dict:
-    count = n + 1 if first_step == 0 else n
-    return {
-        "actor": actor, "episode": episode, "first_step": first_step,
-        "frames": rng.integers(0, 256, (count, *SMALL), dtype=np.uint8),
-        "action": rng.integers(0, 18, n).astype(np.uint8),
-        "goal": rng.integers(0, 6, n).astype(np.uint8),
-        "intrinsic": rng.normal(size=n).astype(np.float32),
-        "extrinsic": rng.normal(size=n).astype(np.float32),
-        "goal_reached": rng.random(n) < 0.3, "terminal": rng.random(n) < 0.1,
-        "episode_end": end,
-    }
+def segment(rng, actor: str, episode: int, first_step: int, n: int, end: bool):
+    return random_segment(rng, n, first_step, SMALL_SHAPES, Sender("r", "actor", actor),
+                          episode, end, terminal=rng.random(n) < 0.1)
 
 
 def filled_tables(sampler: str) -> dict:
     rng = np.random.default_rng(0)
     d1 = D1Table(40, frame_shape=SMALL, sampler=sampler)
-    d1.add_segment(**segment(rng, "a", 0, 0, 12, True))  # ended
-    d1.add_segment(**segment(rng, "b", 0, 0, 9, False))
-    d1.add_segment(**segment(rng, "a", 1, 0, 15, False))
-    d1.add_segment(**segment(rng, "b", 0, 9, 10, False))  # the ring wrapped; two stay open
-    d2 = D2Table(10, stack_shape=(4, *SMALL), sampler=sampler)
+    d1.add(segment(rng, "a", 0, 0, 12, True))  # ended
+    d1.add(segment(rng, "b", 0, 0, 9, False))
+    d1.add(segment(rng, "a", 1, 0, 15, False))
+    d1.add(segment(rng, "b", 0, 9, 10, False))  # the ring wrapped; two stay open
+    d2 = D2Table(10, stack_shape=SMALL_SHAPES.state, sampler=sampler)
     for n in (6, 7):
-        d2.add(rng.integers(0, 256, (n, 4, *SMALL), dtype=np.uint8),
-               rng.integers(0, 6, n).astype(np.uint8), rng.normal(size=n).astype(np.float32),
-               rng.integers(0, 256, (n, 4, *SMALL), dtype=np.uint8), rng.random(n) < 0.5,
-               rng.integers(1, 50, n).astype(np.int32))
+        d2.add(transitions(rng, n, SMALL_SHAPES))
     if sampler == "prioritized":
         for table in (d1, d2):
             batch = table.sample(8, rng)
-            table.update_priorities(batch["indices"], rng.uniform(0, 5, 8))
+            table.update_priorities(batch.indices, rng.uniform(0, 5, 8))
     return {"d1": d1, "d2": d2}
 
 
@@ -71,16 +65,16 @@ def test_a_snapshot_restores_the_same_contents_and_behaviour(tmp_path, sampler):
         assert len(restored[name]) == len(table)
         first = table.sample(64, np.random.default_rng(9))
         second = restored[name].sample(64, np.random.default_rng(9))
-        for key in first:
-            assert np.array_equal(first[key], second[key]), (name, key)
+        for key, value in vars(first).items():
+            assert np.array_equal(value, getattr(second, key)), (name, key)
     # Open episodes go on where they were, in the original and in the restored table alike.
     rng = np.random.default_rng(4)
     follow_up = segment(rng, "b", 0, 19, 5, True)
     for table in (tables["d1"], restored["d1"]):
-        table.add_segment(**follow_up)
+        table.add(follow_up)
     assert_same(tables["d1"], restored["d1"])
     with pytest.raises(ValueError, match="already ended"):
-        restored["d1"].add_segment(**segment(rng, "a", 0, 0, 2, False))
+        restored["d1"].add(segment(rng, "a", 0, 0, 2, False))
 
 
 def test_saving_replaces_the_old_snapshot_and_leaves_no_temporary_file(tmp_path):

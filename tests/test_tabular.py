@@ -7,10 +7,10 @@ import sys
 import numpy as np
 import pytest
 
-from hdqn.common import stochastic_mdp as sdp
+from hdqn.common.algo.loop import ControllerTransition, MetaTransition
 from hdqn.common.config import MdpConfig
-from hdqn.common.hierarchy import ControllerTransition, MetaTransition
-from hdqn.common.tabular import (
+from hdqn.common.mdp import env as sdp
+from hdqn.common.mdp.tabular import (
     TabularHDQN,
     greedy_flat_value,
     greedy_hierarchical_value,
@@ -23,17 +23,17 @@ def test_controller_and_meta_updates_move_the_tables_by_the_td_error():
     agent = TabularHDQN(learning_rate=0.5, gamma=0.9, episodes=1)
     agent.q1[3, 5] = [0.2, 0.4]
     agent.controller_transition(ControllerTransition(
-        env_index=0, episode=0, step=0, state=2, goal=5, action=1, reward=0.0, next_state=3,
-        done=False, extrinsic=0.0, goal_reached=False, terminal=False, truncated=False))
+        env_index=0, episode=0, step=0, state=2, goal=5, action=1, intrinsic=0.0, extrinsic=0.0,
+        next_state=3, goal_reached=False, terminal=False, truncated=False))
     assert agent.q1[2, 5, 1] == pytest.approx(0.5 * 0.9 * 0.4)
     agent.controller_transition(ControllerTransition(
-        env_index=0, episode=0, step=1, state=4, goal=5, action=1, reward=1.0, next_state=5,
-        done=True, extrinsic=0.0, goal_reached=True, terminal=False, truncated=False))
+        env_index=0, episode=0, step=1, state=4, goal=5, action=1, intrinsic=1.0, extrinsic=0.0,
+        next_state=5, goal_reached=True, terminal=False, truncated=False))
     assert agent.q1[4, 5, 1] == pytest.approx(0.5)  # done: no bootstrap
     agent.q2[5] = [1.0, 0, 0, 0, 0, 0]
     agent.meta_transition(MetaTransition(env_index=0, episode=0, start_state=1, goal=5,
                                          extrinsic_return=0.0, end_state=5, terminal=False,
-                                         steps=4))
+                                         steps=4, next_goals=np.ones(6, bool)))
     assert agent.q2[1, 5] == pytest.approx(0.5 * 0.9 * 1.0)
     assert (agent.controller_updates, agent.meta_updates) == (2, 1)
 
@@ -117,4 +117,11 @@ def test_mdp_command_writes_table_plots_and_json(tmp_path):
     second = subprocess.run(args, capture_output=True, text=True, timeout=120)
     again = json.loads((tmp_path / "results.json").read_text())
     assert second.returncode == 0
-    assert again["methods"] == summary["methods"]
+    assert again["methods"] == summary["methods"] and again["seeds"] == [0, 1]
+    seeded = subprocess.run([*args, "--set", "run.seed=5"], capture_output=True, text=True,
+                            timeout=120)
+    other = json.loads((tmp_path / "results.json").read_text())
+    assert seeded.returncode == 0 and "seeds 5..6" in seeded.stdout
+    assert other["seeds"] == [5, 6]
+    assert other["methods"]["h-DQN"]["final_reward_per_seed"] \
+        != summary["methods"]["h-DQN"]["final_reward_per_seed"]

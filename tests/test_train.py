@@ -9,8 +9,8 @@ import subprocess
 
 import pytest
 
-from hdqn.common.status_cmd import collect_status
-from hdqn.common.zenoh_util import ZenohSettings, open_session
+from hdqn.common.transport.keys import Keys
+from hdqn.common.transport.session import ZenohSettings, collect_status, open_session
 from tests.conftest import free_port, hdqn_command, wait_until
 
 pytestmark = pytest.mark.slow
@@ -49,7 +49,8 @@ def test_local_training_run_end_to_end(tmp_path, processes):
                     and replay.get("d2", {}).get("size", 0) > 10
                     and "v" in first_version and version >= first_version["v"] + 2)
 
-        status = wait_until(lambda: (s := collect_status(session, run, 1.0)) and learning(s)
+        status = wait_until(lambda: (s := collect_status(session, Keys(run), timeout_s=1.0))
+                            and learning(s)
                             and s, 240, "learning on both networks and two new versions",
                             every_s=1.0)
     assert launcher.poll() is None

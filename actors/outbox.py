@@ -1,0 +1,64 @@
+"""What an actor does with its data while no replay server is alive: hold it, bounded.
+
+Messages go straight out while a replay server is alive. While none is, they wait in a queue
+of at most `limit`; when it is full, `publish` blocks (the actor stops acting) until a server
+returns or the actor is told to stop, so a restart of the replay server loses no data. The
+sending itself is the shell's (`send(table, payload)`); this class only decides when.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Callable
+
+OUTBOX_LIMIT = 64  # messages held while no replay server is alive
+
+
+class Outbox:
+    def __init__(self, send: Callable[[str, bytes], None], stop: threading.Event,
+                 limit: int = OUTBOX_LIMIT) -> None:
+        self.send, self.stop, self.limit = send, stop, limit
+        self.pending: collections.deque[tuple[str, bytes]] = collections.deque()
+        self.replays: set[str] = set()
+        self.sent = {"d1": 0, "d2": 0}
+        self._changed = threading.Condition()
+
+    def replay_changed(self, ident: str, alive: bool) -> None:
+        with self._changed:
+            if alive:
+                self.replays.add(ident)
+            else:
+                self.replays.discard(ident)
+            self._changed.notify_all()
+
+    @property
+    def held(self) -> int:
+        return len(self.pending)
+
+    def _send_pending(self) -> None:
+        while self.pending and self.replays:
+            table, payload = self.pending.popleft()
+            self.send(table, payload)
+            self.sent[table] += 1
+
+    def publish(self, table: str, payload: bytes) -> None:
+        """Send now, or hold; blocks while the queue is full and no replay server is alive."""
+        with self._changed:
+            while len(self.pending) >= self.limit and not self.replays:
+                if self.stop.is_set():
+                    return
+                self._changed.wait(0.5)
+            self.pending.append((table, payload))
+            self._send_pending()
+
+    def flush(self, timeout_s: float) -> int:
+        """Send what is held if a replay server comes back within the timeout; returns how
+        many messages are left undelivered."""
+        deadline = time.monotonic() + timeout_s
+        with self._changed:
+            while self.pending and not self.replays and time.monotonic() < deadline:
+                self._changed.wait(0.2)
+            self._send_pending()
+            return len(self.pending)

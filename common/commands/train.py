@@ -1,0 +1,221 @@
+"""`hdqn train`: a whole run on this host, as processes.
+
+Starts a Zenoh router, the replay server, the learner and N actors, each with the same command
+line that docker compose gives it, shows one progress line, and stops them all in order on
+Ctrl-C, SIGTERM or when a bound is reached: actors first (they lose at most an unsent segment),
+then the learner (it checkpoints), the replay server (it snapshots) and the router.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from hdqn.common.cli import add_config_arguments, config_from_args
+from hdqn.common.config import Config, to_dict
+from hdqn.common.runtime import atomic_write, process_logger, stop_on_signals
+
+STOP_ORDER = ("actor", "learner", "replay", "router")
+GRACE_S = {"actor": 10.0, "learner": 60.0, "replay": 120.0, "router": 10.0}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_config_arguments(parser)
+    parser.add_argument("--actors", type=int, default=1, help="actor processes (default 1)")
+    parser.add_argument("--envs", type=int, help="environments per actor (default actor.envs)")
+    parser.add_argument("--run", help="run name (default run.name)")
+    parser.add_argument("--run-dir", help="run directory (default runs/<run>)")
+    parser.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1")
+    parser.add_argument("--duration", type=float, help="stop after this many seconds")
+    parser.add_argument("--steps", type=int, help="stop after this many environment steps")
+    parser.add_argument("--device", help="learner device: cpu, cuda, auto")
+    parser.add_argument("--status-every", type=float, default=2.0, help="progress refresh, s")
+
+
+@dataclass
+class Child:
+    role: str
+    ident: str
+    process: subprocess.Popen
+    log_path: Path
+    reported: bool = False  # its unexpected exit has been logged
+
+    @property
+    def name(self) -> str:
+        return f"{self.role}/{self.ident}"
+
+
+def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, str, list[str]]]:
+    """(role, id, argv) of every process of the run, in start order."""
+    hdqn = [sys.executable, "-m", "hdqn.common.cli", "--log-level", args.log_level]
+    shared = ["--profile", args.profile, "--run", config.run.name]
+    for name in ("domain", "agent"):
+        if getattr(args, name, None):
+            shared += [f"--{name}", getattr(args, name)]
+    if args.config:
+        shared += ["--config", args.config]
+    for item in args.overrides:
+        shared += ["--set", item]
+    endpoint = f"tcp/127.0.0.1:{args.port}"
+    connect = ["--connect", endpoint]
+    commands = [("router", "0", [*hdqn, "router", "--listen", endpoint, *shared])]
+    commands.append(("replay", "0", [*hdqn, "replay", *connect, *shared]))
+    learner = [*hdqn, "learner", *connect, *shared]
+    if args.device:
+        learner += ["--device", args.device]
+    commands.append(("learner", "0", learner))
+    for index in range(args.actors):
+        actor = [*hdqn, "actor", *connect, *shared, "--id", f"actor-{index}"]
+        if args.envs:
+            actor += ["--envs", str(args.envs)]
+        commands.append(("actor", f"actor-{index}", actor))
+    return commands
+
+
+class Launcher:
+    def __init__(self, args: argparse.Namespace, config: Config) -> None:
+        self.args, self.config = args, config
+        self.run_dir = config.run.directory()
+        self.log_dir = self.run_dir / "logs"
+        self.children: list[Child] = []
+        self.stop = threading.Event()
+        self.stop_reason = ""
+        self.log = process_logger("train", config.run.name)
+
+    def request_stop(self, reason: str) -> None:
+        if not self.stop.is_set():
+            self.stop_reason = reason
+            self.stop.set()
+
+    def start(self) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        with atomic_write(self.run_dir / "config.json") as handle:
+            handle.write(json.dumps(to_dict(self.config), indent=1).encode())
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        for role, ident, argv in child_commands(self.args, self.config):
+            log_path = self.log_dir / f"{role}-{ident}.log"
+            with open(log_path, "ab") as log_file:
+                process = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
+                                           stdin=subprocess.DEVNULL, env=env,
+                                           start_new_session=True)
+            self.children.append(Child(role, ident, process, log_path))
+            self.log.info("started %s/%s pid %d, log %s", role, ident, process.pid, log_path)
+            if role == "router":
+                time.sleep(0.5)  # clients retry, but a router up first saves their backoff
+
+    def check_children(self) -> None:
+        for child in self.children:
+            code = child.process.poll()
+            if code is None or child.reported:
+                continue
+            child.reported = True
+            tail = child.log_path.read_text(errors="replace").splitlines()[-5:]
+            self.log.warning("%s exited with code %s; last lines of %s:\n  %s", child.name,
+                             code, child.log_path, "\n  ".join(tail))
+            if child.role != "actor":
+                self.request_stop(f"{child.name} exited with code {code}")
+        if all(c.process.poll() is not None for c in self.children if c.role == "actor"):
+            self.request_stop("every actor has exited")
+
+    def shutdown(self) -> int:
+        """SIGTERM by role in STOP_ORDER, each role given its grace period; 0 if all exit 0."""
+        failures = 0
+        for role in STOP_ORDER:
+            group = [c for c in self.children if c.role == role and c.process.poll() is None]
+            for child in group:
+                child.process.send_signal(signal.SIGTERM)
+            deadline = time.monotonic() + GRACE_S[role]
+            for child in group:
+                try:
+                    child.process.wait(timeout=max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    self.log.error("%s did not stop in %.0f s; killing pid %d", child.name,
+                                   GRACE_S[role], child.process.pid)
+                    child.process.kill()
+                    child.process.wait(timeout=10)
+        for child in self.children:
+            code = child.process.returncode
+            # An actor that died earlier was already reported; the run itself can still be fine.
+            if code not in (0, None) and child.role != "actor":
+                failures += 1
+            self.log.info("%s exited with code %s", child.name, code)
+        return 1 if failures else 0
+
+
+def _progress_text(status: dict[str, dict], started: float) -> str:
+    from hdqn.common.commands.status import summarise
+
+    summary = summarise(status)
+    return (f"[{time.monotonic() - started:6.0f}s] env steps {summary['env_steps']:,} | "
+            f"updates {summary['updates']:,} (v{summary['param_version']}) | "
+            f"D1 {summary['d1_size']:,} D2 {summary['d2_size']:,} | "
+            f"episodes {summary['episodes']:,} | mean return {summary['mean_return']:.1f} | "
+            f"goal success {summary['goal_success']:.0%}")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.run:
+        args.overrides = [*args.overrides, f"run.name={args.run}"]
+    if args.run_dir:
+        args.overrides = [*args.overrides, f"run.run_dir={args.run_dir}"]
+    config = config_from_args(args)
+    if args.actors < 1:
+        print("hdqn train: --actors must be at least 1", file=sys.stderr)
+        return 2
+    from hdqn.common.transport.keys import Keys
+    from hdqn.common.transport.session import (
+        ZenohSettings,
+        ZenohSetupError,
+        collect_status,
+        open_session,
+    )
+
+    launcher = Launcher(args, config)
+    keys = Keys(config.run.name)
+    started = time.monotonic()
+    interactive = sys.stderr.isatty()
+    # SIGINT/SIGTERM during the shutdown below must not cut it short: still ours.
+    with stop_on_signals(launcher.request_stop):
+        try:
+            launcher.start()
+            settings = ZenohSettings(run=config.run.name, connect=(f"tcp/127.0.0.1:{args.port}",),
+                                     connect_timeout_s=15.0)
+            with open_session(settings) as session:
+                last_line = 0.0
+                while not launcher.stop.wait(args.status_every):
+                    launcher.check_children()
+                    status = collect_status(session, keys, timeout_s=1.0)
+                    text = _progress_text(status, started)
+                    if interactive:
+                        print("\r" + text, end="", file=sys.stderr, flush=True)
+                    elif time.monotonic() - last_line >= 10.0:
+                        print(text, file=sys.stderr, flush=True)
+                        last_line = time.monotonic()
+                    env_steps = sum(int(s.get("env_steps", 0)) for k, s in status.items()
+                                    if k.startswith("actor/"))
+                    if args.steps is not None and env_steps >= args.steps:
+                        launcher.request_stop(f"reached {env_steps:,} env steps")
+                    if args.duration is not None and time.monotonic() - started >= args.duration:
+                        launcher.request_stop(f"ran {args.duration:.0f} s")
+                if interactive:
+                    print(file=sys.stderr)
+                final = _progress_text(collect_status(session, keys, timeout_s=1.0), started)
+            launcher.log.info("stopping (%s)", launcher.stop_reason)
+            launcher.log.info("%s", final)
+        except ZenohSetupError as error:
+            launcher.log.error("cannot reach the run's router: %s", error)
+            launcher.check_children()
+        finally:
+            code = launcher.shutdown()
+    print(f"run directory: {launcher.run_dir} (metrics: {launcher.run_dir / 'metrics'}, "
+          f"checkpoints: {launcher.run_dir / 'checkpoints'}, logs: {launcher.log_dir}); "
+          f"watch with: tensorboard --logdir {launcher.run_dir / 'metrics'}")
+    return code

@@ -1,0 +1,201 @@
+"""Learner checkpoints: everything needed to resume, written atomically, read without pickle.
+
+The learner writes them and `hdqn eval` reads them. A checkpoint holds each network's learner
+state (online and target networks, optimiser, update count) by network name ("controller" and
+"meta", or "q" for flat DQN), the counters (env steps, parameter version, ...), the exploration
+schedule, the config as a plain dict and the goal names. It is one `torch.save` file written
+with `atomic_write`, so a crash leaves the old or the new checkpoint, never half of one; the
+newest `keep` are kept.
+
+Files are read with `torch.load(weights_only=True)`, which refuses anything but tensors and
+plain containers, and carry a SHA-256 digest of their contents, because a torch file with a
+flipped byte in a tensor otherwise loads without complaint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hdqn.common.runtime import atomic_write, remove_partial_writes
+
+FORMAT = "hdqn-learner-checkpoint"
+SCHEMA_VERSION = 2
+_FILE = re.compile(r"^checkpoint-(\d{8,})\.pt$")
+_LEARNER_KEYS = ("online", "target", "optimizer_name", "optimizer", "updates")
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be resumed from: unreadable, corrupted, or of another run."""
+
+
+def save_checkpoint(directory: str | Path, *, networks: Mapping[str, Mapping[str, Any]],
+                    counters: Mapping[str, int], schedule: Mapping[str, Any],
+                    config: Mapping[str, Any], goal_names: Sequence[str],
+                    keep: int = 3) -> Path:
+    """Write a new checkpoint into directory and return its path; older ones beyond keep go.
+
+    networks maps each network's name to its `DQNLearner.state_dict()`; counters are
+    non-negative integers; schedule and config hold plain values (numbers, strings, booleans,
+    lists, dicts).
+    """
+    if keep < 1:
+        raise ValueError(f"keep must be at least 1, got {keep}")
+    if not networks:
+        raise ValueError("save_checkpoint: no networks to save")
+    for name, state in networks.items():
+        _check_learner_state(state, name, "save_checkpoint")
+    payload = {
+        "format": FORMAT, "schema": SCHEMA_VERSION,
+        "networks": {str(name): _detached_copy(state) for name, state in networks.items()},
+        "counters": _counters(counters, "save_checkpoint"),
+        "schedule": _plain(schedule, "schedule"), "config": _plain(config, "config"),
+        "goal_names": [str(name) for name in goal_names],
+    }
+    payload["digest"] = _digest(payload)
+    folder = Path(directory)
+    folder.mkdir(parents=True, exist_ok=True)
+    remove_partial_writes(folder)
+    existing = _numbered(folder)
+    number = existing[-1][0] + 1 if existing else 1
+    final = folder / f"checkpoint-{number:08d}.pt"
+    with atomic_write(final) as handle:
+        torch.save(payload, handle)
+    for _, old in _numbered(folder)[:-keep]:
+        old.unlink(missing_ok=True)
+    return final
+
+
+def latest_checkpoint(directory: str | Path) -> Path | None:
+    """The newest checkpoint in directory, or None when there is none (or no directory)."""
+    numbered = _numbered(Path(directory))
+    return numbered[-1][1] if numbered else None
+
+
+def load_checkpoint(path: str | Path, *,
+                    goal_names: Sequence[str] | None = None) -> dict[str, Any]:
+    """Read and check a checkpoint; tensors come back on the CPU.
+
+    Returns the dict that was saved: networks, counters, schedule, config, goal_names.
+    Raises CheckpointError when the file is unreadable or corrupted, has another schema
+    version, or was written for goals other than goal_names (when given).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many kinds for a damaged or foreign file
+        raise CheckpointError(f"{path}: not a readable checkpoint (truncated, corrupted, or "
+                              f"holding more than tensors and plain values): "
+                              f"{str(error).splitlines()[0]}") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an hdqn learner checkpoint")
+    if payload.get("schema") != SCHEMA_VERSION:
+        raise CheckpointError(f"{path}: checkpoint schema version {payload.get('schema')!r}; "
+                              f"this hdqn reads version {SCHEMA_VERSION}")
+    stored_digest = payload.pop("digest", None)
+    if stored_digest != _digest(payload):
+        raise CheckpointError(f"{path}: contents do not match their digest (corrupted file)")
+    try:
+        networks = payload.get("networks")
+        if not isinstance(networks, dict) or not networks:
+            raise ValueError(f"{path}: 'networks' is missing")
+        for name, state in networks.items():
+            _check_learner_state(state, name, str(path))
+        _counters(payload.get("counters"), str(path))
+        for name in ("schedule", "config"):
+            if not isinstance(payload.get(name), dict):
+                raise ValueError(f"{path}: {name!r} is missing")
+    except ValueError as error:
+        raise CheckpointError(str(error)) from None
+    stored_goals = payload.get("goal_names")
+    if goal_names is not None and stored_goals != list(goal_names):
+        raise CheckpointError(f"{path}: written for goals {stored_goals}, this run has "
+                              f"{list(goal_names)}")
+    return payload
+
+
+def _numbered(folder: Path) -> list[tuple[int, Path]]:
+    if not folder.is_dir():
+        return []
+    found = [(int(match.group(1)), entry) for entry in folder.iterdir()
+             if (match := _FILE.match(entry.name)) and entry.is_file()]
+    return sorted(found)
+
+
+def _check_learner_state(state: Any, name: str, where: str) -> None:
+    if not isinstance(state, Mapping) or any(key not in state for key in _LEARNER_KEYS):
+        raise ValueError(f"{where}: {name!r} must be a DQNLearner.state_dict() with "
+                         f"{', '.join(_LEARNER_KEYS)}")
+
+
+def _counters(counters: Any, where: str) -> dict[str, int]:
+    if not isinstance(counters, Mapping):
+        raise ValueError(f"{where}: 'counters' must be a mapping of names to integers")
+    for name, value in counters.items():
+        if not isinstance(name, str) or isinstance(value, bool) or not isinstance(value, int) \
+                or value < 0:
+            raise ValueError(f"{where}: counter {name!r} must be a non-negative integer, "
+                             f"got {value!r}")
+    return {name: int(value) for name, value in counters.items()}
+
+
+def _detached_copy(value: Any) -> Any:
+    """Tensors copied to the CPU (training may go on); containers rebuilt."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().to("cpu", copy=True)
+    if isinstance(value, Mapping):
+        return {key: _detached_copy(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(_detached_copy(item) for item in value)
+    return value
+
+
+def _plain(value: Any, where: str) -> Any:
+    """Plain Python values only: numpy scalars would make the file unreadable with
+    weights_only, so numbers are converted and anything else is refused."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, int):
+        return int(value)
+    if isinstance(value, float):
+        return float(value)
+    if hasattr(value, "item") and getattr(value, "shape", None) == ():  # numpy scalar
+        return _plain(value.item(), where)
+    if isinstance(value, Mapping):
+        return {str(key): _plain(item, f"{where}.{key}") for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(item, where) for item in value]
+    raise ValueError(f"{where}: {type(value).__name__} cannot go into a checkpoint; use plain "
+                     f"numbers, strings, booleans, lists and dicts")
+
+
+def _digest(payload: Any) -> str:
+    hasher = hashlib.sha256()
+    _feed(hasher, payload)
+    return hasher.hexdigest()
+
+
+def _feed(hasher: Any, value: Any) -> None:
+    """Hash value's structure and contents in a canonical order."""
+    if isinstance(value, torch.Tensor):
+        tensor = value.detach().cpu().contiguous().reshape(-1)
+        hasher.update(f"T{tensor.dtype}{tuple(value.shape)}:".encode())
+        hasher.update(tensor.view(torch.uint8).numpy())
+    elif isinstance(value, Mapping):
+        hasher.update(f"D{len(value)}:".encode())
+        for key in sorted(value, key=repr):
+            hasher.update(f"{key!r}=".encode())
+            _feed(hasher, value[key])
+    elif isinstance(value, (list, tuple)):
+        hasher.update(f"L{len(value)}:".encode())
+        for item in value:
+            _feed(hasher, item)
+    else:
+        hasher.update(f"{type(value).__name__}:{value!r};".encode())

@@ -1,0 +1,83 @@
+"""How every hdqn process lives: tagged log lines, stopping on signals, atomic files.
+
+Nothing is torn down from inside a signal handler: SIGINT and SIGTERM set an event the main
+loop watches; it then closes its Zenoh session (a session left open can keep a Python process
+from exiting) and writes its checkpoint or snapshot on the normal exit path. Those files are
+written with `atomic_write`, so a crash leaves the old file or the new one, never half of one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import BinaryIO
+
+TEMPORARY_SUFFIX = ".partial"
+
+
+def process_logger(role: str, ident: str) -> logging.LoggerAdapter:
+    """A logger whose every line starts with `[role/id]`."""
+
+    class _Tagged(logging.LoggerAdapter):
+        def process(self, msg, kwargs):
+            return f"[{role}/{ident}] {msg}", kwargs
+
+    return _Tagged(logging.getLogger(f"hdqn.{role}"), {})
+
+
+@contextlib.contextmanager
+def stop_on_signals(on_signal: Callable[[str], None] | None = None,
+                    ) -> Iterator[threading.Event]:
+    """An event set by SIGINT or SIGTERM while the block runs; the old handlers come back after.
+
+    `on_signal(name)` is called first when given (the launcher records why it stops).
+    """
+    stop = threading.Event()
+
+    def handle(signum: int, _frame: object) -> None:
+        if on_signal is not None:
+            on_signal(signal.Signals(signum).name)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | Path) -> Iterator[BinaryIO]:
+    """A file handle whose contents replace `path` only once the block ends without error.
+
+    The data goes to a temporary file beside `path`, is fsynced, renamed over `path`, and the
+    rename is fsynced too; leftovers of a crashed write end in TEMPORARY_SUFFIX.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}{TEMPORARY_SUFFIX}")
+    try:
+        with open(temporary, "wb") as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
+    descriptor = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def remove_partial_writes(folder: str | Path) -> None:
+    """Delete what crashed `atomic_write`s left in `folder`."""
+    for leftover in Path(folder).glob(f".*{TEMPORARY_SUFFIX}"):
+        leftover.unlink(missing_ok=True)

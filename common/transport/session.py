@@ -1,0 +1,280 @@
+"""Zenoh for every hdqn process: options, sessions, publishers, status, presence.
+
+Every Zenoh subcommand takes the same options (`add_zenoh_arguments`), resolved against the
+config by `zenoh_settings`. Precedence, highest first: the command line, then a `--zenoh-config`
+JSON5 file where it sets a value, then the `zenoh` config section. Multicast scouting is off
+unless asked for, a peer listens on loopback unless told otherwise, and a client waits a bounded
+time for its router, so that start order does not matter within that time.
+
+Client mode (everything through the router) is the default. Peer mode links processes directly
+once the router has introduced them; here it lost the first data messages of a publisher while
+that link came up, so it is an option, not the default. Either way, what a process has put but
+not yet delivered when it closes its session is lost (up to the 16 MiB shared-memory pool on one
+host): a sender that must not lose its last messages keeps its session open until they arrive.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from hdqn.common.config import Config, ConfigError, set_value
+from hdqn.common.transport import codec
+from hdqn.common.transport.keys import Keys, check_key_chunk
+from hdqn.common.transport.messages import Sender, Status
+
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
+PEER_LISTEN = "tcp/127.0.0.1:0"
+MODES = ("client", "peer", "router")
+_RETRY_S = 0.25
+
+
+class ZenohSetupError(RuntimeError):
+    """A Zenoh session that cannot be opened as configured; the message says which setting."""
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """The Zenoh options of every networked subcommand."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument("--connect", action="append", metavar="ENDPOINT",
+                       help="endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default "
+                            "zenoh.connect, tcp/127.0.0.1:7447)")
+    group.add_argument("--listen", action="append", metavar="ENDPOINT",
+                       help="endpoint to listen on (repeatable; default zenoh.listen)")
+    group.add_argument("--zenoh-config", metavar="FILE",
+                       help="a Zenoh JSON5 config file (TLS, access control); the options "
+                            "above override it")
+    group.add_argument("--mode", choices=("client", "peer"),
+                       help="client: through the router; peer: direct links (default zenoh.mode)")
+    group.add_argument("--run", metavar="NAME",
+                       help="run name; every key lives under hdqn/NAME/ (default run.name)")
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How one process joins the Zenoh network. Empty endpoint tuples mean 'not set here'."""
+
+    run: str
+    mode: str = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str = ""
+    multicast_scouting: bool = False
+    connect_timeout_s: float = 10.0
+    # Set on the command line: win over the file too.
+    explicit_connect: bool = False
+    explicit_listen: bool = False
+    explicit_mode: bool = False
+
+
+def zenoh_settings(args: argparse.Namespace, config: Config) -> ZenohSettings:
+    """Resolve the Zenoh options against the config; `--run` is also written to `run.name` so
+    that the run directory follows it."""
+    if getattr(args, "run", None):
+        set_value(config, "run.name", args.run)
+    check_key_chunk(config.run.name, "run name")
+    z = config.zenoh
+    connect = tuple(args.connect) if getattr(args, "connect", None) else tuple(z.connect)
+    listen = tuple(args.listen) if getattr(args, "listen", None) else tuple(z.listen)
+    config_file = getattr(args, "zenoh_config", None) or z.config_file
+    if config_file and not Path(config_file).is_file():
+        raise ConfigError(f"--zenoh-config: no such file {config_file!r}")
+    return ZenohSettings(
+        run=config.run.name, mode=getattr(args, "mode", None) or z.mode, connect=connect,
+        listen=listen, config_file=config_file, multicast_scouting=z.multicast_scouting,
+        connect_timeout_s=z.connect_timeout_s,
+        explicit_connect=bool(getattr(args, "connect", None)),
+        explicit_listen=bool(getattr(args, "listen", None)),
+        explicit_mode=bool(getattr(args, "mode", None)))
+
+
+def _insert(zconfig: zenoh.Config, key: str, value: object, what: str) -> None:
+    try:
+        zconfig.insert_json5(key, json.dumps(value))
+    except zenoh.ZError as error:
+        raise ZenohSetupError(f"{what} {value!r}: {str(error).split(' at /')[0]}") from None
+
+
+def session_config(settings: ZenohSettings, mode: str | None = None) -> zenoh.Config:
+    """The zenoh.Config for these settings; `mode` forces a mode (the router's)."""
+    if settings.config_file:
+        try:
+            zconfig = zenoh.Config.from_file(settings.config_file)
+        except zenoh.ZError as error:
+            raise ZenohSetupError(f"Zenoh config {settings.config_file}: "
+                                  f"{str(error).split(' at /')[0]}") from None
+    else:
+        zconfig = zenoh.Config()
+    file_mode = json.loads(zconfig.get_json("mode"))
+    if mode is None:
+        mode = settings.mode if settings.explicit_mode or not file_mode else file_mode
+    if mode not in MODES:
+        raise ZenohSetupError(f"Zenoh mode {mode!r}: expected one of {', '.join(MODES)}")
+    _insert(zconfig, "mode", mode, "Zenoh mode")
+
+    file_connect = json.loads(zconfig.get_json("connect/endpoints"))
+    if settings.explicit_connect or not (isinstance(file_connect, list) and file_connect):
+        _insert(zconfig, "connect/endpoints", list(settings.connect), "connect endpoints")
+
+    file_listen = json.loads(zconfig.get_json("listen/endpoints"))
+    if settings.explicit_listen or not isinstance(file_listen, list):
+        listen = list(settings.listen)
+        if not listen and mode == "peer":
+            listen = [PEER_LISTEN]
+        if not listen and mode == "router":
+            listen = [DEFAULT_ROUTER_LISTEN]
+        _insert(zconfig, "listen/endpoints", listen, "listen endpoints")
+
+    if json.loads(zconfig.get_json("scouting/multicast/enabled")) is None:
+        _insert(zconfig, "scouting/multicast/enabled", settings.multicast_scouting,
+                "multicast scouting")
+    return zconfig
+
+
+def open_session(settings: ZenohSettings, mode: str | None = None) -> zenoh.Session:
+    """Open a session, retrying a client's connection until `connect_timeout_s` has passed."""
+    zconfig = session_config(settings, mode)
+    deadline = time.monotonic() + settings.connect_timeout_s
+    while True:
+        try:
+            return zenoh.open(zconfig)
+        except zenoh.ZError as error:
+            if time.monotonic() >= deadline:
+                raise ZenohSetupError(
+                    f"cannot open a Zenoh session (mode {json.loads(zconfig.get_json('mode'))}, "
+                    f"connect {list(settings.connect)}, listen {list(settings.listen)}): "
+                    f"{str(error).split(' at /')[0]}") from None
+        time.sleep(_RETRY_S)
+
+
+def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for data that must not be lost: RELIABLE, and BLOCK when queues are full
+    (Zenoh's default DROP loses large messages under load)."""
+    return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
+def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    """Wait until some subscriber matches (what is put before that is lost); says if one does."""
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def declare_liveliness(session: zenoh.Session, keys: Keys, role: str,
+                       ident: str) -> zenoh.LivelinessToken:
+    """Announce this process under hdqn/<run>/alive/<role>/<id> for as long as it lives."""
+    return session.liveliness().declare_token(keys.alive(role, ident))
+
+
+class StatusResponder:
+    """Answers hdqn/<run>/status/<role>/<id> with the process's counters, on that same key, so
+    a status client tells processes apart by the key of each reply."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, sender: Sender,
+                 counters: Callable[[], dict[str, Any]], log: Any,
+                 limits: codec.WireLimits = codec.DEFAULT_LIMITS) -> None:
+        self.key = keys.status(sender.role, sender.id)
+        self.sender, self.counters, self.log, self.limits = sender, counters, log, limits
+        self._queryable = session.declare_queryable(self.key, self._on_query)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        try:
+            query.reply(self.key, codec.encode(Status(self.sender, self.counters()), self.limits))
+        except Exception as error:  # a status reply must never take the process down
+            self.log.warning("status reply failed: %s", error)
+
+    def undeclare(self) -> None:
+        self._queryable.undeclare()
+
+
+class AliveWatcher:
+    """Follows the liveliness tokens of one role of a run ('*': every role), those already
+    there included.
+
+    `on_change(role, ident, joined, alive)` runs on Zenoh's thread, `alive` being how many
+    members there are after the change; `members` is the set of (role, id) alive now, bounded
+    by `max_members` (a flood of tokens cannot grow it without limit).
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str = "*",
+                 on_change: Callable[[str, str, bool, int], None] | None = None,
+                 max_members: int = 4096) -> None:
+        self.keys, self.role, self.max_members = keys, role, max_members
+        self.on_change = on_change
+        self._members: set[tuple[str, str]] = set()
+        self._lock = threading.Lock()
+        self._subscriber = session.liveliness().declare_subscriber(
+            keys.alive_of(role), self._on_sample, history=True)
+
+    @property
+    def members(self) -> set[tuple[str, str]]:
+        with self._lock:
+            return set(self._members)
+
+    def ids(self) -> set[str]:
+        """The ids alive now (of a watcher of one role)."""
+        return {ident for _, ident in self.members}
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        member = self.keys.parse_member(str(sample.key_expr))
+        if member is None:
+            return
+        joined = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            if joined:
+                if len(self._members) >= self.max_members or member in self._members:
+                    return
+                self._members.add(member)
+            elif member in self._members:
+                self._members.discard(member)
+            else:
+                return
+            alive = len(self._members)
+        if self.on_change is not None:
+            self.on_change(*member, joined, alive)
+
+    def undeclare(self) -> None:
+        self._subscriber.undeclare()
+
+
+def alive_members(session: zenoh.Session, keys: Keys, role: str = "*",
+                  timeout_s: float = 2.0) -> list[tuple[str, str]]:
+    """(role, id) of every process of `role` ('*': any) holding a liveliness token now."""
+    found = []
+    for reply in session.liveliness().get(keys.alive_of(role), timeout=timeout_s):
+        if reply.ok is not None:
+            member = keys.parse_member(str(reply.ok.key_expr))
+            if member:
+                found.append(member)
+    return found
+
+
+def collect_status(session: zenoh.Session, keys: Keys, role: str = "*",
+                   timeout_s: float = 2.0) -> dict[str, dict[str, Any]]:
+    """'role/id' -> counters of every status queryable of `role` that answers in time, named
+    by the key each reply came on; replies that do not decode are left out."""
+    status: dict[str, dict[str, Any]] = {}
+    for reply in session.get(keys.status_of(role), timeout=timeout_s):
+        if reply.ok is None:
+            continue
+        member = keys.parse_member(str(reply.ok.key_expr), "status")
+        if member is None:
+            continue
+        try:
+            message = codec.decode(reply.ok.payload.to_bytes(), expected=Status)
+        except codec.WireError:
+            continue
+        status["/".join(member)] = dict(message.counters)
+    return status

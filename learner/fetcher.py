@@ -1,0 +1,97 @@
+"""Sample queries kept in flight for one table, so a batch is usually waiting for the network.
+
+A few threads per table each ask the replay server for a minibatch, decode the answer (the
+trust boundary: nothing after the codec checks again) and queue the batch, bounded; an answer
+that must wait (`not_ready`) is remembered with its reason and retried after a short pause.
+Every answer's `ReplayProgress` goes to `on_progress`, which is how the learner counts
+experience.
+"""
+
+from __future__ import annotations
+
+import itertools
+import queue
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from hdqn.common.transport import codec
+from hdqn.common.transport.keys import Keys
+from hdqn.common.transport.messages import (
+    Batch,
+    NotReady,
+    ReplayProgress,
+    SampleReply,
+    SampleRequest,
+    Sender,
+)
+
+NOT_READY_BACKOFF_S = 0.2
+QUERY_TIMEOUT_S = 10.0
+
+
+class Fetcher:
+    """Keeps `in_flight` sample queries of one table outstanding; batches wait, bounded."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, sender: Sender, table: str,
+                 batch_size: int, in_flight: int, limits: codec.WireLimits,
+                 stop: threading.Event, log: Any,
+                 on_progress: Callable[[str, ReplayProgress], None]) -> None:
+        self.session, self.keys, self.sender, self.table = session, keys, sender, table
+        self.batch_size, self.limits, self.stop, self.log = batch_size, limits, stop, log
+        self.on_progress = on_progress
+        self.batches: queue.Queue[Batch] = queue.Queue(maxsize=in_flight)
+        self.not_ready = ""
+        self.failures = 0
+        self.received = 0
+        self._ids = itertools.count()
+        self.threads = [threading.Thread(target=self._fetch, name=f"fetch-{table}-{i}",
+                                         daemon=True) for i in range(in_flight)]
+        for thread in self.threads:
+            thread.start()
+
+    def _fetch(self) -> None:
+        while not self.stop.is_set():
+            request = SampleRequest(self.sender, self.table, self.batch_size, next(self._ids))
+            try:
+                replies = self.session.get(self.keys.sample, timeout=QUERY_TIMEOUT_S,
+                                           payload=codec.encode(request))
+                got = None
+                for reply in replies:
+                    if reply.ok is not None:
+                        got = codec.decode(reply.ok.payload.to_bytes(), self.limits,
+                                           (SampleReply, NotReady))
+            except (zenoh.ZError, codec.WireError) as error:
+                self.failures += 1
+                self.log.warning("sample query on %s failed: %s", self.table, error)
+                self.stop.wait(1.0)
+                continue
+            if got is None:
+                self.not_ready = "no reply"
+                self.stop.wait(NOT_READY_BACKOFF_S)
+                continue
+            self.on_progress(got.sender.id, got.progress)
+            if isinstance(got, NotReady) or got.table != self.table:
+                self.not_ready = got.reason if isinstance(got, NotReady) else "wrong table"
+                self.stop.wait(NOT_READY_BACKOFF_S)
+                continue
+            self.not_ready = ""
+            self.received += 1
+            while not self.stop.is_set():
+                try:
+                    self.batches.put(got.batch, timeout=0.5)
+                    break
+                except queue.Full:
+                    continue
+
+    def take(self) -> Batch | None:
+        try:
+            return self.batches.get_nowait()
+        except queue.Empty:
+            return None
+
+    def join(self, timeout_s: float) -> None:
+        for thread in self.threads:
+            thread.join(timeout=timeout_s)

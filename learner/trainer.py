@@ -1,0 +1,238 @@
+"""The learner's core, without Zenoh: when each network updates, what it trains on, what goes out.
+
+- **Experience** is counted in env steps from the `ReplayProgress` every sample answer carries
+  (per replay server and incarnation, so a restarted server is not counted twice).
+- **Cadence**: each network makes `updates_per_env_step` updates per env step (Algorithm 1
+  updates both networks at every step), counted from the step at which its table first gave a
+  batch, so readiness brings no burst of updates.
+- **Targets**: soft after every update (in the learner), or a hard copy every
+  `target_every_env_steps` env steps, here.
+- **Parameters** go out every `broadcast_every` updates, with a version and the exploration
+  schedule (h-DQN's epsilon2, flat DQN's epsilon); checkpoints every `checkpoint_every_s`.
+
+The process shell (`process.py`) fetches batches, publishes what this decides, and answers
+status with `counters()`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from hdqn.common.algo.exploration import LinearSchedule
+from hdqn.common.config import Config, to_dict
+from hdqn.common.domains import Domain
+from hdqn.common.model.params import pack_networks
+from hdqn.common.transport.messages import Batch, Params, ReplayProgress, Sender
+from hdqn.learner.dqn import DQNLearner, make_learners
+
+MAX_EPISODE_STATS = 10_000  # actor episodes waiting to be summarised, at most
+_ORIGIN = "origin."  # checkpoint counters: env step at which a network started learning
+_SEEN = "replay_seen."  # and how many env steps of each replay incarnation were counted
+
+
+@dataclass
+class Figures:
+    """What one update reports, for the metrics."""
+
+    name: str
+    loss: float
+    mean_q: float
+    mean_target: float
+    grad_norm: float
+    updates: int
+    td_errors: np.ndarray
+
+
+class Trainer:
+    def __init__(self, config: Config, domain: Domain, device: torch.device,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.config, self.domain, self.clock = config, domain, clock
+        self.agent = config.run.agent
+        self.learners: dict[str, DQNLearner] = make_learners(self.agent, config.learner, domain,
+                                                             device)
+        ex = config.exploration
+        if self.agent == "dqn":
+            self.schedule = LinearSchedule(ex.epsilon_start, ex.epsilon_end, ex.dqn_anneal_steps)
+            self.phase1_steps = 0
+        else:
+            self.schedule = LinearSchedule(ex.epsilon_start, ex.epsilon_end, ex.anneal_steps,
+                                           hold=ex.phase1_steps)
+            self.phase1_steps = ex.phase1_steps
+        self.env_steps = 0
+        self.version = 0
+        self.origins: dict[str, int] = {}
+        self._seen: dict[str, int] = {}  # "<server>.<incarnation>" -> env steps counted
+        lc = config.learner
+        self._next_copy = {name: lc.target_every_env_steps for name in self.learners}
+        self._since_broadcast = 0
+        self._last_checkpoint = clock()
+        self.skipped = 0
+
+    # --- experience and cadence --------------------------------------------------------
+    def observe(self, server: str, progress: ReplayProgress) -> None:
+        """Count the env steps a replay server reports beyond what was counted of it."""
+        key = f"{server}.{progress.incarnation}"
+        seen = self._seen.get(key, 0)
+        if progress.env_steps > seen:
+            self.env_steps += progress.env_steps - seen
+            self._seen[key] = progress.env_steps
+            self._refresh_hard_targets()
+            while len(self._seen) > 64:  # old incarnations: forgotten, bounded
+                self._seen.pop(next(iter(self._seen)))
+
+    def wants(self, name: str) -> bool:
+        """Whether network `name` is owed an update by the experience so far."""
+        origin = self.origins.get(name)
+        if origin is None:
+            return self.env_steps > 0
+        upe = self.config.learner.updates_per_env_step
+        return self.learners[name].updates < upe * (self.env_steps - origin)
+
+    def train(self, name: str, batch: Batch) -> Figures:
+        """One update of network `name`; FloatingPointError (counted in `skipped`) when the batch
+        diverged, and the step was not taken."""
+        learner = self.learners[name]
+        if name not in self.origins:
+            upe = self.config.learner.updates_per_env_step
+            self.origins[name] = self.env_steps - (math.ceil(1 / upe) if upe > 0 else 0)
+        try:
+            figures = learner.update(batch)
+        except FloatingPointError:
+            self.skipped += 1
+            raise
+        self._since_broadcast += 1
+        return Figures(name, figures["loss"], figures["mean_q"], figures["mean_target"],
+                       figures["grad_norm"], figures["updates"], figures["td_errors"])
+
+    def _refresh_hard_targets(self) -> None:
+        if self.config.learner.target_update != "hard":
+            return
+        every = self.config.learner.target_every_env_steps
+        for name, learner in self.learners.items():
+            if self.env_steps >= self._next_copy[name]:
+                learner.copy_target()
+                self._next_copy[name] = (self.env_steps // every + 1) * every
+
+    # --- schedule and parameters ---------------------------------------------------------
+    @property
+    def phase(self) -> int:
+        return 1 if self.env_steps < self.phase1_steps else 2
+
+    @property
+    def epsilon(self) -> float:
+        """What the actors explore with: h-DQN's epsilon2, or flat DQN's epsilon."""
+        return float(self.schedule(self.env_steps))
+
+    @property
+    def updates(self) -> int:
+        return sum(learner.updates for learner in self.learners.values())
+
+    def broadcast_due(self) -> bool:
+        return self._since_broadcast >= self.config.learner.broadcast_every
+
+    def params(self, sender: Sender) -> Params:
+        """The next parameter message (a new version)."""
+        self.version += 1
+        self._since_broadcast = 0
+        networks = {name: learner.online for name, learner in self.learners.items()}
+        return Params(sender, self.version,
+                      pack_networks(networks, self.config.learner.broadcast_dtype),
+                      epsilon=self.epsilon, phase=self.phase, env_steps=self.env_steps,
+                      updates=self.updates)
+
+    # --- checkpoints -------------------------------------------------------------------
+    def checkpoint_due(self) -> bool:
+        every = self.config.learner.checkpoint_every_s
+        return every > 0 and self.clock() - self._last_checkpoint >= every
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """The keyword arguments of `save_checkpoint`."""
+        self._last_checkpoint = self.clock()
+        counters = {"env_steps": self.env_steps, "param_version": self.version,
+                    **{f"{name}_updates": learner.updates
+                       for name, learner in self.learners.items()},
+                    **{f"{_ORIGIN}{name}": max(0, origin) for name, origin in
+                       self.origins.items()},
+                    **{f"{_SEEN}{key}": seen for key, seen in self._seen.items()}}
+        return {"networks": {name: learner.state_dict()
+                             for name, learner in self.learners.items()},
+                "counters": counters,
+                "schedule": {"phase": self.phase, "epsilon": self.epsilon},
+                "config": to_dict(self.config), "goal_names": self.domain.goal_names}
+
+    def resume(self, state: Mapping[str, Any]) -> None:
+        """Carry on from a checkpoint of this run (ValueError when its networks differ)."""
+        networks = state["networks"]
+        if set(networks) != set(self.learners):
+            raise ValueError(f"the checkpoint holds networks {sorted(networks)}, this "
+                             f"{self.agent} learner has {sorted(self.learners)}")
+        for name, learner in self.learners.items():
+            learner.load_state_dict(networks[name])
+        counters = state["counters"]
+        self.env_steps = int(counters["env_steps"])
+        self.version = int(counters["param_version"])
+        self.origins = {key[len(_ORIGIN):]: int(value) for key, value in counters.items()
+                        if key.startswith(_ORIGIN)}
+        self._seen = {key[len(_SEEN):]: int(value) for key, value in counters.items()
+                      if key.startswith(_SEEN)}
+        every = self.config.learner.target_every_env_steps
+        self._next_copy = {name: (self.env_steps // every + 1) * every for name in self.learners}
+
+    # --- observability -------------------------------------------------------------------
+    def counters(self) -> dict[str, Any]:
+        counters: dict[str, Any] = {
+            "agent": self.agent, "updates": self.updates, "param_version": self.version,
+            "env_steps": self.env_steps, "phase": self.phase,
+            "epsilon": round(self.epsilon, 4), "skipped_batches": self.skipped}
+        for name, learner in self.learners.items():
+            counters[f"{name}_updates"] = learner.updates
+            counters[f"{name}_target_copies"] = learner.target_copies
+        return counters
+
+    def progress_scalars(self) -> dict[str, float]:
+        """learner/* scalars: cumulative updates per network, version, schedule, experience."""
+        values = {f"learner/{name}_updates": float(learner.updates)
+                  for name, learner in self.learners.items()}
+        values.update({"learner/param_version": float(self.version),
+                       "learner/epsilon": self.epsilon,
+                       "learner/env_steps": float(self.env_steps)})
+        return values
+
+
+class EpisodeStats:
+    """The actors' per-episode statistics, gathered (bounded) and summarised for the metrics."""
+
+    KEYS = ("extrinsic_return", "steps", "goals_chosen", "goals_reached")
+
+    def __init__(self, goal_names: tuple[str, ...], events: tuple[str, ...]) -> None:
+        self.goal_names, self.events = goal_names, events
+        self._episodes: list[dict[str, float]] = []
+
+    def add(self, values: Mapping[str, float]) -> None:
+        if len(self._episodes) < MAX_EPISODE_STATS:
+            self._episodes.append(dict(values))
+
+    def summarise(self, version: int) -> dict[str, float]:
+        """actors/* and goals/* scalars of the episodes since the last call ({} if none)."""
+        episodes, self._episodes = self._episodes, []
+        if not episodes:
+            return {}
+        values = {f"actors/{key}": float(np.mean([e.get(key, 0.0) for e in episodes]))
+                  for key in (*self.KEYS, *self.events)}
+        values["actors/episodes"] = float(len(episodes))
+        values["actors/param_lag"] = float(np.mean([version - e.get("param_version", 0.0)
+                                                    for e in episodes]))
+        for goal, name in enumerate(self.goal_names):
+            chosen = sum(e.get(f"chosen_{goal}", 0.0) for e in episodes)
+            reached = sum(e.get(f"reached_{goal}", 0.0) for e in episodes)
+            values[f"goals/chosen/{name}"] = chosen
+            if chosen:
+                values[f"goals/success/{name}"] = reached / chosen
+        return values

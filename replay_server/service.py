@@ -1,0 +1,338 @@
+"""The replay server's core: D1 and D2 behind their locks and rate limiters, without Zenoh.
+
+`insert` takes the records the codec decoded (D1 segments, D2 transitions, priority updates)
+and `sample` answers a request with a batch or a `NotReady` naming the reason, the rate
+limiter having the last word. Every answer carries the server's `ReplayProgress`: how many env
+steps this incarnation has put into D1, from which the learner counts experience. Rejections
+are counted by key and reason; the 1st, 10th, 100th... of each is logged, so that a flood of
+garbage cannot flood the log. `status()` is what `hdqn status` shows. The Zenoh shell
+(`server.py`) feeds it from subscribers and a queryable.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import random
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hdqn.common.config import Config
+from hdqn.common.transport import codec
+from hdqn.common.transport.messages import (
+    D1Segment,
+    D2Transitions,
+    NotReady,
+    PriorityUpdate,
+    ReplayProgress,
+    SampleReply,
+    SampleRequest,
+    Sender,
+    Shapes,
+)
+from hdqn.replay_server.d1 import D1Table
+from hdqn.replay_server.d2 import D2Table
+from hdqn.replay_server.rate_limiter import RateLimiter
+from hdqn.replay_server.snapshot import load_snapshot, save_snapshot
+
+SNAPSHOT_NAME = "snapshot.npz"
+RATE_WINDOW_S = 10.0
+
+
+def snapshot_path(config: Config) -> Path:
+    """Where the server of this config keeps its snapshot."""
+    return config.run.directory() / "replay" / SNAPSHOT_NAME
+
+
+class IngestQueue:
+    """A FIFO bounded both in items and in bytes; `put` waits for room up to a timeout.
+
+    One item larger than the byte bound is still admitted when the queue is empty, so that a
+    message the codec accepted can always get through.
+    """
+
+    def __init__(self, max_items: int, max_bytes: int) -> None:
+        self.max_items = max_items
+        self.max_bytes = max_bytes
+        self.waits = 0  # puts that found the queue full
+        self.wait_s = 0.0  # time they spent waiting
+        self._items: collections.deque[tuple[Any, int]] = collections.deque()
+        self._bytes = 0
+        self._changed = threading.Condition()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    @property
+    def nbytes(self) -> int:
+        return self._bytes
+
+    def put(self, item: Any, nbytes: int, timeout: float) -> bool:
+        """Enqueue unless still full after `timeout` seconds; says whether it was enqueued."""
+        def has_room() -> bool:
+            return not self._items or (len(self._items) < self.max_items
+                                       and self._bytes + nbytes <= self.max_bytes)
+
+        with self._changed:
+            if not has_room():
+                self.waits += 1
+                started = time.monotonic()
+                room = self._changed.wait_for(has_room, timeout)
+                self.wait_s += time.monotonic() - started
+                if not room:
+                    return False
+            self._items.append((item, nbytes))
+            self._bytes += nbytes
+            self._changed.notify_all()
+            return True
+
+    def get(self, timeout: float) -> Any | None:
+        """The oldest item, or None after `timeout` seconds of an empty queue."""
+        with self._changed:
+            if not self._changed.wait_for(lambda: bool(self._items), timeout):
+                return None
+            item, nbytes = self._items.popleft()
+            self._bytes -= nbytes
+            self._changed.notify_all()
+            return item
+
+
+@dataclass
+class Table:
+    """One table with what guards it: its lock, its rate limiter and its random stream."""
+
+    name: str
+    store: D1Table | D2Table
+    limiter: RateLimiter
+    rng: np.random.Generator
+    lock: threading.Lock
+    inserted: int = 0  # items inserted by this process
+    sampled: int = 0  # items sampled by this process
+
+
+class _Rates:
+    """Items per second over the last few seconds, from totals sampled on each tick."""
+
+    def __init__(self) -> None:
+        self._history: collections.deque[tuple[float, dict[str, int]]] = collections.deque()
+
+    def tick(self, now: float, totals: dict[str, int]) -> None:
+        self._history.append((now, totals))
+        while len(self._history) > 2 and now - self._history[1][0] >= RATE_WINDOW_S:
+            self._history.popleft()
+
+    def per_second(self, name: str) -> float:
+        if len(self._history) < 2:
+            return 0.0
+        (t0, first), (t1, last) = self._history[0], self._history[-1]
+        return (last[name] - first[name]) / max(t1 - t0, 1e-9)
+
+
+class ReplayService:
+    """D1 and D2 of one run, their limiters, rejection counts and snapshots."""
+
+    def __init__(self, config: Config, shapes: Shapes, sender: Sender, log: Any,
+                 snapshot_file: Path | None = None) -> None:
+        self.config, self.shapes, self.sender, self.log = config, shapes, sender, log
+        self.limits = codec.WireLimits(shapes, max_payload=config.zenoh.max_message_mib * 2**20)
+        self.snapshot_path = snapshot_file or snapshot_path(config)
+        self.incarnation = random.SystemRandom().getrandbits(63)
+        self.env_steps = 0  # controller steps this incarnation inserted into D1
+        self.tables = self._restore_or_create()
+        self.started = time.monotonic()
+        self._counts_lock = threading.Lock()
+        self.rejected: collections.Counter[str] = collections.Counter()
+        self.actor_steps: collections.OrderedDict[str, int] = collections.OrderedDict()
+        self.alive: dict[tuple[str, str], float] = {}
+        self.rates = _Rates()
+        self.snapshots = 0
+        self.last_snapshot_s = 0.0
+        self.last_snapshot_at = time.monotonic()
+
+    # -- tables and snapshots -------------------------------------------------------------
+
+    def _new_stores(self) -> dict[str, D1Table | D2Table]:
+        replay, shapes = self.config.replay, self.shapes
+        sampling = {"sampler": replay.sampler, "alpha": replay.priority_alpha,
+                    "beta": replay.priority_beta}
+        return {"d1": D1Table(replay.d1_capacity, shapes.frame, shapes.stack, **sampling),
+                "d2": D2Table(replay.d2_capacity, shapes.state, shapes.n_goals, **sampling)}
+
+    def _restore_or_create(self) -> dict[str, Table]:
+        replay = self.config.replay
+        counts: dict[str, dict[str, Any]] = {}
+        try:
+            stores, extra = load_snapshot(self.snapshot_path)
+            counts = extra.get("limiters", {})
+            self.log.info("restored %s: d1 %d transitions, d2 %d", self.snapshot_path,
+                          len(stores["d1"]), len(stores["d2"]))
+            for name, capacity in (("d1", replay.d1_capacity), ("d2", replay.d2_capacity)):
+                if stores[name].capacity != capacity:
+                    self.log.warning("%s keeps the snapshot's capacity %d, not the configured "
+                                     "%d", name, stores[name].capacity, capacity)
+        except FileNotFoundError:
+            stores = self._new_stores()
+        learner = self.config.learner
+        ratio = learner.updates_per_env_step * learner.batch_size if replay.rate_limit else 0.0
+        tables = {}
+        seeds = np.random.SeedSequence(self.config.run.seed).spawn(2)
+        for (name, store), seed in zip(stores.items(), seeds, strict=True):
+            saved = counts.get(name, {})
+            ready_at = saved.get("ready_at")
+            limiter = RateLimiter(getattr(replay, f"{name}_min_size"), ratio,
+                                  replay.error_buffer, name=name,
+                                  inserts=int(saved.get("inserts", 0)),
+                                  samples=int(saved.get("samples", 0)),
+                                  ready_at=None if ready_at is None else int(ready_at))
+            tables[name] = Table(name, store, limiter, np.random.default_rng(seed),
+                                 threading.Lock())
+        return tables
+
+    @contextlib.contextmanager
+    def _all_locked(self) -> Iterator[None]:
+        with self.tables["d1"].lock, self.tables["d2"].lock:
+            yield
+
+    def snapshot(self) -> None:
+        """Write both tables atomically; inserts and samples wait while it is written."""
+        started = time.monotonic()
+        with self._all_locked():
+            extra = {"limiters": {name: t.limiter.state() for name, t in self.tables.items()}}
+            save_snapshot(self.snapshot_path, {n: t.store for n, t in self.tables.items()},
+                          extra)
+            sizes = {name: len(t.store) for name, t in self.tables.items()}
+        self.snapshots += 1
+        self.last_snapshot_at = time.monotonic()
+        self.last_snapshot_s = self.last_snapshot_at - started
+        self.log.info("snapshot %s: d1 %d, d2 %d in %.2f s", self.snapshot_path, sizes["d1"],
+                      sizes["d2"], self.last_snapshot_s)
+
+    # -- rejections -----------------------------------------------------------------------
+
+    def reject(self, key: str, reason: str, detail: str, source: str) -> None:
+        """Count a dropped message; log the 1st, 10th, 100th... of each kind."""
+        name = f"{key}.{reason}"
+        with self._counts_lock:
+            self.rejected[name] += 1
+            count = self.rejected[name]
+        if count == 10 ** (len(str(count)) - 1):
+            self.log.warning("rejected a %s message from %s (%s: %d so far): %s", key, source,
+                             name, count, detail[:200])
+
+    def check_run(self, sender: Sender) -> None:
+        if sender.run != self.sender.run:
+            raise codec.WireError("wrong_run", f"sent for run {sender.run!r}")
+
+    # -- data -----------------------------------------------------------------------------
+
+    def insert(self, message: D1Segment | D2Transitions | PriorityUpdate) -> None:
+        """Store a decoded record; one that breaks a table's invariants is rejected."""
+        if isinstance(message, PriorityUpdate):
+            table = self.tables[message.table]
+            try:
+                with table.lock:
+                    table.store.update_priorities(message.indices, message.priorities)
+            except ValueError as error:
+                self.reject("priorities", "inconsistent", str(error), message.sender.id)
+            return
+        name = "d1" if isinstance(message, D1Segment) else "d2"
+        table = self.tables[name]
+        try:
+            with table.lock:
+                added = table.store.add(message)
+                size = len(table.store)
+        except ValueError as error:
+            self.reject(name, "inconsistent", str(error), message.sender.id)
+            return
+        if name == "d1":
+            experience = added
+            with self._counts_lock:
+                self.env_steps += added
+                actor = message.sender.id
+                self.actor_steps[actor] = self.actor_steps.pop(actor, 0) + added
+                while len(self.actor_steps) > self.config.replay.max_actors:
+                    self.actor_steps.popitem(last=False)
+        else:
+            experience = int(message.steps.sum())
+        table.limiter.on_insert(experience, size)
+        table.inserted += added
+
+    @property
+    def progress(self) -> ReplayProgress:
+        return ReplayProgress(self.incarnation, self.env_steps)
+
+    def sample(self, request: SampleRequest) -> SampleReply | NotReady:
+        """A batch, or why there is none yet; WireError for a request too big to answer."""
+        if codec.batch_nbytes(self.shapes, request.table, request.batch_size) \
+                > self.limits.max_payload - 4096:
+            raise codec.WireError("too_large", f"a {request.table} batch of "
+                                  f"{request.batch_size} exceeds the message size limit")
+        table = self.tables[request.table]
+        with table.lock:
+            reason = table.limiter.check(len(table.store), request.batch_size)
+            if reason is None:
+                batch = table.store.sample(request.batch_size, table.rng)
+                table.limiter.on_sample(request.batch_size)
+                table.sampled += request.batch_size
+        if reason is not None:
+            return NotReady(self.sender, request.table, request.request_id, self.progress,
+                            reason[:self.limits.max_text])
+        return SampleReply(self.sender, request.request_id, self.progress, batch)
+
+    # -- presence and status ---------------------------------------------------------------
+
+    def member(self, role: str, ident: str, joined: bool) -> None:
+        """A process of the run joined or left (bounded: a flood of tokens cannot grow this)."""
+        who = (role, ident)
+        with self._counts_lock:
+            if joined and len(self.alive) < self.config.replay.max_actors * 2:
+                self.alive[who] = time.monotonic()
+            elif not joined:
+                self.alive.pop(who, None)
+        self.log.info("%s %s/%s", "joined:" if joined else "left:", role, ident)
+
+    def tick(self) -> None:
+        totals = {f"{name}.{what}": getattr(table, what) for name, table in self.tables.items()
+                  for what in ("inserted", "sampled")}
+        self.rates.tick(time.monotonic(), totals)
+
+    def status(self, ingest: IngestQueue | None = None) -> dict[str, Any]:
+        """Sizes, rates, rejections, the attached actors, and the ingestion queue if given."""
+        counters: dict[str, Any] = {"uptime_s": round(time.monotonic() - self.started, 3),
+                                    "env_steps": self.env_steps}
+        for name, table in self.tables.items():
+            with table.lock:
+                size, nbytes = len(table.store), table.store.nbytes
+            ready = table.limiter.check(size, self.config.learner.batch_size)
+            limiter = table.limiter.state()
+            counters[name] = {
+                "size": size, "capacity": table.store.capacity, "nbytes": nbytes,
+                "sampler": table.store.sampler, "inserted": table.inserted,
+                "sampled": table.sampled,
+                "inserts_per_s": round(self.rates.per_second(f"{name}.inserted"), 1),
+                "samples_per_s": round(self.rates.per_second(f"{name}.sampled"), 1),
+                "limiter_env_steps": limiter["inserts"], "limiter_samples": limiter["samples"],
+                "not_ready": (ready or "")[:self.limits.max_text],
+            }
+        with self._counts_lock:
+            counters["rejected"] = dict(self.rejected)
+            counters["rejected_total"] = sum(self.rejected.values())
+            alive_actors = [ident for role, ident in self.alive if role == "actor"]
+            counters["actors"] = {ident: self.actor_steps.get(ident, 0)
+                                  for ident in alive_actors[:self.limits.max_entries]}
+            counters["alive"] = dict(collections.Counter(role for role, _ in self.alive))
+        if ingest is not None:
+            counters["ingest"] = {"queued": len(ingest), "queued_bytes": ingest.nbytes,
+                                  "max_items": ingest.max_items, "max_bytes": ingest.max_bytes,
+                                  "waits": ingest.waits, "wait_s": round(ingest.wait_s, 3)}
+        counters["snapshot"] = {"path": str(self.snapshot_path)[-self.limits.max_text:],
+                                "count": self.snapshots,
+                                "seconds": round(self.last_snapshot_s, 3),
+                                "age_s": round(time.monotonic() - self.last_snapshot_at, 1)}
+        return counters

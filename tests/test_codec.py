@@ -1,0 +1,290 @@
+"""The wire codec: every kind round-trips, and whatever else arrives is refused with a reason."""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from hdqn.common.transport import codec
+from hdqn.common.transport.codec import WireError, WireLimits
+from hdqn.common.transport.messages import (
+    D2Transitions,
+    NotReady,
+    Params,
+    PriorityUpdate,
+    ReplayProgress,
+    SampleReply,
+    SampleRequest,
+    Stats,
+    Status,
+)
+from tests.conftest import (
+    ACTOR,
+    LIMITS,
+    MONTEZUMA,
+    REPLAY,
+    d1_batch,
+    d2_batch,
+    segment,
+    transitions,
+)
+
+RNG = np.random.default_rng(7)
+PROGRESS = ReplayProgress(incarnation=2**62 + 5, env_steps=123_456)
+
+
+def every_kind() -> list:
+    return [
+        segment(RNG),
+        segment(RNG, first_step=40, episode_end=False),
+        transitions(RNG),
+        SampleRequest(ACTOR, "d2", 32, 12),
+        SampleReply(REPLAY, 12, PROGRESS, d1_batch(RNG)),
+        SampleReply(REPLAY, 14, PROGRESS, d2_batch(RNG)),
+        NotReady(REPLAY, "d1", 15, PROGRESS, "d1 holds 10 of the 500 transitions needed"),
+        PriorityUpdate(ACTOR, "d1", np.array([4, 9], np.int64), np.array([0.5, 2.0], np.float32)),
+        Params(ACTOR, 7, {"controller.conv1.weight": RNG.standard_normal((32, 5, 8, 8)).astype(
+            np.float32), "meta.fc.bias": np.zeros(6, np.float16)}, 0.35, 2, 1_000_000, 250_000),
+        Status(REPLAY, {"uptime_s": 3.5, "d1": {"size": 10, "sampler": "uniform"},
+                        "ready": True}),
+        Stats(ACTOR, {"episode_return": 400.0, "episodes": 12.0}),
+    ]
+
+
+def same(a: object, b: object) -> bool:
+    if isinstance(a, np.ndarray):
+        return (isinstance(b, np.ndarray) and a.dtype == b.dtype and a.shape == b.shape
+                and np.array_equal(a, b))
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if dataclasses.is_dataclass(a):
+        return type(a) is type(b) and all(same(getattr(a, f.name), getattr(b, f.name))
+                                          for f in dataclasses.fields(a))
+    return a == b and type(a) is type(b)
+
+
+@pytest.mark.parametrize("message", every_kind(), ids=lambda m: type(m).__name__)
+def test_every_kind_round_trips_and_names_its_kind(message):
+    payload = codec.encode(message)
+    assert same(codec.decode(payload, LIMITS), message)
+    assert same(codec.decode(payload, LIMITS, type(message)), message)
+
+
+def test_decoded_arrays_are_read_only_views():
+    decoded = codec.decode(codec.encode(segment(RNG)), LIMITS)
+    assert not decoded.frames.flags.writeable
+
+
+def test_a_decoder_asked_for_one_kind_refuses_another():
+    with pytest.raises(WireError) as caught:
+        codec.decode(codec.encode(segment(RNG)), LIMITS, D2Transitions)
+    assert caught.value.reason == "bad_kind"
+
+
+def test_a_process_without_shapes_takes_no_data():
+    with pytest.raises(WireError) as caught:
+        codec.decode(codec.encode(segment(RNG)))
+    assert caught.value.reason == "bad_kind"
+    assert codec.decode(codec.encode(Stats(ACTOR, {"x": 1.0}))).values == {"x": 1.0}
+
+
+def raw(message: object) -> dict:
+    return msgpack.unpackb(codec.encode(message), raw=False)
+
+
+def pack(body: object) -> bytes:
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def reason_of(payload: bytes, limits: WireLimits = LIMITS) -> str:
+    with pytest.raises(WireError) as caught:
+        codec.decode(payload, limits)
+    assert caught.value.detail, "every rejection says what was wrong"
+    return caught.value.reason
+
+
+def with_array(body: dict, name: str, array: np.ndarray) -> dict:
+    body[name] = {"dtype": str(array.dtype), "shape": list(array.shape), "data": array.tobytes()}
+    return body
+
+
+def test_rejections_carry_a_machine_reason():
+    good = segment(RNG)
+    payload = codec.encode(good)
+    assert reason_of(b"\xc1") == "not_msgpack"
+    assert reason_of(pickle.dumps({"v": 2})) == "not_msgpack"
+    assert reason_of(payload[:-1]) == "truncated"
+    assert reason_of(payload[: len(payload) // 2]) == "truncated"
+    assert reason_of(payload[:3]) == "truncated"
+    assert reason_of(payload, WireLimits(MONTEZUMA, max_payload=1000)) == "too_large"
+    assert reason_of(pack({**raw(good), "v": 1})) == "bad_version"
+    assert reason_of(pack({**raw(good), "v": True})) == "bad_version"
+    assert reason_of(pack({**raw(good), "kind": "d3_segment"})) == "bad_kind"
+    assert reason_of(pack(msgpack.ExtType(1, b"x"))) == "bad_type"
+    assert reason_of(pack({**raw(good), "episode": msgpack.Timestamp(1)})) == "bad_type"
+    assert reason_of(pack([1, 2])) == "bad_type"
+    assert reason_of(pack({**raw(good), "episode": "3"})) == "bad_type"
+    assert reason_of(pack({**raw(good), "id": "a/b"})) == "bad_name"
+    assert reason_of(pack({**raw(good), "id": "x\ny"})) == "bad_name"
+    body = raw(good)
+    del body["episode"]
+    assert reason_of(pack(body)) == "missing_field"
+    body = raw(good)
+    del body["frames"]["data"]
+    assert reason_of(pack(body)) == "missing_field"
+
+
+@pytest.mark.parametrize("name, array, reason", [
+    ("frames", np.zeros((6, 84, 84), np.float32), "bad_dtype"),
+    ("frames", np.zeros((6, 84, 83), np.uint8), "bad_shape"),
+    ("frames", np.zeros((5, 84, 84), np.uint8), "bad_shape"),  # the reset frame is missing
+    ("action", np.zeros(5, np.int64), "bad_dtype"),
+    ("action", np.full(5, 18, np.uint8), "out_of_range"),
+    ("goal", np.full(5, 6, np.uint8), "out_of_range"),
+    ("intrinsic", np.full(5, np.nan, np.float32), "out_of_range"),
+    ("extrinsic", np.full(5, np.inf, np.float32), "out_of_range"),
+    ("terminal", np.full(5, 2, np.uint8).view(np.bool_), "out_of_range"),
+    ("goal_reached", np.zeros(4, np.bool_), "bad_shape"),
+])
+def test_a_d1_segment_with_a_bad_array_is_refused(name, array, reason):
+    assert reason_of(pack(with_array(raw(segment(RNG)), name, array))) == reason
+
+
+def test_array_maps_that_lie_are_refused():
+    for key, value, reason in (("dtype", "object", "bad_dtype"), ("shape", [7, 84, 84],
+                                                                   "bad_shape"),
+                               ("shape", [-6, 84, 84], "bad_shape"), ("data", "text", "bad_type")):
+        body = raw(segment(RNG))
+        body["frames"][key] = value
+        assert reason_of(pack(body)) == reason
+
+
+def test_the_goal_and_frame_bounds_follow_the_run_shapes():
+    seven_goals = codec.encode(segment(RNG, goal=np.full(5, 6, np.uint8)))
+    assert reason_of(seven_goals) == "out_of_range"
+    seven = WireLimits(dataclasses.replace(MONTEZUMA, n_goals=7))
+    assert codec.decode(seven_goals, seven).goal.max() == 6
+    grid = WireLimits(dataclasses.replace(MONTEZUMA, frame=(10, 8, 8), stack=1))
+    assert reason_of(codec.encode(segment(RNG)), grid) == "bad_shape"
+
+
+def test_segment_length_is_bounded():
+    n = LIMITS.max_segment_steps + 1
+    assert reason_of(codec.encode(segment(RNG, n=n))) == "out_of_range"
+
+
+def test_d2_transitions_and_requests_are_range_checked():
+    good = transitions(RNG)
+    assert reason_of(pack(with_array(raw(good), "steps", np.zeros(3, np.int32)))) \
+        == "out_of_range"
+    assert reason_of(pack(with_array(raw(good), "start_state", np.zeros(
+        (3, 4, 84, 84), np.float32)))) == "bad_dtype"
+    no_goal = np.zeros((3, 6), bool)
+    assert reason_of(pack(with_array(raw(good), "next_goals", no_goal))) == "out_of_range"
+    request = raw(SampleRequest(ACTOR, "d1", 32, 1))
+    assert reason_of(pack({**request, "batch_size": 0})) == "out_of_range"
+    assert reason_of(pack({**request, "batch_size": 4097})) == "out_of_range"
+    assert reason_of(pack({**request, "table": "d3"})) == "out_of_range"
+    assert reason_of(pack({**request, "request_id": -1})) == "out_of_range"
+
+
+def test_sample_replies_must_hold_the_whole_batch_and_index_only_its_frames():
+    body = raw(SampleReply(REPLAY, 1, PROGRESS, d1_batch(RNG)))
+    del body["batch"]["weights"]
+    assert reason_of(pack(body)) == "missing_field"
+    body = raw(SampleReply(REPLAY, 1, PROGRESS, d1_batch(RNG)))
+    with_array(body["batch"], "next_state", np.full((4, 4), 8, np.int32))  # 8 frames: 0..7
+    assert reason_of(pack(body)) == "out_of_range"
+    body = raw(SampleReply(REPLAY, 1, PROGRESS, d1_batch(RNG)))
+    with_array(body["batch"], "state", np.zeros((3, 4), np.int32))
+    assert reason_of(pack(body)) == "bad_shape"
+    body = raw(SampleReply(REPLAY, 1, PROGRESS, d2_batch(RNG)))
+    body["table"] = "d1"  # a d2 batch under the name of d1
+    assert reason_of(pack(body)) == "missing_field"
+    body = raw(NotReady(REPLAY, "d1", 1, PROGRESS, "wait"))
+    body["progress"] = {"incarnation": 1}
+    assert reason_of(pack(body)) == "missing_field"
+
+
+def test_params_take_finite_float32_or_float16_only_and_counters_nest_once():
+    def params(**changes) -> bytes:
+        fields = dict(sender=ACTOR, version=1, arrays={"q.w": np.zeros(3, np.float32)},
+                      epsilon=1.0, phase=1, env_steps=0, updates=0)
+        return codec.encode(Params(**{**fields, **changes}))
+
+    assert reason_of(params(arrays={"q.w": np.zeros(3, np.int32)})) == "bad_dtype"
+    with pytest.raises(WireError) as caught:  # what the wire has no dtype for is not sent
+        params(arrays={"q.w": np.zeros(3)})
+    assert caught.value.reason == "bad_dtype"
+    assert reason_of(params(arrays={"q.w": np.full(3, np.nan, np.float32)})) == "out_of_range"
+    assert reason_of(params(epsilon=1.5)) == "out_of_range"
+    assert reason_of(params(version=-1)) == "out_of_range"
+    assert reason_of(codec.encode(Status(REPLAY, {"a": {"b": {"c": 1}}}))) == "bad_type"
+    assert reason_of(codec.encode(Stats(ACTOR, {"return": float("nan")}))) == "out_of_range"
+
+
+@pytest.mark.parametrize("table", ["d1", "d2"])
+def test_batch_nbytes_bounds_the_reply(table):
+    batch = d1_batch(RNG, 32) if table == "d1" else d2_batch(RNG, 32)
+    if table == "d1":  # the most frames a d1 batch of 32 can need: 5 per transition
+        batch = dataclasses.replace(batch, frames=np.zeros((32 * 5, 84, 84), np.uint8))
+    payload = codec.encode(SampleReply(REPLAY, 1, PROGRESS, batch))
+    assert codec.batch_nbytes(MONTEZUMA, table, 32) <= len(payload) \
+        < codec.batch_nbytes(MONTEZUMA, table, 32) + 2048
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=2048))
+def test_garbage_is_refused_with_a_wire_error_only(payload):
+    try:
+        codec.decode(payload, LIMITS)
+    except WireError as error:
+        assert error.reason in codec.REASONS
+
+
+_VALID = [codec.encode(m) for m in every_kind()]
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(_VALID), st.lists(st.tuples(st.integers(0, 10**7), st.integers(0, 255)),
+                                         max_size=8), st.integers(0, 10**7))
+def test_corrupted_messages_are_refused_or_decode_to_valid_ones(payload, flips, cut):
+    data = bytearray(payload[: max(1, cut % (len(payload) + 1))])
+    for position, value in flips:
+        data[position % len(data)] = value
+    try:
+        message = codec.decode(bytes(data), LIMITS)
+    except WireError as error:
+        assert error.reason in codec.REASONS
+    else:  # whatever got through decodes the same again after a round trip
+        assert same(codec.decode(codec.encode(message), LIMITS), message)
+
+
+_scalars = st.one_of(st.none(), st.booleans(), st.integers(-2**64, 2**64 - 1), st.floats(),
+                     st.text(max_size=20), st.binary(max_size=20))
+_trees = st.recursive(_scalars, lambda children: st.one_of(
+    st.lists(children, max_size=5), st.dictionaries(st.text(max_size=10), children, max_size=5)),
+    max_leaves=20)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.sampled_from(codec.KINDS), st.dictionaries(
+    st.sampled_from(["episode", "first_step", "frames", "action", "goal", "start_state",
+                     "table", "batch_size", "request_id", "batch", "arrays", "counters",
+                     "values", "version", "epsilon", "progress", "run", "role", "id"]), _trees))
+def test_well_formed_maps_with_wrong_contents_are_refused(kind, fields):
+    body = {"v": 2, "kind": kind, "run": "r", "role": "actor", "id": "0", **fields}
+    try:
+        payload = msgpack.packb(body, use_bin_type=True)
+    except (OverflowError, ValueError):
+        return
+    try:
+        codec.decode(payload, LIMITS)
+    except WireError as error:
+        assert error.reason in codec.REASONS
