@@ -18,7 +18,7 @@ with --envs 1, the loop with --envs 8, again and again): a change of load hits a
 Each round gives one ratio per side against the raw ALE rate of that same round; the verdict is
 the median over rounds.
 
-    .venv/bin/python bench/bench_actor.py [--rounds 5] [--block-seconds 0.5]
+    .venv/bin/python -m bench.bench_actor [--rounds 5] [--block-seconds 0.5]
 Target (issue 5): with --envs 8, at least 0.4 of raw ALE steps/s.
 """
 
@@ -34,13 +34,13 @@ import numpy as np
 import torch
 
 from hdqn.actors.experience import ExperienceWriter
-from hdqn.actors.policy import montezuma_loop
-from hdqn.common.algo.loop import AnnealedGoalEpsilon, HierarchicalLoop
+from hdqn.actors.policy import make_loop, make_networks
+from hdqn.common.algo.exploration import AnnealedGoalEpsilon
+from hdqn.common.algo.loop import HierarchicalLoop
 from hdqn.common.config import Config
+from hdqn.common.domains import make_domain
 from hdqn.common.domains.montezuma.env import N_ACTIONS, make_atari
-from hdqn.common.domains.montezuma.goals import goal_set
-from hdqn.common.model.networks import ControllerQ, MetaQ
-from hdqn.common.transport import codec as wire
+from hdqn.common.transport.messages import Sender
 
 TARGET_RATIO = 0.4
 NETWORK_SEED = 2
@@ -69,15 +69,14 @@ class GreedyActorLoop:
     """The actor's loop over `n_envs` environments with epsilon 0 for both levels."""
 
     def __init__(self, config: Config, n_envs: int) -> None:
-        goals = goal_set(config.montezuma)
+        domain = make_domain(config)
         torch.manual_seed(NETWORK_SEED)  # the same networks, so the same game, in every run
         self.encoded_bytes = 0
-        writer = ExperienceWriter(wire.Sender("bench", "actor", "bench"), wire.WireLimits(),
-                                  n_envs, config.actor.segment_steps, self._publish)
-        self.loop: HierarchicalLoop = montezuma_loop(
-            config, goals, ControllerQ(N_ACTIONS).eval(), MetaQ(len(goals)).eval(), writer,
-            lambda _step: 0.0, seed=0, n_envs=n_envs,
-            epsilon1=AnnealedGoalEpsilon(lambda _step: 0.0))
+        writer = ExperienceWriter(Sender("bench", "actor", "bench"), n_envs,
+                                  config.actor.segment_steps, self._publish)
+        self.loop: HierarchicalLoop = make_loop(
+            config, domain, make_networks("hdqn", domain), writer, lambda _step: 0.0, seed=0,
+            n_envs=n_envs, epsilon1=AnnealedGoalEpsilon(lambda _step: 0.0))
         self.loop.run(max_steps=8 * n_envs)  # warm-up
 
     def _publish(self, table: str, payload: bytes) -> None:

@@ -5,7 +5,7 @@ learner's own `Fetcher` (several sample queries in flight) feeds its `Controller
 as `hdqn learner` does. Bare: the same update on batches already in memory (bench_update.py).
 The two are measured alternately (bare, Zenoh, bare) since the machine is shared.
 
-    .venv/bin/python bench/bench_learner.py [--seconds 10] [--batch 32] [--threads 1]
+    .venv/bin/python -m bench.bench_learner [--seconds 10] [--batch 32] [--threads 1]
 Target (issue 5): over Zenoh at least 0.8 of the bare update rate.
 """
 
@@ -22,15 +22,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from bench_replay import HDQN, free_port, stop_all
-from bench_update import bare_update_rate, goal_mask_table
 
-from hdqn.common.config import LearnerConfig
+from bench.bench_replay import HDQN, free_port, stop_all
+from bench.bench_update import bare_update_rate, make_learner
 from hdqn.common.runtime import process_logger
-from hdqn.common.transport import codec as wire
-from hdqn.common.transport.session import Keys, ZenohSettings, declare_data_publisher, open_session
-from hdqn.learner.dqn import ControllerLearner
-from hdqn.learner.process import Fetcher
+from hdqn.common.transport import codec
+from hdqn.common.transport.keys import Keys
+from hdqn.common.transport.messages import D1Segment, Sender, Status
+from hdqn.common.transport.session import ZenohSettings, declare_data_publisher, open_session
+from hdqn.learner.fetcher import Fetcher
+from tests.conftest import LIMITS
 
 TARGET_RATIO = 0.8
 RUN = "bench-learner"
@@ -40,7 +41,8 @@ STEPS = 100  # per segment; one episode per segment
 def replay_d1_size(session, keys: Keys) -> int:
     for reply in session.get(keys.status("replay", "0"), timeout=5):
         if reply.ok is not None:
-            return int(wire.decode_status(reply.ok.payload.to_bytes()).counters["d1"]["size"])
+            status = codec.decode(reply.ok.payload.to_bytes(), expected=Status)
+            return int(status.counters["d1"]["size"])
     return -1
 
 
@@ -48,12 +50,12 @@ def fill_d1(session, keys: Keys, transitions: int) -> None:
     """Publish random-frame episodes until the replay server holds `transitions`."""
     rng = np.random.default_rng(0)
     publisher = declare_data_publisher(session, keys.d1("filler"))
-    sender = wire.Sender(RUN, "actor", "filler")
+    sender = Sender(RUN, "actor", "filler")
     zeros = np.zeros(STEPS, np.uint8)
     for episode in range(transitions // STEPS):
         frames = rng.integers(0, 256, (STEPS + 1, 84, 84), dtype=np.uint8)
-        publisher.put(wire.encode(wire.D1Segment(
-            sender, "filler", episode, 0, frames, zeros, rng.integers(0, 6, STEPS, np.uint8),
+        publisher.put(codec.encode(D1Segment(
+            sender, episode, 0, frames, zeros, rng.integers(0, 6, STEPS, np.uint8),
             np.zeros(STEPS, np.float32), np.zeros(STEPS, np.float32), np.zeros(STEPS, bool),
             np.zeros(STEPS, bool), True)))
     deadline = time.monotonic() + 60
@@ -65,11 +67,10 @@ def fill_d1(session, keys: Keys, transitions: int) -> None:
 
 def fed_over_zenoh(session, keys: Keys, batch: int, seconds: float, in_flight: int) -> float:
     stop = threading.Event()
-    fetcher = Fetcher(session, keys, wire.Sender(RUN, "learner", "bench"), "d1", batch,
-                      in_flight, wire.WireLimits(), stop, process_logger("bench", "learner"))
-    table = goal_mask_table()
-    learner = ControllerLearner(LearnerConfig(), n_goals=6, device=torch.device("cpu"),
-                                mask_builder=lambda ids: table[ids])
+    fetcher = Fetcher(session, keys, Sender(RUN, "learner", "bench"), "d1", batch,
+                      in_flight, LIMITS, stop, process_logger("bench", "learner"),
+                      on_progress=lambda server, progress: None)
+    learner = make_learner("controller", torch.device("cpu"))
     waited = 0.0
     try:
         for _ in range(3):  # warm-up, as the bare measurement does
@@ -109,7 +110,7 @@ def main() -> int:
         processes.append(subprocess.Popen(
             [HDQN, "replay", "--connect", endpoint, "--run", RUN,
              "--set", f"run.run_dir={workdir}", "--set", "replay.d1_capacity=20000",
-             "--set", "replay.d1_min_size=1", "--set", "replay.samples_per_insert=0",
+             "--set", "replay.d1_min_size=1", "--set", "replay.rate_limit=false",
              "--set", "replay.snapshot_interval_s=0"], stdout=log, stderr=subprocess.STDOUT))
         settings = ZenohSettings(run=RUN, connect=(endpoint,), connect_timeout_s=20)
         with open_session(settings) as session:

@@ -5,7 +5,7 @@ defaults). The CUDA figures time the learner's own `update` (pinned, non-blockin
 copies of uint8 batches included); the CPU figures beside them are measured briefly in the same
 run. Without CUDA it says so and prints the CPU figures only.
 
-Run: .venv/bin/python bench/bench_learner_cuda.py [--seconds 10] [--cpu-seconds 4]
+Run: .venv/bin/python -m bench.bench_learner_cuda [--seconds 10] [--cpu-seconds 4]
 """
 
 from __future__ import annotations
@@ -14,7 +14,8 @@ import argparse
 import time
 
 import torch
-from bench_update import NETWORKS, bare_update_rate
+
+from bench.bench_update import NETWORKS, bare_update_rate
 
 BATCH_SIZES = (32, 256)
 BUDGET_S = 300.0

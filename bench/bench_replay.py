@@ -7,7 +7,7 @@ alike, and prints the median of each:
 - D1 inserts/s over Zenoh: a separate publishing process sends 100-step segments of 4
   interleaved actors through RELIABLE + BLOCK publishers as fast as it can; the rate is the
   transitions the server has inserted (its status) over the time since the first put.
-  In process: `D1Table.add_segment` of the same segments, no codec, no Zenoh.
+  In process: `D1Table.add` of the same segments, no codec, no Zenoh.
 - D1 batches/s of 32 over Zenoh: sample queries with 1 and with several in flight, each reply
   decoded as the learner would. In process: `D1Table.sample(32)`. Bare Zenoh: a queryable
   answering a ready payload of the reply's size, the transport's own limit on this machine.
@@ -15,7 +15,7 @@ alike, and prints the median of each:
 
 Targets: >= 20,000 D1 transitions/s and >= 500 batches/s of 32 over Zenoh; <= 1.05 bytes ratio.
 
-Run: .venv/bin/python bench/bench_replay.py [--rounds 3] [--mode client|peer]
+Run: .venv/bin/python -m bench.bench_replay [--rounds 3] [--mode client|peer]
 """
 
 from __future__ import annotations
@@ -38,15 +38,17 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from hdqn.common.transport import codec as wire
+from hdqn.common.transport import codec
+from hdqn.common.transport.keys import Keys
+from hdqn.common.transport.messages import D1Segment, SampleReply, SampleRequest, Sender, Status
 from hdqn.common.transport.session import (
-    Keys,
     ZenohSettings,
     declare_data_publisher,
     open_session,
     wait_for_subscribers,
 )
-from hdqn.replay_server.storage import D1Table
+from hdqn.replay_server.d1 import D1Table
+from tests.conftest import LIMITS, MONTEZUMA
 
 FRAME = (84, 84)
 SEGMENT = 100
@@ -58,6 +60,7 @@ TARGET_INSERTS = 20_000.0
 TARGET_BATCHES = 500.0
 TARGET_BYTES_RATIO = 1.05
 HDQN = str(Path(sys.executable).with_name("hdqn"))
+SELF = [sys.executable, "-m", "bench.bench_replay"]  # this script's helper processes
 
 
 class Segments:
@@ -71,7 +74,7 @@ class Segments:
         self.count = 0
         self.state = [[0, 0] for _ in range(ACTORS)]  # episode, next step
 
-    def next(self) -> wire.D1Segment:
+    def next(self) -> D1Segment:
         index = self.count % ACTORS
         self.count += 1
         episode, step = self.state[index]
@@ -82,8 +85,8 @@ class Segments:
         self.state[index] = [episode + 1, 0] if end else [episode, step + SEGMENT]
         zeros = np.zeros(SEGMENT, np.uint8)
         actor = self.actors[index]
-        return wire.D1Segment(
-            wire.Sender(RUN, "actor", actor), actor, episode, step, self.pool[take], zeros, zeros,
+        return D1Segment(
+            Sender(RUN, "actor", actor), episode, step, self.pool[take], zeros, zeros,
             np.zeros(SEGMENT, np.float32), np.zeros(SEGMENT, np.float32),
             np.zeros(SEGMENT, bool), np.zeros(SEGMENT, bool), end)
 
@@ -95,9 +98,8 @@ def local_inserts(table: D1Table, prefix: str, transitions: int) -> float:
     segments = Segments(prefix)
     ready = [segments.next() for _ in range(transitions // SEGMENT)]
     start = time.perf_counter()
-    for s in ready:
-        table.add_segment(s.actor, s.episode, s.first_step, s.frames, s.action, s.goal,
-                          s.intrinsic, s.extrinsic, s.goal_reached, s.terminal, s.episode_end)
+    for segment in ready:
+        table.add(segment)
     return len(ready) * SEGMENT / (time.perf_counter() - start)
 
 
@@ -133,7 +135,7 @@ def publisher(endpoint: str, mode: str, prefix: str, transitions: int) -> int:
         sent = 0
         while sent < transitions:
             segment = segments.next()
-            publishers[segment.actor].put(wire.encode(segment))
+            publishers[segment.sender.id].put(codec.encode(segment))
             sent += segment.n_steps
         put_s = time.perf_counter() - start
         wait_for(lambda: status(session)["d1"]["inserted"] >= before + sent, 120,
@@ -188,7 +190,7 @@ def free_port() -> int:
 def status(session: zenoh.Session) -> dict | None:
     for reply in session.get(Keys(RUN).status("replay", "0"), timeout=5):
         if reply.ok is not None:
-            return wire.decode_status(reply.ok.payload.to_bytes()).counters
+            return codec.decode(reply.ok.payload.to_bytes(), expected=Status).counters
     return None
 
 
@@ -205,7 +207,7 @@ def wait_for(condition: Callable[[], object], timeout: float, what: str,
 
 def zenoh_inserts(endpoint: str, mode: str, prefix: str, transitions: int) -> dict:
     published = subprocess.run(
-        [sys.executable, __file__, "--role", "publisher", "--endpoint", endpoint, "--mode", mode,
+        [*SELF, "--role", "publisher", "--endpoint", endpoint, "--mode", mode,
          "--prefix", prefix, "--transitions", str(transitions)],
         capture_output=True, text=True, timeout=600)
     if published.returncode:
@@ -227,7 +229,7 @@ def query_rate(session: zenoh.Session, selector: str, payloads: list[bytes] | No
             for reply in session.get(selector, payload=payload, timeout=10):
                 data = reply.ok.payload.to_bytes()
                 if payloads:
-                    answer = wire.decode_sample_reply(data)
+                    answer = codec.decode(data, LIMITS, SampleReply)
                     assert answer.request_id == request % len(payloads)
                 counts[slot] += 1
             request += in_flight
@@ -259,19 +261,19 @@ def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
         processes.append(subprocess.Popen(
             [HDQN, "replay", "--connect", endpoint, "--run", RUN, "--mode", args.mode,
              "--set", f"run.run_dir={workdir}", "--set", f"replay.d1_capacity={args.capacity}",
-             "--set", "replay.d1_min_size=1", "--set", "replay.samples_per_insert=0",
+             "--set", "replay.d1_min_size=1", "--set", "replay.rate_limit=false",
              "--set", "replay.snapshot_interval_s=0"],
             stdout=logs["replay"], stderr=subprocess.STDOUT))
         bare = subprocess.Popen(
-            [sys.executable, __file__, "--role", "bare", "--endpoint", endpoint, "--mode",
-             args.mode, "--bytes", str(wire.batch_nbytes("d1", BATCH))],
+            [*SELF, "--role", "bare", "--endpoint", endpoint, "--mode", args.mode, "--bytes",
+             str(codec.batch_nbytes(MONTEZUMA, "d1", BATCH))],
             stdout=subprocess.PIPE, stderr=logs["bare"], text=True)
         processes.append(bare)
         session = stack.enter_context(open_session(ZenohSettings(
             run=RUN, connect=(endpoint,), mode=args.mode, connect_timeout_s=20)))
         wait_for(lambda: status(session), 30, "the replay server")
         bare.stdout.readline()
-        requests = [wire.encode(wire.SampleRequest(wire.Sender(RUN, "learner", "bench"), "d1",
+        requests = [codec.encode(SampleRequest(Sender(RUN, "learner", "bench"), "d1",
                                                    BATCH, i)) for i in range(1024)]
         for round_index in range(args.rounds):
             prefix = f"r{round_index}"

@@ -3,17 +3,18 @@
 Everything runs in this one process, in alternating rounds, so machine load hits both sides
 alike. The limits are the bare memory traffic each operation cannot avoid:
 
-- D1 inserts: `add_segment` of 100-step segments from 4 interleaved actors into a ring that
+- D1 inserts: `add` of 100-step segments from 4 interleaved actors into a ring that
   wraps, against copying the same frames into a ring with slices.
 - D1 samples: `sample(32)` (s and s' stacks rebuilt from the ring, validity checks, step data),
   uniform and prioritized, against gathering 2 x 4 consecutive frames per item of a ring of
   the same size with ready indices.
-- D2 samples: `sample(32)` against gathering an s0 and an sN stack per item with ready indices.
+- D2 samples: `sample(32)` against gathering a start and an end stack per item with ready
+  indices.
 - Memory: bytes held per stored D1 transition over one 84x84 frame (7056 bytes).
 
 Targets: D1 sampling well over 2,000 batches/s of 32; at most 1.05 bytes ratio.
 
-Run: .venv/bin/python bench/bench_storage.py [--capacity 100000] [--rounds 3]
+Run: .venv/bin/python -m bench.bench_storage [--capacity 100000] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -25,7 +26,10 @@ import time
 
 import numpy as np
 
-from hdqn.replay_server.storage import D1Table, D2Table
+from hdqn.common.transport.messages import D1Segment, Sender
+from hdqn.replay_server.d1 import D1Table
+from hdqn.replay_server.d2 import D2Table
+from tests.conftest import transitions
 
 FRAME = (84, 84)
 SEGMENT = 100
@@ -44,7 +48,7 @@ class Actors:
         self.cursor = 0
         self.state = [[0, 0] for _ in range(ACTORS)]  # episode, next step
 
-    def next_segment(self, actor: int) -> dict:
+    def next_segment(self, actor: int) -> D1Segment:
         episode, step = self.state[actor]
         count = SEGMENT + 1 if step == 0 else SEGMENT
         take = (self.cursor + np.arange(count)) % len(self.pool)
@@ -52,24 +56,22 @@ class Actors:
         end = step + SEGMENT >= 400
         self.state[actor] = [episode + 1, 0] if end else [episode, step + SEGMENT]
         zeros = np.zeros(SEGMENT, np.uint8)
-        return {"actor": f"actor{actor}", "episode": episode, "first_step": step,
-                "frames": self.pool[take], "action": zeros, "goal": zeros,
-                "intrinsic": np.zeros(SEGMENT, np.float32),
-                "extrinsic": np.zeros(SEGMENT, np.float32),
-                "goal_reached": np.zeros(SEGMENT, bool), "terminal": np.zeros(SEGMENT, bool),
-                "episode_end": end}
+        return D1Segment(Sender("bench", "actor", f"actor{actor}"), episode, step,
+                         self.pool[take], zeros, zeros, np.zeros(SEGMENT, np.float32),
+                         np.zeros(SEGMENT, np.float32), np.zeros(SEGMENT, bool),
+                         np.zeros(SEGMENT, bool), end)
 
 
 def insert_rate(table: D1Table, actors: Actors, segments: int) -> float:
-    """Transitions per second through `add_segment`."""
+    """Transitions per second through `add`."""
     batch = [actors.next_segment(i % ACTORS) for i in range(segments)]
     start = time.perf_counter()
-    steps = sum(table.add_segment(**segment) for segment in batch)
+    steps = sum(table.add(segment) for segment in batch)
     return steps / (time.perf_counter() - start)
 
 
 def bare_insert_rate(ring: np.ndarray, actors: Actors, segments: int) -> float:
-    batch = [actors.next_segment(i % ACTORS)["frames"] for i in range(segments)]
+    batch = [actors.next_segment(i % ACTORS).frames for i in range(segments)]
     start_time = time.perf_counter()
     position = 0
     for frames in batch:
@@ -132,8 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     for start in range(0, args.d2_items, 1000):
         n = min(1000, args.d2_items - start)
         stacks = actors.pool[rng.integers(0, len(actors.pool), (n, 4))]
-        d2.add(stacks, np.zeros(n, np.uint8), np.zeros(n, np.float32), stacks,
-               np.zeros(n, bool), np.ones(n, np.int32))
+        d2.add(transitions(rng, n, start_state=stacks, end_state=stacks))
     d2_bare = actors.pool[rng.integers(0, len(actors.pool), (len(d2), 4))]  # touched pages
 
     rows: dict[str, list[float]] = {name: [] for name in (

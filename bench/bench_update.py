@@ -1,11 +1,11 @@
 """The bare torch update: learner updates/s on minibatches already in memory.
 
-No Zenoh, no replay server: a numpy batch shaped like a replay reply goes through the learner's
-own `update` (validation, host-to-device copy, forward, backward, optimiser step, target
-refresh). This is the limit the learner-over-Zenoh bench divides by; import `bare_update_rate`
-from there (`bench/` is on sys.path when a bench script runs).
+No Zenoh, no replay server: a batch as the codec decodes it (the tests' own builders) goes
+through the learner's own `update` (host-to-device copy, stacks rebuilt from the frames,
+forward, backward, optimiser step, target refresh). This is the limit the learner-over-Zenoh
+bench divides by.
 
-Run: .venv/bin/python bench/bench_update.py [--batch 32] [--seconds 5] [--threads N]
+Run: .venv/bin/python -m bench.bench_update [--batch 32] [--seconds 5] [--threads N]
 """
 
 from __future__ import annotations
@@ -16,50 +16,27 @@ import time
 import numpy as np
 import torch
 
-from hdqn.common.config import LearnerConfig
-from hdqn.learner.dqn import ControllerLearner, DQNLearner, MetaLearner
+from hdqn.common.config import LearnerConfig, load_config
+from hdqn.common.domains import make_domain
+from hdqn.common.transport.messages import D1Batch, D2Batch
+from hdqn.learner.dqn import DQNLearner, make_learners
+from tests.conftest import d1_batch, d2_batch
 
-N_GOALS = 6
 NETWORKS = ("controller", "meta")
 
 
-def goal_mask_table(n_goals: int = N_GOALS) -> np.ndarray:
-    """One 12x12 box per goal, standing in for the Montezuma goal masks (same lookup cost)."""
-    table = np.zeros((n_goals, 84, 84), dtype=np.uint8)
-    for goal in range(n_goals):
-        top, left = 10 + 10 * goal, 5 + 12 * goal
-        table[goal, top:top + 12, left:left + 12] = 1
-    return table
-
-
-def random_batch(network: str, batch_size: int, seed: int = 0,
-                 n_goals: int = N_GOALS) -> dict[str, np.ndarray]:
-    """A batch with the keys and dtypes of a replay reply for D1 ('controller') or D2 ('meta')."""
+def random_batch(network: str, batch_size: int, seed: int = 0) -> D1Batch | D2Batch:
+    """A batch like a replay reply for D1 ('controller') or D2 ('meta')."""
     rng = np.random.default_rng(seed)
-    s = rng.integers(0, 256, (batch_size, 4, 84, 84), dtype=np.uint8)
-    s_next = rng.integers(0, 256, (batch_size, 4, 84, 84), dtype=np.uint8)
-    goal = rng.integers(0, n_goals, batch_size)
-    terminal = rng.random(batch_size) < 0.05
-    if network == "controller":
-        return {"s": s, "s_next": s_next, "goal": goal, "action": rng.integers(0, 18, batch_size),
-                "reward": (rng.random(batch_size) < 0.1).astype(np.float32), "done": terminal}
-    if network == "meta":
-        return {"s0": s, "sN": s_next, "goal": goal,
-                "F": rng.choice([0.0, 100.0], batch_size).astype(np.float32),
-                "terminal": terminal, "steps": rng.integers(1, 100, batch_size)}
-    raise ValueError(f"network must be one of {', '.join(NETWORKS)}, got {network!r}")
+    return d1_batch(rng, batch_size) if network == "controller" else d2_batch(rng, batch_size)
 
 
-def make_learner(network: str, device: torch.device, config: LearnerConfig | None = None,
-                 n_goals: int = N_GOALS) -> DQNLearner:
-    config = config or LearnerConfig()
-    if network == "controller":
-        table = goal_mask_table(n_goals)
-        return ControllerLearner(config, n_goals=n_goals, device=device,
-                                 mask_builder=lambda ids: table[ids])
-    if network == "meta":
-        return MetaLearner(config, n_goals=n_goals, device=device)
-    raise ValueError(f"network must be one of {', '.join(NETWORKS)}, got {network!r}")
+def make_learner(network: str, device: torch.device,
+                 config: LearnerConfig | None = None) -> DQNLearner:
+    """One of h-DQN's learners on Montezuma's networks."""
+    settings = load_config()
+    return make_learners("hdqn", config or settings.learner, make_domain(settings),
+                         device)[network]
 
 
 def bare_update_rate(network: str, batch_size: int, device: str | torch.device = "cpu",

@@ -1,0 +1,94 @@
+"""The actor's cores without Zenoh: what it holds while no replay server is alive, and which
+parameters it applies."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from hdqn.actors.follower import ParameterFollower
+from hdqn.actors.outbox import Outbox
+from hdqn.common.transport.messages import Params, Sender
+
+LEARNER = Sender("default", "learner", "0")
+
+
+def params(version: int) -> Params:
+    return Params(LEARNER, version, {"q.w": np.zeros(1, np.float32)}, 1.0, 1, 0, 0)
+
+
+def test_data_goes_out_while_a_replay_server_is_alive_and_is_held_while_none_is():
+    sent = []
+    outbox = Outbox(lambda table, payload: sent.append((table, payload)), threading.Event(), 3)
+    outbox.replay_changed("0", True)
+    outbox.publish("d1", b"a")
+    assert sent == [("d1", b"a")] and outbox.held == 0
+    outbox.replay_changed("0", False)
+    outbox.publish("d2", b"b")
+    outbox.publish("d1", b"c")
+    assert outbox.held == 2 and len(sent) == 1
+    outbox.replay_changed("0", True)
+    outbox.publish("d1", b"d")  # the held ones first, in order
+    assert [payload for _, payload in sent] == [b"a", b"b", b"c", b"d"]
+    assert outbox.sent == {"d1": 3, "d2": 1}
+
+
+def test_a_full_outbox_blocks_acting_until_a_replay_server_returns():
+    sent, stop = [], threading.Event()
+    outbox = Outbox(lambda table, payload: sent.append(payload), stop, 2)
+    outbox.publish("d1", b"1")
+    outbox.publish("d1", b"2")
+    done = threading.Event()
+
+    def act() -> None:
+        outbox.publish("d1", b"3")
+        done.set()
+
+    threading.Thread(target=act, daemon=True).start()
+    assert not done.wait(0.3)  # held: the actor waits
+    outbox.replay_changed("0", True)
+    assert done.wait(5.0) and sent == [b"1", b"2", b"3"]
+
+
+def test_a_stop_unblocks_a_full_outbox_and_flush_reports_what_is_left():
+    stop = threading.Event()
+    outbox = Outbox(lambda table, payload: None, stop, 1)
+    outbox.publish("d1", b"1")
+    threading.Timer(0.2, stop.set).start()
+    started = time.monotonic()
+    outbox.publish("d1", b"2")  # returns on stop, dropping nothing already held
+    assert time.monotonic() - started < 5.0
+    assert outbox.flush(timeout_s=0.2) == 1
+
+
+def test_only_newer_versions_are_applied():
+    follower = ParameterFollower()
+    follower.offer(params(3))
+    follower.offer(params(2))
+    message = follower.take()
+    assert message.version == 3 and follower.take() is None
+    follower.applied(message)
+    follower.offer(params(3))
+    assert follower.take() is None
+
+
+def test_a_learner_that_rejoins_is_followed_even_with_a_lower_version():
+    follower = ParameterFollower()
+    follower.applied(params(50))
+    follower.learner_joined()
+    follower.offer(params(7))
+    assert follower.take().version == 7
+
+
+def test_a_forged_version_ahead_of_the_live_learner_is_dropped_at_the_next_check():
+    follower = ParameterFollower()
+    follower.applied(params(2**40))  # a forged broadcast got through
+    follower.offer(params(12))  # the real learner's: ignored, it looks old
+    assert follower.take() is None
+    assert follower.check_live(12) and follower.resyncs == 1
+    follower.offer(params(12))
+    assert follower.take().version == 12
+    follower.applied(params(12))
+    assert not follower.check_live(12) and follower.resyncs == 1
