@@ -67,8 +67,7 @@ class Actor:
         self.log = process_logger(ROLE, ident)
         self.sender = Sender(config.run.name, ROLE, ident)
         self.domain = make_domain(config)
-        self.limits = codec.WireLimits(self.domain.shapes,
-                                       max_payload=config.zenoh.max_message_mib * 2**20)
+        self.limits = codec.WireLimits.of_run(self.domain.shapes, config.zenoh.max_message_mib)
         self.networks = make_networks(config.run.agent, self.domain)
         self.follower = ParameterFollower()
         self.epsilon = 1.0

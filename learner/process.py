@@ -69,8 +69,7 @@ class Learner:
         self.log = process_logger(ROLE, ident)
         self.sender = Sender(config.run.name, ROLE, ident)
         self.domain = make_domain(config)
-        self.limits = codec.WireLimits(self.domain.shapes,
-                                       max_payload=config.zenoh.max_message_mib * 2**20)
+        self.limits = codec.WireLimits.of_run(self.domain.shapes, config.zenoh.max_message_mib)
         self.trainer = Trainer(config, self.domain, device)
         self.checkpoint_dir = config.run.directory() / "checkpoints"
         self._resume()

@@ -140,7 +140,7 @@ class ReplayService:
     def __init__(self, config: Config, shapes: Shapes, sender: Sender, log: Any,
                  snapshot_file: Path | None = None) -> None:
         self.config, self.shapes, self.sender, self.log = config, shapes, sender, log
-        self.limits = codec.WireLimits(shapes, max_payload=config.zenoh.max_message_mib * 2**20)
+        self.limits = codec.WireLimits.of_run(shapes, config.zenoh.max_message_mib)
         self.snapshot_path = snapshot_file or snapshot_path(config)
         self.incarnation = random.SystemRandom().getrandbits(63)
         self.env_steps = 0  # controller steps this incarnation inserted into D1

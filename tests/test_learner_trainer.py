@@ -44,21 +44,21 @@ def test_experience_is_counted_once_per_replay_incarnation():
 
 
 def test_both_networks_make_updates_per_env_step_from_their_first_batch_without_a_burst():
-    core = trainer("learner.updates_per_env_step=0.25")
+    core = trainer("learner.updates_per_env_step=0.05")
     rng = np.random.default_rng(0)
     core.observe("0", ReplayProgress(1, 50_000))  # much experience before learning starts
     steps = 50_000
-    for tick in range(60):
-        steps += 20
+    for tick in range(25):
+        steps += 40
         core.observe("0", ReplayProgress(1, steps))
         for name in ("controller", "meta"):
             while core.wants(name):
                 core.train(name, batch_for(name, rng))
         if tick == 0:
-            assert core.learners["controller"].updates <= 6  # not 12,500 at once
+            assert core.learners["controller"].updates <= 3  # not 2,500 at once
     updates = {name: learner.updates for name, learner in core.learners.items()}
     assert updates["controller"] == updates["meta"]
-    assert 0.25 * 59 * 20 <= updates["controller"] <= 0.25 * 60 * 20  # from the first batch
+    assert 0.05 * 24 * 40 <= updates["controller"] <= 0.05 * 25 * 40  # from the first batch
 
 
 def test_a_hard_target_is_copied_every_so_many_env_steps():

@@ -79,6 +79,11 @@ class WireLimits:
     max_text: int = 256
     max_entries: int = 1024
 
+    @classmethod
+    def of_run(cls, shapes: Shapes, max_message_mib: int) -> WireLimits:
+        """What a process of a run accepts: its domain's shapes, `zenoh.max_message_mib`."""
+        return cls(shapes, max_payload=max_message_mib * 2**20)
+
     def need_shapes(self, kind: str) -> Shapes:
         if self.shapes is None:
             raise WireError("bad_kind", f"this process takes no {kind} messages")
