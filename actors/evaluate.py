@@ -250,8 +250,9 @@ def play(agent: Agent, episodes: int, epsilon: float, seed: int,
     return recorder.summaries[:episodes]
 
 
-def format_table(summaries: Sequence[EpisodeSummary], domain: Domain) -> str:
-    """Per episode and on average; then how often each goal was chosen and reached."""
+def format_table(summaries: Sequence[EpisodeSummary], domain: Domain, flat: bool = False) -> str:
+    """Per episode and on average; then how often each goal was chosen and reached (flat DQN
+    chooses no goals)."""
     events = domain.events
     header = (f"{'episode':>7}  {'steps':>6}  {'return':>7}  {'goals chosen':>12}  "
               f"{'goals reached':>13}" + "".join(f"  {event:>5}" for event in events))
@@ -270,6 +271,8 @@ def format_table(summaries: Sequence[EpisodeSummary], domain: Domain) -> str:
         lines.append("-" * len(header))
         lines.append(f"{'mean':>7}  {mean[0]:>6.1f}  {mean[1]:>7.2f}  {mean[2]:>12.2f}  "
                      f"{mean[3]:>13.2f}" + "".join(f"  {m:>5.0%}" for m in mean[4:]))
+    if flat:
+        return "\n".join(lines)
     width = max(len(name) for name in domain.goal_names)
     lines += ["", f"{'goal':<{width}}  {'chosen':>6}  {'reached':>7}  {'success':>7}"]
     for goal, name in enumerate(domain.goal_names):
@@ -332,7 +335,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if video is not None:
             video.close()
-    print(format_table(summaries, agent.domain))
+    print(format_table(summaries, agent.domain, flat=agent.config.run.agent == "dqn"))
     if video is not None:
         size = video.path.stat().st_size if video.path.exists() else 0
         print(f"video: {video.path} ({video.written} frames at "

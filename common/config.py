@@ -138,6 +138,9 @@ class LearnerConfig:
     adam_eps: float = _f(1.5e-4, lo=0.0, hi=1.0, doc="Adam epsilon (Dopamine's Rainbow scale)")
     huber_delta: float = _f(1.0, lo=0.0, doc="Huber loss threshold; 0: the squared error")
     meta_discount_by_steps: bool = _f(False, doc="Q2 target discounted by gamma**N, not gamma")
+    pretrain_controller_only: bool = _f(False, doc="phase 1 trains Q1 alone (the paper's "
+                                        "controller pre-training); false: Algorithm 1 as "
+                                        "written, both networks at every step")
     meta_reward_scale: float = _f(1.0, lo=0.0, doc="F is multiplied by this in Q2's target "
                                   "(Montezuma pays 100 and 300; DQN clipped rewards to 1)")
     grad_clip: float = _f(10.0, lo=0.0, doc="0 disables gradient-norm clipping")

@@ -37,6 +37,20 @@ _ORIGIN = "origin."  # checkpoint counters: env step at which a network started 
 _SEEN = "replay_seen."  # and how many env steps of each replay incarnation were counted
 
 
+def owed_update(updates: int, env_steps: int, origin: int | None, per_env_step: float) -> bool:
+    """Algorithm 1's cadence: a network is owed an update while it has made fewer than
+    `per_env_step` per env step since its origin (None: it has not started; any experience
+    lets it start)."""
+    if origin is None:
+        return env_steps > 0
+    return updates < per_env_step * (env_steps - origin)
+
+
+def origin_at(env_steps: int, per_env_step: float) -> int:
+    """The origin of a network starting now: its first update is owed at once, no more."""
+    return env_steps - (math.ceil(1 / per_env_step) if per_env_step > 0 else 0)
+
+
 @dataclass
 class Figures:
     """What one update reports, for the metrics."""
@@ -89,19 +103,18 @@ class Trainer:
 
     def wants(self, name: str) -> bool:
         """Whether network `name` is owed an update by the experience so far."""
-        origin = self.origins.get(name)
-        if origin is None:
-            return self.env_steps > 0
-        upe = self.config.learner.updates_per_env_step
-        return self.learners[name].updates < upe * (self.env_steps - origin)
+        if name == "meta" and self.phase == 1 and self.config.learner.pretrain_controller_only:
+            return False
+        return owed_update(self.learners[name].updates, self.env_steps, self.origins.get(name),
+                           self.config.learner.updates_per_env_step)
 
     def train(self, name: str, batch: Batch) -> Figures:
         """One update of network `name`; FloatingPointError (counted in `skipped`) when the batch
         diverged, and the step was not taken."""
         learner = self.learners[name]
         if name not in self.origins:
-            upe = self.config.learner.updates_per_env_step
-            self.origins[name] = self.env_steps - (math.ceil(1 / upe) if upe > 0 else 0)
+            self.origins[name] = origin_at(self.env_steps,
+                                           self.config.learner.updates_per_env_step)
         try:
             figures = learner.update(batch)
         except FloatingPointError:

@@ -124,6 +124,7 @@ def test_a_flat_dqn_checkpoint_plays_without_goals(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "dqn on montezuma" in result.stdout
     assert len(_episode_rows(result.stdout)) == 1
+    assert not _goal_rows(result.stdout, DOMAIN.goal_names)  # it chooses no goals
 
 
 def _refusal(capsys, *args: str) -> str:

@@ -61,6 +61,18 @@ def test_both_networks_make_updates_per_env_step_from_their_first_batch_without_
     assert 0.05 * 24 * 40 <= updates["controller"] <= 0.05 * 25 * 40  # from the first batch
 
 
+def test_the_controller_may_pretrain_alone_in_phase_1():
+    core = trainer("learner.pretrain_controller_only=true", "exploration.phase1_steps=1000")
+    core.observe("0", ReplayProgress(1, 500))
+    assert core.wants("controller") and not core.wants("meta")
+    core.observe("0", ReplayProgress(1, 1000))
+    assert core.wants("meta")
+    assert trainer("exploration.phase1_steps=1000").wants("meta") is False  # no experience
+    both = trainer("exploration.phase1_steps=1000")
+    both.observe("0", ReplayProgress(1, 500))
+    assert both.wants("meta")  # Algorithm 1 as written
+
+
 def test_a_hard_target_is_copied_every_so_many_env_steps():
     core = trainer("learner.target_update=hard", "learner.target_every_env_steps=1000")
     for steps in range(0, 10_001, 250):
