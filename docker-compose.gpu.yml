@@ -15,7 +15,8 @@ services:
         TORCH_INDEX_URL: ${HDQN_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cu128}
     command: ["--log-level", "${HDQN_LOG_LEVEL:-INFO}", "learner",
               "--connect", "tcp/router:7447",
-              "--profile", "${HDQN_PROFILE:-paper}", "--run", "${HDQN_RUN:-default}",
+              "--profile", "${HDQN_PROFILE:-paper}", "--domain", "${HDQN_DOMAIN:-montezuma}",
+              "--agent", "${HDQN_AGENT:-hdqn}", "--run", "${HDQN_RUN:-default}",
               "--set", "run.run_dir=/runs/${HDQN_RUN:-default}",
               "--device", "cuda"]
     deploy:

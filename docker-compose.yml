@@ -8,6 +8,7 @@
 #
 # Settings come from the environment or a .env file beside this one: HDQN_RUN (run name,
 # default "default"), HDQN_PROFILE ("paper" by default; "test" for a small machine),
+# HDQN_DOMAIN ("montezuma" by default, or "minigrid"), HDQN_AGENT ("hdqn", or "dqn": flat DQN),
 # HDQN_LOG_LEVEL (INFO), HDQN_ROUTER_PORT (the router's port on the host, 7447, where actors
 # on other hosts attach), HDQN_TENSORBOARD_PORT (6006).
 #
@@ -43,7 +44,8 @@ services:
     <<: *hdqn
     command: ["--log-level", "${HDQN_LOG_LEVEL:-INFO}", "replay",
               "--connect", "tcp/router:7447",
-              "--profile", "${HDQN_PROFILE:-paper}", "--run", "${HDQN_RUN:-default}",
+              "--profile", "${HDQN_PROFILE:-paper}", "--domain", "${HDQN_DOMAIN:-montezuma}",
+              "--agent", "${HDQN_AGENT:-hdqn}", "--run", "${HDQN_RUN:-default}",
               "--set", "run.run_dir=/runs/${HDQN_RUN:-default}"]
     volumes:
       - runs:/runs
@@ -64,7 +66,8 @@ services:
     <<: *hdqn
     command: ["--log-level", "${HDQN_LOG_LEVEL:-INFO}", "learner",
               "--connect", "tcp/router:7447",
-              "--profile", "${HDQN_PROFILE:-paper}", "--run", "${HDQN_RUN:-default}",
+              "--profile", "${HDQN_PROFILE:-paper}", "--domain", "${HDQN_DOMAIN:-montezuma}",
+              "--agent", "${HDQN_AGENT:-hdqn}", "--run", "${HDQN_RUN:-default}",
               "--set", "run.run_dir=/runs/${HDQN_RUN:-default}"]
     volumes:
       - runs:/runs
@@ -87,7 +90,8 @@ services:
     <<: *hdqn
     command: ["--log-level", "${HDQN_LOG_LEVEL:-INFO}", "actor",
               "--connect", "tcp/router:7447",
-              "--profile", "${HDQN_PROFILE:-paper}", "--run", "${HDQN_RUN:-default}",
+              "--profile", "${HDQN_PROFILE:-paper}", "--domain", "${HDQN_DOMAIN:-montezuma}",
+              "--agent", "${HDQN_AGENT:-hdqn}", "--run", "${HDQN_RUN:-default}",
               "--set", "run.run_dir=/runs/${HDQN_RUN:-default}"]
     depends_on:
       router:

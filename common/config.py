@@ -9,18 +9,13 @@ Each field may carry bounds or choices in its metadata; anything that does not f
 from __future__ import annotations
 
 import dataclasses
-import sys
+import tomllib
 import types
 import typing
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 
 class ConfigError(ValueError):
@@ -83,6 +78,15 @@ class MontezumaConfig:
                              "which is worth more; the Huber loss is quadratic below 1)")
     max_option_steps: int = _f(0, lo=0, doc="an option ends unreached after this many steps; "
                                "0: only at the goal or the episode's end (the authors')")
+
+
+@dataclass
+class MinigridConfig:
+    env_id: str = _f("MiniGrid-DoorKey-8x8-v0", doc="a DoorKey task of Farama's minigrid: "
+                     "MiniGrid-DoorKey-5x5-v0, -6x6-v0, -8x8-v0 or -16x16-v0")
+    option_limit_per_side: int = _f(4, lo=0, doc="an option ends unreached after this many "
+                                    "times the grid's side in steps; 0: no limit")
+    reward_scale: float = _f(1.0, lo=0.0, doc="the extrinsic reward (at most 1) times this")
 
 
 @dataclass
@@ -149,6 +153,9 @@ class LearnerConfig:
     checkpoint_every_s: float = _f(300.0, lo=0.0)
     prefetch: int = _f(4, lo=1, hi=64, doc="sample queries in flight")
     device: str = _f("cpu", choices=("cpu", "cuda", "auto"))
+    precision: str = _f("float32", choices=("float32", "bfloat16"),
+                        doc="bfloat16: forward passes under autocast (see bench_learner_cuda)")
+    channels_last: bool = _f(False, doc="keep convolution weights channels-last")
     torch_threads: int = _f(1, lo=1, hi=256)
 
 
@@ -180,6 +187,7 @@ class Config:
     run: RunConfig = field(default_factory=RunConfig)
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     montezuma: MontezumaConfig = field(default_factory=MontezumaConfig)
+    minigrid: MinigridConfig = field(default_factory=MinigridConfig)
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
     learner: LearnerConfig = field(default_factory=LearnerConfig)
@@ -187,7 +195,12 @@ class Config:
     mdp: MdpConfig = field(default_factory=MdpConfig)
 
 
-# A profile is a set of overrides applied before the TOML file and --set.
+# Overrides applied in this order, all before the TOML file and --set: the domain's own defaults
+# (the paper's values are Montezuma's), then the profile, then the profile for that domain.
+DOMAIN_DEFAULTS: dict[str, dict[str, Any]] = {
+    "montezuma": {},
+    "minigrid": {},
+}
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
     "test": {
@@ -195,14 +208,17 @@ PROFILES: dict[str, dict[str, Any]] = {
         "replay.d2_capacity": 2_000,
         "replay.d1_min_size": 500,
         "replay.d2_min_size": 20,
-        "replay.error_buffer": 20_000.0,
         "replay.snapshot_interval_s": 30.0,
-        "exploration.phase1_steps": 2_000,
-        "exploration.anneal_steps": 20_000,
         "learner.broadcast_every": 10,
         "learner.checkpoint_every_s": 30.0,
         "learner.prefetch": 2,
         "actor.segment_steps": 50,
+    },
+}
+DOMAIN_PROFILES: dict[tuple[str, str], dict[str, Any]] = {
+    ("montezuma", "test"): {
+        "exploration.phase1_steps": 2_000,
+        "exploration.anneal_steps": 20_000,
     },
 }
 
@@ -326,12 +342,12 @@ def check_consistency(config: Config) -> None:
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),
                 profile: str = "paper") -> Config:
-    """Defaults, then the profile, then the TOML file, then `key=value` overrides."""
+    """Defaults, the domain's defaults, the profile (and its part for the domain), then the
+    TOML file, then `key=value` overrides. The domain is the one the file or the overrides
+    choose (`run.domain`)."""
     if profile not in PROFILES:
         raise ConfigError(f"unknown profile {profile!r}: expected one of {', '.join(PROFILES)}")
-    config = Config()
-    for key, value in PROFILES[profile].items():
-        set_value(config, key, value)
+    table = {}
     if path is not None:
         try:
             with open(path, "rb") as handle:
@@ -340,19 +356,37 @@ def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),
             raise ConfigError(f"cannot read config file {path}: {error.strerror}") from None
         except tomllib.TOMLDecodeError as error:
             raise ConfigError(f"config file {path} is not valid TOML: {error}") from None
+    overrides = list(overrides)
+
+    def build(domain: str) -> Config:
+        config = Config()
+        for values in (DOMAIN_DEFAULTS[domain], PROFILES[profile],
+                       DOMAIN_PROFILES.get((domain, profile), {})):
+            for key, value in values.items():
+                set_value(config, key, value)
         for key, value in _flatten(table):
             set_value(config, key, value)
-    apply_overrides(config, overrides)
+        _set_items(config, overrides)
+        return config
+
+    config = build(RunConfig.domain)
+    if config.run.domain != RunConfig.domain:
+        config = build(config.run.domain)
+    check_consistency(config)
     return config
 
 
-def apply_overrides(config: Config, overrides: Iterable[str]) -> None:
-    """`--set SECTION.NAME=VALUE` items, in order, then the cross-field rules."""
+def _set_items(config: Config, overrides: Iterable[str]) -> None:
     for item in overrides:
         key, sep, text = item.partition("=")
         if not sep:
             raise ConfigError(f"--set {item!r}: expected SECTION.NAME=VALUE")
         set_value(config, key.strip(), text.strip(), from_text=True)
+
+
+def apply_overrides(config: Config, overrides: Iterable[str]) -> None:
+    """`--set SECTION.NAME=VALUE` items, in order, then the cross-field rules."""
+    _set_items(config, overrides)
     check_consistency(config)
 
 

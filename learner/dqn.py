@@ -12,6 +12,8 @@
                  every `target_every_env_steps` env steps, called by the trainer
     optimiser:   DQN's RMSprop: g = a g + (1-a) grad, g2 = a g2 + (1-a) grad^2,
                  w -= lr * grad / sqrt(g2 - g^2 + eps), eps inside the root; or Adam
+    precision:   float32, or the forward passes under bfloat16 autocast (the loss, the
+                 gradients' accumulation into float32 weights and the optimiser stay float32)
 
 A `DQNLearner` holds one online network, its target network and its optimiser. Its subclasses
 only differ in how a batch (as the codec decoded it, trusted) becomes network inputs, chosen
@@ -132,6 +134,10 @@ class DQNLearner(abc.ABC):
         self.huber_delta = config.huber_delta
         self.grad_clip = config.grad_clip
         self.soft_tau = config.target_tau if config.target_update == "soft" else 0.0
+        self.bfloat16 = config.precision == "bfloat16"
+        if config.channels_last:
+            self.online.to(memory_format=torch.channels_last)
+            self.target.to(memory_format=torch.channels_last)
         self.updates = 0
         self.target_copies = 0
 
@@ -146,8 +152,10 @@ class DQNLearner(abc.ABC):
 
     def update_td(self, batch: TDBatch) -> dict[str, Any]:
         """One gradient step on a batch already on the device."""
-        q_chosen = self.online(*batch.inputs).gather(1, batch.chosen.unsqueeze(1)).squeeze(1)
-        targets = td_targets(self.online, self.target, batch, self.double_dqn)
+        with torch.autocast(self.device.type, torch.bfloat16, enabled=self.bfloat16):
+            q_chosen = self.online(*batch.inputs).gather(1, batch.chosen.unsqueeze(1)
+                                                         ).squeeze(1).float()
+            targets = td_targets(self.online, self.target, batch, self.double_dqn).float()
         loss = td_loss(q_chosen, targets, self.huber_delta, batch.weights)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -16,7 +16,7 @@ import os
 import re
 import signal
 import subprocess
-import sys
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -35,11 +35,6 @@ from hdqn.common.transport.session import (
 )
 from tests.conftest import free_port, hdqn_command, wait_until
 from tests.test_faults import launcher_commands
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 REPO = Path(__file__).parents[1]
 ROUTER = "tcp/router:7447"

@@ -56,10 +56,8 @@ class Child:
 def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, str, list[str]]]:
     """(role, id, argv) of every process of the run, in start order."""
     hdqn = [sys.executable, "-m", "hdqn.common.cli", "--log-level", args.log_level]
-    shared = ["--profile", args.profile, "--run", config.run.name]
-    for name in ("domain", "agent"):
-        if getattr(args, name, None):
-            shared += [f"--{name}", getattr(args, name)]
+    shared = ["--profile", args.profile, "--domain", config.run.domain, "--agent",
+              config.run.agent, "--run", config.run.name]
     if args.config:
         shared += ["--config", args.config]
     for item in args.overrides:

@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# One unattended run on a machine with one GPU and 16 cores: at most 8 minutes in all, from a
+# fresh copy of the tree. Results (text and JSON) go to OUT (default results/gpu-box):
+#   1. its own venv (.gpu-venv): a CUDA build of torch from the registry when a GPU is there
+#      (the CPU build otherwise). Offline, HDQN_WHEELS=DIR installs from a folder of wheels
+#      into a venv that sees the machine's own torch (--system-site-packages);
+#   2. the learner bench: both networks, batch 32 and 256, float32 and bfloat16, on CUDA;
+#   3. `hdqn train` for 5 minutes: 14 actors of 8 environments, the learner on CUDA with the
+#      authors' batch of 256 (8 samples per env step per network, as the paper profile's
+#      32 per 4 steps);
+#   4. its summary: env steps/s, updates/s per network, parameter lag, per-goal success,
+#      extrinsic return (bench/run_summary.py).
+#
+#   bash bench/gpu_box.sh [OUT]
+# HDQN_BOX_SECONDS, HDQN_BOX_ACTORS and HDQN_BOX_ENVS (300, 14, 8) shrink it for a trial on a
+# small machine.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-results/gpu-box}
+VENV=.gpu-venv
+mkdir -p "$OUT"
+started=$(date +%s)
+log() { echo "[gpu-box $(( $(date +%s) - started ))s] $*" | tee -a "$OUT/steps.txt"; }
+
+if nvidia-smi -L >/dev/null 2>&1; then DEVICE=cuda; else DEVICE=cpu; fi
+log "device: $DEVICE ($(nvidia-smi -L 2>/dev/null | head -1 || echo 'no GPU'))"
+
+if [ ! -x "$VENV/bin/hdqn" ]; then
+    if [ -n "${HDQN_WHEELS:-}" ]; then
+        python3 -m venv --system-site-packages "$VENV"
+        "$VENV/bin/pip" install -q --no-index --find-links "$HDQN_WHEELS" \
+            --no-build-isolation -e .
+    else
+        python3 -m venv "$VENV"
+        "$VENV/bin/pip" install -q --upgrade pip
+        if [ "$DEVICE" = cuda ]; then
+            "$VENV/bin/pip" install -q torch  # PyPI's default build is CUDA's
+        else
+            "$VENV/bin/pip" install -q torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+        fi
+        "$VENV/bin/pip" install -q -e .
+    fi
+fi
+PY="$VENV/bin/python"
+log "$("$PY" -c 'import torch; print("torch", torch.__version__, "cuda", torch.cuda.is_available())')"
+
+log "learner bench"
+timeout 150 "$PY" -m bench.bench_learner_cuda --seconds 2 --cpu-seconds 1 \
+    | tee "$OUT/learner_bench.txt"
+
+SECONDS_=${HDQN_BOX_SECONDS:-300}
+ACTORS=${HDQN_BOX_ACTORS:-14}
+ENVS=${HDQN_BOX_ENVS:-8}
+log "hdqn train: $ACTORS actors of $ENVS envs, learner on $DEVICE, $SECONDS_ s"
+rm -rf "$OUT/run"
+timeout $(( SECONDS_ + 120 )) "$VENV/bin/hdqn" train --actors "$ACTORS" --envs "$ENVS" \
+    --device "$DEVICE" --duration "$SECONDS_" \
+    --run gpu-box --run-dir "$OUT/run" \
+    --set learner.batch_size=256 --set learner.updates_per_env_step=0.03125 \
+    --set replay.d1_capacity=200000 --set replay.snapshot_interval_s=0 \
+    --set actor.torch_threads=1 2>&1 | tail -n 20 | tee "$OUT/train.txt"
+
+"$PY" -m bench.run_summary "$OUT/run" --tail 120 --json "$OUT/summary.json" \
+    | tee "$OUT/summary.txt"
+log "done"

@@ -1,0 +1,146 @@
+"""h-DQN against flat DQN on MiniGrid's DoorKey, through the processes `hdqn train` starts.
+
+For every method (h-DQN, `--agent dqn`) and seed: `hdqn train --domain minigrid` (router, replay
+server, learner, one actor) runs until the same env-step budget, then its newest checkpoint
+plays 100 episodes greedily (epsilon 0 at both levels, each episode of a new layout, the
+task's own step limit). The table gives method, env, seed, env steps, greedy success (share of
+episodes that reach the goal square) and mean extrinsic return; the learning curves (the share
+of training episodes that reached the goal, by env steps, with exploration) go to
+<out>/learn_minigrid.png, every number to <out>/learn_minigrid.json.
+
+Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-8x8-v0] [--seeds 3]
+     .venv/bin/python -m bench.learn_minigrid --quick      # 5x5, one seed each, a few minutes
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hdqn.actors.evaluate import load_agent, play
+from tests.conftest import free_port, hdqn_command
+
+METHODS = ("hdqn", "dqn")
+BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 150_000,
+           "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000}
+EPISODES = 100
+
+
+def train(env_id: str, method: str, seed: int, steps: int, run_dir: Path,
+          settings: list[str]) -> float:
+    """One run through `hdqn train`; returns its wall seconds."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    command = hdqn_command("train", "--domain", "minigrid", "--agent", method, "--run",
+                           f"{method}-{seed}", "--run-dir", str(run_dir), "--port",
+                           str(free_port()), "--steps", str(steps), "--duration", "3600",
+                           "--set", f"minigrid.env_id={env_id}", "--set", f"run.seed={seed}",
+                           *[part for item in settings for part in ("--set", item)])
+    started = time.monotonic()
+    with open(run_dir / "train.log", "w") as log:
+        done = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, timeout=3900)
+    if done.returncode:
+        sys.exit(f"hdqn train exited with {done.returncode}; see {run_dir / 'train.log'}")
+    return time.monotonic() - started
+
+
+def greedy(run_dir: Path, seed: int) -> tuple[float, float, int]:
+    """(greedy success, mean extrinsic return, env steps trained) of the newest checkpoint."""
+    agent = load_agent(run_dir)
+    torch.set_num_threads(1)
+    summaries = play(agent, EPISODES, epsilon=0.0, seed=10_000 + seed)
+    success = np.mean([s.events.get("goal", 0) > 0 for s in summaries])
+    ret = np.mean([s.extrinsic_return for s in summaries])
+    return float(success), float(ret), int(agent.counters.get("env_steps", 0))
+
+
+def curve(run_dir: Path) -> tuple[list[float], list[float]]:
+    """(env steps, share of training episodes that reached the goal) from the metrics."""
+    steps, values = [], []
+    with open(run_dir / "metrics" / "scalars.csv") as handle:
+        for row in csv.DictReader(handle):
+            if row["tag"] == "actors/goal":
+                steps.append(float(row["step"]))
+                values.append(float(row["value"]))
+    return steps, values
+
+
+def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    colours = {"hdqn": "tab:blue", "dqn": "tab:orange"}
+    top = max((max(run["curve"][0], default=0) for run in runs), default=1)
+    edges = np.linspace(0, top, bins + 1)
+    for run in runs:
+        steps, values = (np.asarray(v) for v in run["curve"])
+        if not len(steps):
+            continue
+        which = np.clip(np.digitize(steps, edges) - 1, 0, bins - 1)
+        means = [values[which == b].mean() if (which == b).any() else np.nan
+                 for b in range(bins)]
+        ax.plot((edges[:-1] + edges[1:]) / 2, means, color=colours[run["method"]], alpha=0.8,
+                label=f"{run['method']} seed {run['seed']}")
+    ax.set(xlabel="environment steps", ylabel="training episodes reaching the goal",
+           title=f"{runs[0]['env']}: h-DQN and flat DQN (with exploration)", ylim=(-0.02, 1.02))
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="MiniGrid-DoorKey-8x8-v0", choices=sorted(BUDGETS))
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--steps", type=int, help="env steps per run (default: per env)")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--out", default="results/learn_minigrid")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="SECTION.NAME=VALUE", help="passed to every run (repeatable)")
+    parser.add_argument("--quick", action="store_true",
+                        help="DoorKey-5x5, one seed per method: a few minutes")
+    args = parser.parse_args()
+    env_id = "MiniGrid-DoorKey-5x5-v0" if args.quick else args.env
+    seeds = 1 if args.quick else args.seeds
+    steps = args.steps or BUDGETS[env_id]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"{env_id}: {', '.join(args.methods)}, seeds 0..{seeds - 1}, {steps:,} env steps "
+          f"each, greedy success over {EPISODES} episodes", flush=True)
+    print(f"{'method':<6} {'env':<26} {'seed':>4} {'env steps':>10} {'greedy success':>15} "
+          f"{'mean return':>12} {'minutes':>8}", flush=True)
+    runs = []
+    started = time.monotonic()
+    for seed in range(seeds):
+        for method in args.methods:
+            run_dir = out / f"{method}-{seed}"
+            seconds = train(env_id, method, seed, steps, run_dir, args.overrides)
+            success, ret, trained = greedy(run_dir, seed)
+            runs.append({"method": method, "env": env_id, "seed": seed, "env_steps": trained,
+                         "greedy_success": success, "mean_return": ret, "seconds": seconds,
+                         "curve": curve(run_dir)})
+            print(f"{method:<6} {env_id:<26} {seed:>4} {trained:>10,} {success:>15.2f} "
+                  f"{ret:>12.3f} {seconds / 60:>8.1f}", flush=True)
+    for method in args.methods:
+        mine = [run["greedy_success"] for run in runs if run["method"] == method]
+        print(f"{method}: greedy success {np.mean(mine):.2f} mean, {min(mine):.2f} worst seed")
+    (out / "learn_minigrid.json").write_text(json.dumps(
+        {"env": env_id, "steps": steps, "settings": args.overrides, "runs": runs}, indent=1))
+    plot(runs, out / "learn_minigrid.png")
+    print(f"{(time.monotonic() - started) / 60:.1f} minutes in all; wrote "
+          f"{out / 'learn_minigrid.png'} and {out / 'learn_minigrid.json'}")
+
+
+if __name__ == "__main__":
+    main()
