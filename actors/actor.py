@@ -28,6 +28,7 @@ from hdqn.common.algo.loop import EpisodeSummary
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config
 from hdqn.common.domains import make_domain
+from hdqn.common.model.networks import pick_device
 from hdqn.common.model.params import unpack_networks
 from hdqn.common.runtime import process_logger, stop_on_signals
 from hdqn.common.transport import codec
@@ -54,6 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", default="",
                         help="actor id (default actor-<hostname>-<pid>: unique per container)")
     parser.add_argument("--envs", type=int, help="environments, inference batched (actor.envs)")
+    parser.add_argument("--device", help="inference on cpu, cuda or auto (actor.device)")
     parser.add_argument("--max-steps", type=int, help="stop after this many env steps")
 
 
@@ -68,7 +70,8 @@ class Actor:
         self.sender = Sender(config.run.name, ROLE, ident)
         self.domain = make_domain(config)
         self.limits = codec.WireLimits.of_run(self.domain.shapes, config.zenoh.max_message_mib)
-        self.networks = make_networks(config.run.agent, self.domain)
+        self.networks = make_networks(config.run.agent, self.domain,
+                                      pick_device(config.actor.device))
         self.follower = ParameterFollower()
         self.epsilon = 1.0
         self.phase = 1
@@ -225,6 +228,8 @@ class Actor:
 def run(args: argparse.Namespace) -> int:
     if args.envs:
         args.overrides = [*args.overrides, f"actor.envs={args.envs}"]
+    if args.device:
+        args.overrides = [*args.overrides, f"actor.device={args.device}"]
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
     ident = check_key_chunk(args.id or default_actor_id(), "--id")

@@ -18,6 +18,7 @@ from torch import nn
 from hdqn.common.algo.exploration import (
     AdaptiveGoalEpsilon,
     AnnealedGoalEpsilon,
+    CappedGoalEpsilon,
     GoalEpsilon,
     LinearSchedule,
 )
@@ -27,12 +28,16 @@ from hdqn.common.domains import Domain
 from hdqn.common.model.networks import ControllerInference
 
 
-def make_networks(agent: str, domain: Domain) -> dict[str, nn.Module]:
+def make_networks(agent: str, domain: Domain,
+                  device: torch.device | None = None) -> dict[str, nn.Module]:
     """The networks an agent acts with, by the names the learner broadcasts them under."""
     if agent == "dqn":
-        return {"q": domain.state_network(domain.shapes.n_actions).eval()}
-    return {"controller": domain.controller_network().eval(),
-            "meta": domain.state_network(domain.n_goals).eval()}
+        networks = {"q": domain.state_network(domain.shapes.n_actions)}
+    else:
+        networks = {"controller": domain.controller_network(),
+                    "meta": domain.state_network(domain.n_goals)}
+    return {name: network.to(device or torch.device("cpu")).eval()
+            for name, network in networks.items()}
 
 
 class NetworkQ:
@@ -45,6 +50,7 @@ class NetworkQ:
 
     def __init__(self, domain: Domain, networks: dict[str, nn.Module]) -> None:
         self.domain = domain
+        self.device = next(iter(networks.values())).head.weight.device
         self.flat = "q" in networks
         if self.flat:
             self.q = networks["q"]
@@ -53,30 +59,36 @@ class NetworkQ:
         masks = domain.static_goal_masks()
         self.fast = None if masks is None else ControllerInference(self.controller, masks)
 
+    def _batch(self, states: Sequence[np.ndarray]) -> torch.Tensor:
+        return torch.from_numpy(np.stack(states)).to(self.device, non_blocking=True)
+
     @torch.inference_mode()
     def goal_values(self, states: Sequence[np.ndarray]) -> np.ndarray:
         if self.flat:
             return np.zeros((len(states), 1))
-        return self.meta(torch.from_numpy(np.stack(states))).numpy()
+        return self.meta(self._batch(states)).cpu().numpy()
 
     @torch.inference_mode()
     def action_values(self, states: Sequence[np.ndarray], goals: np.ndarray) -> np.ndarray:
-        state = torch.from_numpy(np.stack(states))
+        state = self._batch(states)
         if self.flat:
-            return self.q(state).numpy()
-        goal = torch.from_numpy(np.asarray(goals, np.int64))
+            return self.q(state).cpu().numpy()
+        goal = torch.from_numpy(np.asarray(goals, np.int64)).to(self.device)
         if self.fast is not None:
-            return self.fast(state, goal).numpy()
-        return self.controller(state, self.domain.goal_masks(state, goal)).numpy()
+            return self.fast(state, goal).cpu().numpy()
+        return self.controller(state, self.domain.goal_masks(state, goal)).cpu().numpy()
 
 
 def controller_epsilon(config: Config, n_goals: int) -> GoalEpsilon:
-    """epsilon1,g as configured: the authors' adaptive rule, or the shared annealing."""
+    """epsilon1,g as configured: the authors' adaptive rule, a shared annealing, or both."""
     ex = config.exploration
+    schedule = LinearSchedule(ex.epsilon_start, ex.epsilon_end, ex.epsilon1_anneal_steps)
+    adaptive = AdaptiveGoalEpsilon(n_goals, ex.success_window, ex.epsilon1_floor)
     if ex.epsilon1_mode == "adaptive":
-        return AdaptiveGoalEpsilon(n_goals, ex.success_window, ex.epsilon1_floor)
-    return AnnealedGoalEpsilon(LinearSchedule(ex.epsilon_start, ex.epsilon_end,
-                                              ex.anneal_steps))
+        return adaptive
+    if ex.epsilon1_mode == "anneal":
+        return AnnealedGoalEpsilon(schedule)
+    return CappedGoalEpsilon(adaptive, schedule)
 
 
 def make_loop(config: Config, domain: Domain, networks: dict[str, nn.Module],

@@ -1,19 +1,22 @@
 """The replay server over Zenoh against the same work in process, measured in one run.
 
 Starts `hdqn router`, `hdqn replay` and a bare Zenoh queryable as processes on loopback, then
-runs rounds that alternate every measurement, so that load from elsewhere hits both sides
+runs rounds that alternate every measurement, so that load from elsewhere hits every side
 alike, and prints the median of each:
 
 - D1 inserts/s over Zenoh: a separate publishing process sends 100-step segments of 4
   interleaved actors through RELIABLE + BLOCK publishers as fast as it can; the rate is the
   transitions the server has inserted (its status) over the time since the first put.
   In process: `D1Table.add` of the same segments, no codec, no Zenoh.
-- D1 batches/s of 32 over Zenoh: sample queries with 1 and with several in flight, each reply
-  decoded as the learner would. In process: `D1Table.sample(32)`. Bare Zenoh: a queryable
-  answering a ready payload of the reply's size, the transport's own limit on this machine.
+- D1 batches/s of 32 and of 256: sample queries with several in flight, each reply decoded as
+  the learner decodes it, from a session with Zenoh's shared memory (as a learner on the
+  replay server's host has it) and from one without (as a learner elsewhere). In process:
+  `D1Table.sample` of the same size. Bare Zenoh: a queryable answering a ready payload of the
+  reply's size (from shared memory, or not, in the same way): the transport's own limit here.
 - Bytes of memory per stored D1 transition over one 84x84 frame (7056 bytes).
 
-Targets: >= 20,000 D1 transitions/s and >= 500 batches/s of 32 over Zenoh; <= 1.05 bytes ratio.
+Targets: >= 20,000 D1 transitions/s; batches over Zenoh (shared memory) / in process >= 0.6
+for both sizes, and >= 200 batches/s of 256; <= 1.05 bytes ratio.
 
 Run: .venv/bin/python -m bench.bench_replay [--rounds 3] [--mode client|peer]
 """
@@ -38,26 +41,37 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from hdqn.common.runtime import process_logger
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
-from hdqn.common.transport.messages import D1Segment, SampleReply, SampleRequest, Sender, Status
+from hdqn.common.transport.messages import (
+    D1Segment,
+    ReplayProgress,
+    SampleReply,
+    SampleRequest,
+    Sender,
+    Status,
+)
 from hdqn.common.transport.session import (
+    SharedMemoryPayloads,
     ZenohSettings,
     declare_data_publisher,
     open_session,
+    session_config,
     wait_for_subscribers,
 )
 from hdqn.replay_server.d1 import D1Table
-from tests.conftest import LIMITS, MONTEZUMA
+from tests.conftest import LIMITS
 
 FRAME = (84, 84)
 SEGMENT = 100
 ACTORS = 4
 EPISODE = 400
-BATCH = 32
+SIZES = (32, 256)
 RUN = "bench"
 TARGET_INSERTS = 20_000.0
-TARGET_BATCHES = 500.0
+TARGET_RATIO = 0.6
+TARGET_BATCHES_256 = 200.0
 TARGET_BYTES_RATIO = 1.05
 HDQN = str(Path(sys.executable).with_name("hdqn"))
 SELF = [sys.executable, "-m", "bench.bench_replay"]  # this script's helper processes
@@ -103,11 +117,11 @@ def local_inserts(table: D1Table, prefix: str, transitions: int) -> float:
     return len(ready) * SEGMENT / (time.perf_counter() - start)
 
 
-def local_batches(table: D1Table, seconds: float) -> float:
+def local_batches(table: D1Table, size: int, seconds: float) -> float:
     rng = np.random.default_rng(0)
     count, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        table.sample(BATCH, rng)
+        table.sample(size, rng)
         count += 1
     return count / (time.perf_counter() - start)
 
@@ -147,22 +161,33 @@ def publisher(endpoint: str, mode: str, prefix: str, transitions: int) -> int:
     return 0
 
 
-def bare_queryable(endpoint: str, mode: str, nbytes: int) -> int:
-    """Answer every query on hdqn/<run>/bare with the same ready payload, until SIGTERM."""
+def bare_key(size: int) -> str:
+    return f"{Keys(RUN).prefix}/bare/{size}"
+
+
+def bare_queryable(endpoint: str, mode: str, sizes: list[int]) -> int:
+    """Answer every query on bare/<size> with a ready payload of that many bytes, put in shared
+    memory as the replay server puts its replies, until SIGTERM."""
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    payload = os.urandom(nbytes)
-    key = f"hdqn/{RUN}/bare"
+    log = process_logger("bench", "bare")
     with open_session(ZenohSettings(run=RUN, connect=(endpoint,), mode=mode)) as session:
-        def reply(query: zenoh.Query) -> None:
-            with query:
-                query.reply(key, payload)
+        shared = SharedMemoryPayloads(256, log)
+        declared = []
+        for nbytes in sizes:
+            key = bare_key(nbytes)
 
-        queryable = session.declare_queryable(key, reply)
+            def reply(query: zenoh.Query, payload: bytes = os.urandom(nbytes),
+                      key: str = key) -> None:
+                with query:
+                    query.reply(key, shared.wrap(payload))
+
+            declared.append(session.declare_queryable(key, reply))
         print("ready", flush=True)
         while not stop.is_set():
             stop.wait(0.5)
-        queryable.undeclare()
+        for queryable in declared:
+            queryable.undeclare()
     return 0
 
 
@@ -218,7 +243,7 @@ def zenoh_inserts(endpoint: str, mode: str, prefix: str, transitions: int) -> di
 def query_rate(session: zenoh.Session, selector: str, payloads: list[bytes] | None,
                seconds: float, in_flight: int) -> float:
     """Replies per second with `in_flight` queries outstanding (one thread each); sample
-    replies are decoded and checked as a learner would."""
+    replies are decoded and checked as the learner's fetcher does."""
     counts = [0] * in_flight
     deadline = time.perf_counter() + seconds
 
@@ -243,6 +268,20 @@ def query_rate(session: zenoh.Session, selector: str, payloads: list[bytes] | No
     return sum(counts) / (time.perf_counter() - start)
 
 
+def reply_bytes(table: D1Table, size: int) -> int:
+    """The size of an encoded reply of `size` transitions of this table."""
+    batch = table.sample(size, np.random.default_rng(1))
+    reply = SampleReply(Sender(RUN, "replay", "0"), 0, ReplayProgress(0, 0), batch)
+    return len(codec.encode(reply))
+
+
+def without_shared_memory(endpoint: str, mode: str) -> zenoh.Session:
+    """A session as a learner on another host has it: every reply over the socket."""
+    zconfig = session_config(ZenohSettings(run=RUN, connect=(endpoint,), mode=mode))
+    zconfig.insert_json5("transport/shared_memory/enabled", "false")
+    return zenoh.open(zconfig)
+
+
 def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     results: dict[str, list[float]] = {}
@@ -251,6 +290,8 @@ def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
         results.setdefault(name, []).append(value)
 
     table = D1Table(args.capacity)
+    local_inserts(table, "fill", args.capacity + SEGMENT * ACTORS)  # as full as the server's
+    nbytes = {size: reply_bytes(table, size) for size in SIZES}
     processes: list[subprocess.Popen] = []
     with contextlib.ExitStack() as stack:
         logs = {name: stack.enter_context(open(workdir / f"{name}.log", "wb"))
@@ -266,33 +307,43 @@ def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
             stdout=logs["replay"], stderr=subprocess.STDOUT))
         bare = subprocess.Popen(
             [*SELF, "--role", "bare", "--endpoint", endpoint, "--mode", args.mode, "--bytes",
-             str(codec.batch_nbytes(MONTEZUMA, "d1", BATCH))],
+             *[str(nbytes[size]) for size in SIZES]],
             stdout=subprocess.PIPE, stderr=logs["bare"], text=True)
         processes.append(bare)
-        session = stack.enter_context(open_session(ZenohSettings(
-            run=RUN, connect=(endpoint,), mode=args.mode, connect_timeout_s=20)))
+        sessions = {"shm": stack.enter_context(open_session(ZenohSettings(
+            run=RUN, connect=(endpoint,), mode=args.mode, connect_timeout_s=20))),
+            "socket": stack.enter_context(without_shared_memory(endpoint, args.mode))}
+        session = sessions["shm"]
         wait_for(lambda: status(session), 30, "the replay server")
         bare.stdout.readline()
-        requests = [codec.encode(SampleRequest(Sender(RUN, "learner", "bench"), "d1",
-                                                   BATCH, i)) for i in range(1024)]
+        zenoh_inserts(endpoint, args.mode, "fill", args.capacity + SEGMENT * ACTORS)
+        learner = Sender(RUN, "learner", "bench")
+        requests = {size: [codec.encode(SampleRequest(learner, "d1", size, i))
+                           for i in range(1024)] for size in SIZES}
         for round_index in range(args.rounds):
             prefix = f"r{round_index}"
             record("local_inserts", local_inserts(table, prefix, args.transitions))
             report = zenoh_inserts(endpoint, args.mode, prefix, args.transitions)
             record("zenoh_inserts", report["rate"])
             record("put_s", report["put_s"])
-            record("local_batches", local_batches(table, args.seconds))
-            for n in sorted({1, args.in_flight}):
-                record(f"zenoh_batches_{n}", query_rate(session, Keys(RUN).sample, requests,
-                                                        args.seconds, n))
-                record(f"bare_batches_{n}", query_rate(session, f"hdqn/{RUN}/bare", None,
-                                                       args.seconds, n))
+            for size in SIZES:
+                record(f"local_{size}", local_batches(table, size, args.seconds))
+                for way, through in sessions.items():
+                    record(f"zenoh_{size}_{way}", query_rate(
+                        through, Keys(RUN).sample, requests[size], args.seconds,
+                        args.in_flight))
+                    record(f"bare_{size}_{way}", query_rate(
+                        through, bare_key(nbytes[size]), None, args.seconds, args.in_flight))
         served = status(session)
     results["server_bytes_ratio"] = [served["d1"]["nbytes"] / served["d1"]["capacity"]
                                      / (FRAME[0] * FRAME[1])]
     results["local_bytes_ratio"] = [table.nbytes / table.capacity / (FRAME[0] * FRAME[1])]
     results["rejected"] = [served["rejected_total"]]
     results["waits"] = [served["ingest"]["waits"]]
+    results["shm_replies"] = [served["replies"]["shared_memory"]]
+    results["byte_replies"] = [served["replies"]["bytes"]]
+    for size in SIZES:
+        results[f"mib_{size}"] = [nbytes[size] / 2**20]
     return results
 
 
@@ -309,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
                         help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--prefix", default="", help=argparse.SUPPRESS)
-    parser.add_argument("--bytes", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--bytes", type=int, nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.role == "publisher":
         return publisher(args.endpoint, args.mode, args.prefix, args.transitions)
@@ -326,24 +377,32 @@ def main(argv: list[str] | None = None) -> int:
     n = args.in_flight
     print(f"D1 replay over Zenoh ({args.mode} mode, through hdqn router) vs in process: "
           f"capacity {args.capacity}, {args.transitions} transitions a round in segments of "
-          f"{SEGMENT}, median of {args.rounds} rounds, {os.cpu_count()} CPUs")
+          f"{SEGMENT}, median of {args.rounds} rounds, {n} queries in flight, "
+          f"{os.cpu_count()} CPUs")
     ratio = m["zenoh_inserts"] / m["local_inserts"]
     print(f"  D1 inserts/s (transitions)   zenoh {m['zenoh_inserts']:9.0f}   in-process "
           f"{m['local_inserts']:9.0f}   zenoh/in-process {ratio:.3f}   (puts done in "
           f"{m['put_s']:.2f} s, ingest queue waits {m['waits']:.0f}, rejected "
           f"{m['rejected']:.0f})")
-    for k in sorted({1, n}):
-        print(f"  batches/s of {BATCH}, {k} in flight  zenoh {m[f'zenoh_batches_{k}']:9.0f}   "
-              f"bare zenoh {m[f'bare_batches_{k}']:9.0f}   zenoh/bare "
-              f"{m[f'zenoh_batches_{k}'] / m[f'bare_batches_{k}']:.3f}   in-process "
-              f"{m['local_batches']:9.0f}   zenoh/in-process "
-              f"{m[f'zenoh_batches_{k}'] / m['local_batches']:.3f}")
+    for size in SIZES:
+        local = m[f"local_{size}"]
+        for way in ("shm", "socket"):
+            zenoh_rate, bare_rate = m[f"zenoh_{size}_{way}"], m[f"bare_{size}_{way}"]
+            print(f"  batches/s of {size:>3} ({m[f'mib_{size}']:.1f} MiB), "
+                  f"{'shared memory' if way == 'shm' else 'socket       '}  zenoh "
+                  f"{zenoh_rate:7.0f}   bare zenoh {bare_rate:7.0f}   in process {local:7.0f}"
+                  f"   zenoh/in-process {zenoh_rate / local:.2f}   zenoh/bare "
+                  f"{zenoh_rate / bare_rate:.2f}")
+    print(f"  replies the server put in shared memory: {m['shm_replies']:.0f}, as bytes "
+          f"{m['byte_replies']:.0f}")
     print(f"  bytes per stored D1 transition / 7056: {m['server_bytes_ratio']:.4f} (server), "
           f"{m['local_bytes_ratio']:.4f} (in process)")
     verdicts = [
         (f"D1 inserts over Zenoh >= {TARGET_INSERTS:,.0f}/s", m["zenoh_inserts"] >= TARGET_INSERTS),
-        (f"batches of {BATCH} over Zenoh, {n} in flight >= {TARGET_BATCHES:,.0f}/s",
-         m[f"zenoh_batches_{n}"] >= TARGET_BATCHES),
+        *[(f"batches of {size} over Zenoh (shared memory) / in process >= {TARGET_RATIO}",
+           m[f"zenoh_{size}_shm"] / m[f"local_{size}"] >= TARGET_RATIO) for size in SIZES],
+        (f"batches of 256 over Zenoh (shared memory) >= {TARGET_BATCHES_256:.0f}/s",
+         m["zenoh_256_shm"] >= TARGET_BATCHES_256),
         (f"bytes per D1 transition / 7056 <= {TARGET_BYTES_RATIO}",
          m["server_bytes_ratio"] <= TARGET_BYTES_RATIO),
     ]

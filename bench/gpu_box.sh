@@ -58,7 +58,8 @@ timeout $(( SECONDS_ + 120 )) "$VENV/bin/hdqn" train --actors "$ACTORS" --envs "
     --run gpu-box --run-dir "$OUT/run" \
     --set learner.batch_size=256 --set learner.updates_per_env_step=0.03125 \
     --set replay.d1_capacity=200000 --set replay.snapshot_interval_s=0 \
-    --set actor.torch_threads=1 2>&1 | tail -n 20 | tee "$OUT/train.txt"
+    --set actor.torch_threads=1 --set actor.device="$DEVICE" 2>&1 | tail -n 20 \
+    | tee "$OUT/train.txt"
 
 "$PY" -m bench.run_summary "$OUT/run" --tail 120 --json "$OUT/summary.json" \
     | tee "$OUT/summary.txt"

@@ -95,7 +95,13 @@ class ExplorationConfig:
     epsilon_end: float = _f(0.1, lo=0.0, hi=1.0)
     phase1_steps: int = _f(2_300_000, lo=0, doc="controller pre-training: epsilon2 held at 1")
     anneal_steps: int = _f(2_000_000, lo=1, doc="phase 2: epsilon2 annealed over these steps")
-    epsilon1_mode: str = _f("adaptive", choices=("adaptive", "anneal"))
+    epsilon1_mode: str = _f("adaptive", choices=("adaptive", "anneal", "adaptive_annealed"),
+                            doc="adaptive: the authors' rule on each goal's success rate; "
+                            "anneal: one schedule for all goals; adaptive_annealed: the lower "
+                            "of the two, so that a goal not yet reached does not explore at 1 "
+                            "for ever")
+    epsilon1_anneal_steps: int = _f(2_300_000, lo=1, doc="anneal and adaptive_annealed: "
+                                    "epsilon1 reaches epsilon_end after these actor steps")
     success_window: int = _f(100, lo=1, doc="adaptive epsilon1: attempts remembered per goal")
     epsilon1_floor: float = _f(0.1, lo=0.0, hi=1.0, doc="adaptive: 1 - min(1 - floor, rate)")
     dqn_anneal_steps: int = _f(1_000_000, lo=1, doc="flat DQN: epsilon annealed over these "
@@ -120,6 +126,9 @@ class ReplayConfig:
     ingest_queue_mib: int = _f(256, lo=1, doc="bytes of messages waiting to be inserted, at most")
     max_actors: int = _f(256, lo=1)
     reply_workers: int = _f(2, lo=1, hi=64, doc="threads sampling and answering queries")
+    shm_pool_mib: int = _f(256, lo=0, hi=65536, doc="Zenoh shared memory for sample replies "
+                           "(a learner on the same host reads them in place of a socket); "
+                           "0: plain bytes")
 
 
 @dataclass
@@ -163,6 +172,8 @@ class LearnerConfig:
 class ActorConfig:
     envs: int = _f(1, lo=1, hi=256, doc="environments per actor, inference batched")
     segment_steps: int = _f(100, lo=1, hi=1000, doc="D1 segment length")
+    device: str = _f("cpu", choices=("cpu", "cuda", "auto"), doc="where the actor's "
+                     "networks act (cuda: a GPU on the actor's host)")
     torch_threads: int = _f(1, lo=1, hi=256)
 
 

@@ -5,7 +5,9 @@ see one writer and a segment's steps arrive in the order its actor sent them. Th
 queue is bounded in messages and bytes; when it is full the callback waits, which with
 RELIABLE + BLOCK publishers slows the senders instead of dropping their data. Sample queries
 are taken from a bounded channel by `replay.reply_workers` threads, so sampling, encoding and
-replying overlap; the rate limiter stays exact under each table's lock. Snapshots go to
+replying overlap; the rate limiter stays exact under each table's lock. Replies go in Zenoh's
+shared memory (`replay.shm_pool_mib`), so a learner on the same host reads them without a
+socket; Zenoh sends them over the network to one elsewhere. Snapshots go to
 <run_dir>/replay/snapshot.npz every `replay.snapshot_interval_s` and on SIGTERM/SIGINT, and
 are restored on start. The Zenoh session is closed on every exit path.
 """
@@ -35,6 +37,7 @@ from hdqn.common.transport.messages import (
 )
 from hdqn.common.transport.session import (
     AliveWatcher,
+    SharedMemoryPayloads,
     StatusResponder,
     ZenohSetupError,
     add_zenoh_arguments,
@@ -75,6 +78,7 @@ class ReplayServer:
         self._intake_closed = threading.Event()
         self._worker_done = threading.Event()
         self._declared: list[Any] = []
+        self.replies = SharedMemoryPayloads(config.replay.shm_pool_mib, self.log)
 
     # -- ingestion ------------------------------------------------------------------------
 
@@ -127,7 +131,7 @@ class ReplayServer:
                 self.service.reject("sample", error.reason, error.detail, "a sample query")
                 query.reply_err(f"{error.reason}: {error.detail}")
                 return
-            query.reply(self.keys.sample, reply)
+            query.reply(self.keys.sample, self.replies.wrap(reply))
 
     def _reply_loop(self, channel: Any) -> None:
         while True:
@@ -159,8 +163,7 @@ class ReplayServer:
             session.declare_subscriber(keys.priorities_all,
                                        self._ingest("priorities", PriorityUpdate)),
             queryable,
-            StatusResponder(session, keys, service.sender,
-                            lambda: service.status(self.queue), self.log),
+            StatusResponder(session, keys, service.sender, self.status, self.log),
             AliveWatcher(session, keys, "*", self._on_member),
             declare_liveliness(session, keys, ROLE, self.ident),
         ]
@@ -176,6 +179,12 @@ class ReplayServer:
             if interval and time.monotonic() - service.last_snapshot_at >= interval \
                     and not self.stop.is_set():
                 service.snapshot()
+
+    def status(self) -> dict[str, Any]:
+        counters = self.service.status(self.queue)
+        counters["replies"] = {"shared_memory": self.replies.in_shared_memory,
+                               "bytes": self.replies.as_bytes}
+        return counters
 
     def _on_member(self, role: str, ident: str, joined: bool, alive: int) -> None:
         if (role, ident) != (ROLE, self.ident):

@@ -6,6 +6,7 @@ import pytest
 from hdqn.common.algo.exploration import (
     AdaptiveGoalEpsilon,
     AnnealedGoalEpsilon,
+    CappedGoalEpsilon,
     LinearSchedule,
     epsilon_greedy,
 )
@@ -201,3 +202,14 @@ def test_adaptive_epsilon_is_the_authors_rule_over_a_window():
         eps.record(0, False)
     assert eps.value(0, 0) == 1.0  # the window forgets old successes
     assert eps.value(1, 0) == 1.0
+
+
+def test_a_capped_adaptive_epsilon_takes_the_lower_of_the_rule_and_the_schedule():
+    eps = CappedGoalEpsilon(AdaptiveGoalEpsilon(n_goals=2, window=10),
+                            LinearSchedule(1.0, 0.1, steps=100))
+    for _ in range(10):
+        eps.record(0, True)  # goal 0 succeeds: the authors' rule gives 0.1 at once
+    assert eps.value(0, 0) == pytest.approx(0.1)
+    assert eps.value(1, 0) == 1.0  # never reached and early: explores fully
+    assert eps.value(1, 50) == pytest.approx(0.55)  # never reached, but the schedule caps it
+    assert eps.value(1, 500) == pytest.approx(0.1)

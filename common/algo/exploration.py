@@ -70,6 +70,20 @@ class AdaptiveGoalEpsilon:
         self.successes[goal] += bool(reached)
 
 
+class CappedGoalEpsilon:
+    """The lower of two rules: an adaptive epsilon1 capped by a schedule, so that a goal that
+    is hard at first (and so never succeeds) still explores less as training goes on."""
+
+    def __init__(self, adaptive: AdaptiveGoalEpsilon, cap: Callable[[int], float]) -> None:
+        self.adaptive, self.cap = adaptive, cap
+
+    def value(self, goal: int, step: int) -> float:
+        return min(self.adaptive.value(goal, step), self.cap(step))
+
+    def record(self, goal: int, reached: bool) -> None:
+        self.adaptive.record(goal, reached)
+
+
 def epsilon_greedy(rng: np.random.Generator, epsilons: np.ndarray, n_choices: int,
                    values: Callable[[np.ndarray], np.ndarray],
                    allowed: np.ndarray | None = None) -> np.ndarray:

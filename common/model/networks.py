@@ -110,7 +110,8 @@ class ControllerInference:
     def __init__(self, controller: ControllerQ, goal_masks: np.ndarray) -> None:
         self.controller = controller
         self.n_goals = len(goal_masks)
-        self._masks = torch.from_numpy(np.array(goal_masks, np.float32)).unsqueeze(1)
+        device = controller.head.weight.device
+        self._masks = torch.from_numpy(np.array(goal_masks, np.float32)).unsqueeze(1).to(device)
         torso = list(controller.torso)
         hidden_at = next(i for i, layer in enumerate(torso) if isinstance(layer, nn.Linear))
         self._first, self._hidden = torso[0], torso[hidden_at]
@@ -134,7 +135,7 @@ class ControllerInference:
             self._frame_weight = (weight[:, :channels] * self.controller.pixel_scale).contiguous()
             self._goal_terms = F.conv2d(self._masks, weight[:, channels:], bias,
                                         stride=self._first.stride, padding=self._first.padding)
-            if torch.backends.mkldnn.is_available():
+            if torch.backends.mkldnn.is_available() and weight.device.type == "cpu":
                 self._hidden_weight = self._hidden.weight.detach().to_mkldnn()
         self._built_from = source
 
@@ -152,7 +153,8 @@ class ControllerInference:
                          stride=self._first.stride, padding=self._first.padding)
             if len(self._gathered) < len(goals):
                 with torch.inference_mode(False):  # writable inside inference mode and out
-                    self._gathered = torch.empty(len(goals), *self._goal_terms.shape[1:])
+                    self._gathered = torch.empty(len(goals), *self._goal_terms.shape[1:],
+                                                 device=self._goal_terms.device)
             x += torch.index_select(self._goal_terms, 0, goals, out=self._gathered[:len(goals)])
             for layer in self._convolutions:
                 x = layer(x)

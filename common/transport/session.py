@@ -278,3 +278,37 @@ def collect_status(session: zenoh.Session, keys: Keys, role: str = "*",
             continue
         status["/".join(member)] = dict(message.counters)
     return status
+
+
+class SharedMemoryPayloads:
+    """Large payloads placed in Zenoh's shared memory, so that a process on the same host reads
+    them without their bytes crossing a socket; Zenoh itself sends them over the network to a
+    process elsewhere, so nothing needs configuring. Without shared memory (no /dev/shm room,
+    a build without it) payloads stay plain bytes."""
+
+    MIN_BYTES = 64 * 2**10
+
+    def __init__(self, pool_mib: int, log: Any) -> None:
+        self.provider: Any = None
+        self.in_shared_memory = self.as_bytes = 0
+        if pool_mib <= 0:
+            return
+        try:
+            self.provider = zenoh.shm.ShmProvider.default_backend(pool_mib * 2**20)
+            self._policy = zenoh.shm.GarbageCollect()
+        except (AttributeError, zenoh.ZError) as error:
+            log.warning("no shared memory for replies (%s); they go as plain bytes", error)
+
+    def wrap(self, data: bytes) -> Any:
+        """`data` in a shared-memory buffer, or itself when that cannot be had."""
+        if self.provider is not None and len(data) >= self.MIN_BYTES:
+            try:
+                buffer = self.provider.alloc(len(data), policy=self._policy)
+            except zenoh.ZError:  # the pool is full of replies not yet read: plain bytes
+                pass
+            else:
+                buffer[:] = data
+                self.in_shared_memory += 1
+                return buffer
+        self.as_bytes += 1
+        return data
