@@ -33,7 +33,7 @@ from hdqn.common.model.params import unpack_networks
 from hdqn.common.runtime import process_logger, stop_on_signals
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys, check_key_chunk, default_actor_id
-from hdqn.common.transport.messages import Params, Sender, Stats, Status
+from hdqn.common.transport.messages import HOLD_INSERTS, Params, Sender, Stats, Status
 from hdqn.common.transport.session import (
     AliveWatcher,
     StatusResponder,
@@ -47,6 +47,7 @@ from hdqn.common.transport.session import (
 ROLE = "actor"
 PARAMS_WAIT_S = 10.0
 LINGER_S = 5.0
+PACE_EVERY_S = 0.1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -181,13 +182,29 @@ class Actor:
                     "phase": self.phase, "envs": len(self.loop.envs),
                     "mean_return": writer.mean_return, "goal_success": writer.goal_success,
                     "d1_sent": self.outbox.sent["d1"], "d2_sent": self.outbox.sent["d2"],
-                    "held": self.outbox.held, "params_rejected": self.params_rejected,
+                    "held": self.outbox.held, "holding": self.outbox.holding,
+                    "params_rejected": self.params_rejected,
                     "resyncs": self.follower.resyncs}
         counters.update({f"{event}s": writer.events.get(event, 0)
                          for event in self.domain.events})
         return counters
 
+    def _follow_pace(self) -> None:
+        """Hold data while a replay server says experience runs ahead of the learner
+        (`replay.insert_slack_env_steps`), asking it a few times a second."""
+        while not self.stop.wait(PACE_EVERY_S):
+            holding = False
+            for reply in self.session.get(self.keys.status_of("replay"), timeout=1.0):
+                try:
+                    status = codec.decode(reply.ok.payload.to_bytes(), self.limits, Status)
+                except (AttributeError, codec.WireError):
+                    continue
+                holding = holding or status.counters.get(HOLD_INSERTS) is True
+            self.outbox.hold(holding)
+
     def run(self, max_steps: int | None) -> None:
+        if self.config.replay.insert_slack_env_steps:
+            threading.Thread(target=self._follow_pace, name="pace", daemon=True).start()
         self.fetch_latest(PARAMS_WAIT_S)
         while not self.stop.is_set():
             if max_steps is not None and self.loop.total_steps >= max_steps:

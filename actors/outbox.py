@@ -1,9 +1,10 @@
-"""What an actor does with its data while no replay server is alive: hold it, bounded.
+"""What an actor does with its data while no replay server takes it: hold it, bounded.
 
-Messages go straight out while a replay server is alive. While none is, they wait in a queue
-of at most `limit`; when it is full, `publish` blocks (the actor stops acting) until a server
-returns or the actor is told to stop, so a restart of the replay server loses no data. The
-sending itself is the shell's (`send(table, payload)`); this class only decides when.
+Messages go straight out while a replay server is alive and not asking to hold. Otherwise they
+wait in a queue of at most `limit`; when it is full, `publish` blocks (the actor stops acting)
+until a server returns (a restart of the replay server loses no data), or stops asking to hold
+(experience had run ahead of the learner), or the actor is told to stop. The sending itself is
+the shell's (`send(table, payload)`); this class only decides when.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ class Outbox:
         self.send, self.stop, self.limit = send, stop, limit
         self.pending: collections.deque[tuple[str, bytes]] = collections.deque()
         self.replays: set[str] = set()
+        self.holding = False  # a replay server asked to hold: experience runs ahead
         self.sent = {"d1": 0, "d2": 0}
         self._changed = threading.Condition()
 
@@ -33,12 +35,21 @@ class Outbox:
                 self.replays.discard(ident)
             self._changed.notify_all()
 
+    def hold(self, holding: bool) -> None:
+        with self._changed:
+            self.holding = holding
+            self._changed.notify_all()
+
     @property
     def held(self) -> int:
         return len(self.pending)
 
+    @property
+    def _open(self) -> bool:
+        return bool(self.replays) and not self.holding
+
     def _send_pending(self) -> None:
-        while self.pending and self.replays:
+        while self.pending and self._open:
             table, payload = self.pending.popleft()
             self.send(table, payload)
             self.sent[table] += 1
@@ -46,7 +57,7 @@ class Outbox:
     def publish(self, table: str, payload: bytes) -> None:
         """Send now, or hold; blocks while the queue is full and no replay server is alive."""
         with self._changed:
-            while len(self.pending) >= self.limit and not self.replays:
+            while len(self.pending) >= self.limit and not self._open:
                 if self.stop.is_set():
                     return
                 self._changed.wait(0.5)
@@ -58,6 +69,7 @@ class Outbox:
         many messages are left undelivered."""
         deadline = time.monotonic() + timeout_s
         with self._changed:
+            self.holding = False  # stopping: no more experience follows
             while self.pending and not self.replays and time.monotonic() < deadline:
                 self._changed.wait(0.2)
             self._send_pending()

@@ -6,8 +6,11 @@ minimum, give or take `error_buffer` sampled items. Here an insert is weighed in
 steps: a D1 transition is one step, a D2 transition (an option) is the N steps it lasted, so
 both tables allow the same samples per step of experience, as Algorithm 1 updates both networks
 at every step. The count starts when the table first reaches its minimum, so readiness brings
-no burst beyond `error_buffer`. Actors are never held back (an actor must keep stepping its
-emulator); only sampling waits, and a waiting request is told why.
+no burst beyond `error_buffer`. Sampling that must wait is told why. When `insert_slack` is set,
+the limiter also says when experience runs more than that many env steps ahead of what the
+samples so far call for (`inserts_ahead`): the replay server reports it and actors then hold
+their data (Reverb blocks its writers likewise), which keeps actors at the learner's pace on a
+machine too small for both. By default actors are never held back.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ class RateLimiter:
 
     def __init__(self, min_size: int, samples_per_insert: float, error_buffer: float,
                  name: str = "table", inserts: int = 0, samples: int = 0,
-                 ready_at: int | None = None) -> None:
+                 ready_at: int | None = None, insert_slack: int = 0) -> None:
         if not isinstance(min_size, int) or isinstance(min_size, bool) or min_size < 1:
             raise ValueError(f"min_size: expected an integer >= 1, got {min_size!r}")
         for what, value in (("samples_per_insert", samples_per_insert),
@@ -42,6 +45,7 @@ class RateLimiter:
         self._inserts = int(inserts)
         self._samples = int(samples)
         self._ready_at = ready_at
+        self.insert_slack = insert_slack
         self._lock = threading.Lock()
 
     @property
@@ -67,6 +71,14 @@ class RateLimiter:
     def on_sample(self, count: int) -> None:
         with self._lock:
             self._samples += count
+
+    def inserts_ahead(self) -> bool:
+        """Whether experience runs more than `insert_slack` env steps ahead of the samples."""
+        with self._lock:
+            if not self.insert_slack or self.samples_per_insert == 0 or self._ready_at is None:
+                return False
+            return self._inserts - self._ready_at >= (self._samples / self.samples_per_insert
+                                                      + self.insert_slack)
 
     def check(self, size: int, batch_size: int) -> str | None:
         """None when a batch of `batch_size` may be sampled now, else why it must wait."""

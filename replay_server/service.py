@@ -26,6 +26,7 @@ import numpy as np
 from hdqn.common.config import Config
 from hdqn.common.transport import codec
 from hdqn.common.transport.messages import (
+    HOLD_INSERTS,
     D1Segment,
     D2Transitions,
     NotReady,
@@ -189,7 +190,9 @@ class ReplayService:
                                   replay.error_buffer, name=name,
                                   inserts=int(saved.get("inserts", 0)),
                                   samples=int(saved.get("samples", 0)),
-                                  ready_at=None if ready_at is None else int(ready_at))
+                                  ready_at=None if ready_at is None else int(ready_at),
+                                  insert_slack=replay.insert_slack_env_steps if name == "d1"
+                                  else 0)
             tables[name] = Table(name, store, limiter, np.random.default_rng(seed),
                                  threading.Lock())
         return tables
@@ -305,7 +308,8 @@ class ReplayService:
     def status(self, ingest: IngestQueue | None = None) -> dict[str, Any]:
         """Sizes, rates, rejections, the attached actors, and the ingestion queue if given."""
         counters: dict[str, Any] = {"uptime_s": round(time.monotonic() - self.started, 3),
-                                    "env_steps": self.env_steps}
+                                    "env_steps": self.env_steps,
+                                    HOLD_INSERTS: self.tables["d1"].limiter.inserts_ahead()}
         for name, table in self.tables.items():
             with table.lock:
                 size, nbytes = len(table.store), table.store.nbytes

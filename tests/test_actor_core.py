@@ -52,6 +52,20 @@ def test_a_full_outbox_blocks_acting_until_a_replay_server_returns():
     assert done.wait(5.0) and sent == [b"1", b"2", b"3"]
 
 
+def test_a_replay_server_asking_to_hold_pauses_acting_once_the_outbox_is_full():
+    sent, stop = [], threading.Event()
+    outbox = Outbox(lambda table, payload: sent.append(payload), stop, 1)
+    outbox.replay_changed("0", True)
+    outbox.hold(True)  # experience runs ahead of the learner
+    outbox.publish("d1", b"1")
+    assert sent == [] and outbox.held == 1
+    done = threading.Event()
+    threading.Thread(target=lambda: (outbox.publish("d1", b"2"), done.set()), daemon=True).start()
+    assert not done.wait(0.3)
+    outbox.hold(False)
+    assert done.wait(5.0) and sent == [b"1", b"2"]
+
+
 def test_a_stop_unblocks_a_full_outbox_and_flush_reports_what_is_left():
     stop = threading.Event()
     outbox = Outbox(lambda table, payload: None, stop, 1)

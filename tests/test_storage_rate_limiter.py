@@ -68,6 +68,19 @@ def test_readiness_brings_no_burst_beyond_the_error_buffer():
     assert burst == 10  # the buffer's worth, not 8 x 60,000 env steps' worth
 
 
+def test_inserts_run_ahead_only_past_the_slack_over_what_samples_call_for():
+    limiter = RateLimiter(min_size=10, samples_per_insert=2.0, error_buffer=8, insert_slack=100)
+    limiter.on_insert(10, size=10)  # ready at 10 steps
+    assert not limiter.inserts_ahead()
+    limiter.on_insert(99, size=109)
+    assert not limiter.inserts_ahead()
+    limiter.on_insert(1, size=110)  # 100 steps since ready, none sampled
+    assert limiter.inserts_ahead()
+    limiter.on_sample(2)  # samples call for one step
+    assert not limiter.inserts_ahead()
+    assert not RateLimiter(10, 2.0, 8).inserts_ahead()  # no slack: actors are never held
+
+
 def test_ratio_zero_keeps_only_the_minimum_size():
     limiter = RateLimiter(10, 0.0, 0.0)
     limiter.on_insert(10, 10)

@@ -24,6 +24,7 @@ import numpy as np
 
 SCHEMA_VERSION = 2
 TABLES = ("d1", "d2")
+HOLD_INSERTS = "hold_inserts"  # a replay server's status: actors hold their data for now
 
 
 @dataclass(frozen=True)
