@@ -114,6 +114,9 @@ class ReplayConfig:
     d2_capacity: int = _f(50_000, lo=16)
     d1_min_size: int = _f(50_000, lo=1, doc="rate limiter MinSize for D1")
     d2_min_size: int = _f(1_000, lo=1, doc="rate limiter MinSize for D2")
+    insert_slack_env_steps: int = _f(0, lo=0, doc="> 0: experience waits while it runs more "
+                                     "than this many env steps ahead of the learner's samples "
+                                     "(actors held to the learner's pace); 0: actors never wait")
     rate_limit: bool = _f(True, doc="hold sampling to learner.updates_per_env_step batches per "
                           "env step, per table (Reverb's SampleToInsertRatio); false: MinSize only")
     error_buffer: float = _f(1_024.0, lo=0.0, doc="samples a table may run ahead of (or behind) "
@@ -135,7 +138,10 @@ class ReplayConfig:
 class LearnerConfig:
     controller_lr: float = _f(2.5e-4, lo=0.0, hi=1.0)
     meta_lr: float = _f(2.5e-4, lo=0.0, hi=1.0)
-    gamma: float = _f(0.99, lo=0.0, hi=1.0)
+    gamma: float = _f(0.99, lo=0.0, hi=1.0, doc="the meta-controller's and flat DQN's")
+    controller_gamma: float = _f(0.99, lo=0.0, hi=1.0, doc="the controller's: in a small "
+                                 "deterministic world 0.99 makes a step's worth a 1% "
+                                 "difference between actions")
     batch_size: int = _f(32, lo=1, hi=4096)
     updates_per_env_step: float = _f(0.25, lo=0.0, doc="one update per 4 env steps per network")
     target_update: str = _f("soft", choices=("soft", "hard"),
@@ -210,7 +216,28 @@ class Config:
 # (the paper's values are Montezuma's), then the profile, then the profile for that domain.
 DOMAIN_DEFAULTS: dict[str, dict[str, Any]] = {
     "montezuma": {},
-    "minigrid": {},
+    "minigrid": {
+        "replay.d1_capacity": 100_000,
+        "replay.d2_capacity": 20_000,
+        "replay.d1_min_size": 1_000,
+        "replay.d2_min_size": 100,
+        "exploration.phase1_steps": 20_000,
+        "exploration.anneal_steps": 100_000,
+        "exploration.epsilon1_mode": "adaptive_annealed",
+        "exploration.epsilon1_anneal_steps": 100_000,
+        "learner.optimizer": "adam",
+        "learner.controller_lr": 5e-4,
+        "learner.meta_lr": 5e-4,
+        "learner.batch_size": 64,
+        "learner.double_dqn": True,
+        "learner.controller_gamma": 0.9,
+        "learner.target_tau": 0.005,
+        "learner.updates_per_env_step": 0.25,
+        "replay.insert_slack_env_steps": 2_000,
+        "learner.broadcast_every": 50,
+        "learner.checkpoint_every_s": 60.0,
+        "actor.segment_steps": 50,
+    },
 }
 PROFILES: dict[str, dict[str, Any]] = {
     "paper": {},
@@ -230,6 +257,13 @@ DOMAIN_PROFILES: dict[tuple[str, str], dict[str, Any]] = {
     ("montezuma", "test"): {
         "exploration.phase1_steps": 2_000,
         "exploration.anneal_steps": 20_000,
+    },
+    ("minigrid", "test"): {
+        "minigrid.env_id": "MiniGrid-DoorKey-5x5-v0",
+        "exploration.phase1_steps": 5_000,
+        "exploration.anneal_steps": 30_000,
+        "exploration.epsilon1_anneal_steps": 30_000,
+        "learner.broadcast_every": 25,
     },
 }
 

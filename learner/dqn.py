@@ -1,6 +1,6 @@
 """The DQN updates of the controller Q1, the meta-controller Q2 and flat DQN, in one place.
 
-    controller:  y = intrinsic + gamma * (1 - done) * max_a' Q1_target(s', a'; g)
+    controller:  y = intrinsic + gamma_1 * (1 - done) * max_a' Q1_target(s', a'; g)
     meta:        y = scale * F + gamma_N * (1 - terminal) * max_{g' allowed} Q2_target(s_N, g')
                  gamma_N = gamma (the paper's equation) or gamma**N (meta_discount_by_steps);
                  the max runs over the goals the meta-controller may choose at s_N
@@ -95,18 +95,22 @@ class DQNRMSprop(torch.optim.Optimizer):
     def step(self, closure: Any = None) -> None:
         for group in self.param_groups:
             lr, alpha, eps = group["lr"], group["alpha"], group["eps"]
-            for param in group["params"]:
-                if param.grad is None:
-                    continue
-                state = self.state[param]
-                if not state:
-                    state["square_avg"] = torch.zeros_like(param)
-                    state["grad_avg"] = torch.zeros_like(param)
-                grad, square, mean = param.grad, state["square_avg"], state["grad_avg"]
-                square.mul_(alpha).addcmul_(grad, grad, value=1 - alpha)
-                mean.mul_(alpha).add_(grad, alpha=1 - alpha)
-                denominator = square.addcmul(mean, mean, value=-1).add_(eps).sqrt_()
-                param.addcdiv_(grad, denominator, value=-lr)
+            params = [p for p in group["params"] if p.grad is not None]
+            for param in params:
+                if not self.state[param]:
+                    self.state[param]["square_avg"] = torch.zeros_like(param)
+                    self.state[param]["grad_avg"] = torch.zeros_like(param)
+            grads = [p.grad for p in params]
+            squares = [self.state[p]["square_avg"] for p in params]
+            means = [self.state[p]["grad_avg"] for p in params]
+            torch._foreach_mul_(squares, alpha)
+            torch._foreach_addcmul_(squares, grads, grads, value=1 - alpha)
+            torch._foreach_mul_(means, alpha)
+            torch._foreach_add_(means, grads, alpha=1 - alpha)
+            denominators = torch._foreach_addcmul(squares, means, means, value=-1)
+            torch._foreach_add_(denominators, eps)
+            torch._foreach_sqrt_(denominators)
+            torch._foreach_addcdiv_(params, grads, denominators, value=-lr)
 
 
 def make_optimizer(parameters: Iterable[nn.Parameter], config: LearnerConfig,
@@ -114,7 +118,7 @@ def make_optimizer(parameters: Iterable[nn.Parameter], config: LearnerConfig,
     """DQN's RMSprop, or Adam, as the config says."""
     if config.optimizer == "rmsprop":
         return DQNRMSprop(parameters, lr=lr, alpha=config.rmsprop_alpha, eps=config.rmsprop_eps)
-    return torch.optim.Adam(parameters, lr=lr, eps=config.adam_eps)
+    return torch.optim.Adam(parameters, lr=lr, eps=config.adam_eps, fused=True)
 
 
 class DQNLearner(abc.ABC):
@@ -134,6 +138,8 @@ class DQNLearner(abc.ABC):
         self.huber_delta = config.huber_delta
         self.grad_clip = config.grad_clip
         self.soft_tau = config.target_tau if config.target_update == "soft" else 0.0
+        self._online_params = list(self.online.parameters())
+        self._target_params = list(self.target.parameters())
         self.bfloat16 = config.precision == "bfloat16"
         if config.channels_last:
             self.online.to(memory_format=torch.channels_last)
@@ -173,9 +179,7 @@ class DQNLearner(abc.ABC):
         self.updates += 1
         if self.soft_tau > 0:
             with torch.no_grad():
-                for target, online in zip(self.target.parameters(), self.online.parameters(),
-                                          strict=True):
-                    target.lerp_(online, self.soft_tau)
+                torch._foreach_lerp_(self._target_params, self._online_params, self.soft_tau)
         return {"loss": loss_value, "mean_q": mean_q, "mean_target": mean_target,
                 "grad_norm": norm, "updates": self.updates,
                 "td_errors": (targets - q_chosen.detach()).abs().cpu().numpy()}
@@ -222,6 +226,7 @@ class ControllerLearner(DQNLearner):
     def __init__(self, config: LearnerConfig, domain: Domain, device: torch.device) -> None:
         super().__init__(domain.controller_network(), config, config.controller_lr, device)
         self.domain = domain
+        self.gamma = config.controller_gamma
 
     def td_batch(self, batch: D1Batch) -> TDBatch:
         frames = self._tensor(batch.frames)

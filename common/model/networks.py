@@ -4,8 +4,8 @@ A state is a stack of uint8 frames, (B, stack, *frame), as the replay memory sto
 network turns it into image channels, (B, stack * C, H, W) scaled by its domain's
 `pixel_scale` (1/255 for Atari screens, 1 for 0/1 planes), so the wire and the memory never
 carry floats. Q1 adds the goal mask (B, H, W) as one more channel: the paper's Figure 4(b).
-The torso that follows (convolutions, then a hidden layer) is the domain's choice: the DQN
-stack for 84x84 screens (`atari_torso`), a small same-padding stack for grids (`grid_torso`).
+The torso that follows (ending in a hidden layer) is the domain's choice: the DQN convolution
+stack for 84x84 screens (`atari_torso`), two fully connected layers for grids (`grid_torso`).
 `StateQ` is both Q2(s, g) over goals and the flat DQN baseline's Q(s, a) over actions.
 
 Networks trust their inputs: the codec checked every array that reached them.
@@ -36,12 +36,12 @@ def atari_torso(in_channels: int, hidden: int = 512) -> nn.Sequential:
 
 
 def grid_torso(in_channels: int, height: int, width: int, hidden: int = 256) -> nn.Sequential:
-    """Two 3x3 same-padding convolutions over a grid's cells, then a hidden layer: every cell
-    keeps its place, as an entity's position is what the task is about."""
+    """Two fully connected layers over every plane of every cell: a grid of entities is small,
+    each cell's place matters, and on a CPU core this learns at four times the updates per
+    second of a 3x3 convolution stack (370 against 99 on 8x8, batch 64)."""
     return nn.Sequential(
-        nn.Conv2d(in_channels, 32, kernel_size=3, padding=1), nn.ReLU(),
-        nn.Conv2d(32, 32, kernel_size=3, padding=1), nn.ReLU(),
-        nn.Flatten(), nn.Linear(32 * height * width, hidden), nn.ReLU(),
+        nn.Flatten(), nn.Linear(in_channels * height * width, hidden), nn.ReLU(),
+        nn.Linear(hidden, hidden), nn.ReLU(),
     )
 
 
