@@ -50,7 +50,7 @@ LINGER_S = 5.0
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, ROLE)
     parser.add_argument("--id", default="",
                         help="actor id (default actor-<hostname>-<pid>: unique per container)")
     parser.add_argument("--envs", type=int, help="environments, inference batched (actor.envs)")

@@ -27,6 +27,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "actor": ("hdqn.actors.actor", "an actor: plays the run's game, publishes D1 and D2"),
     "train": ("hdqn.common.commands.train",
               "a whole run on this host: router, replay, learner, actors"),
+    "secure": ("hdqn.common.commands.secure",
+               "credentials and access control for a secure run (secure init DIR)"),
     "status": ("hdqn.common.commands.status", "the processes alive in a run and their counters"),
     "health": ("hdqn.common.commands.health",
                "exit 0 while a process of a run is alive (containers)"),

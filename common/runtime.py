@@ -30,6 +30,12 @@ def process_logger(role: str, ident: str) -> logging.LoggerAdapter:
     return _Tagged(logging.getLogger(f"hdqn.{role}"), {})
 
 
+def worth_logging(count: int) -> bool:
+    """True for the 1st, 10th, 100th... occurrence of something counted, so that a flood of
+    bad input cannot flood the log."""
+    return count >= 1 and count == 10 ** (len(str(count)) - 1)
+
+
 @contextlib.contextmanager
 def stop_on_signals(on_signal: Callable[[str], None] | None = None,
                     ) -> Iterator[threading.Event]:
@@ -53,17 +59,21 @@ def stop_on_signals(on_signal: Callable[[str], None] | None = None,
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | Path) -> Iterator[BinaryIO]:
+def atomic_write(path: str | Path, private: bool = False) -> Iterator[BinaryIO]:
     """A file handle whose contents replace `path` only once the block ends without error.
 
     The data goes to a temporary file beside `path`, is fsynced, renamed over `path`, and the
-    rename is fsynced too; leftovers of a crashed write end in TEMPORARY_SUFFIX.
+    rename is fsynced too; leftovers of a crashed write end in TEMPORARY_SUFFIX. A `private`
+    file (credentials) is readable by its owner only from its creation on.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(f".{path.name}.{os.getpid()}{TEMPORARY_SUFFIX}")
+    temporary.unlink(missing_ok=True)  # a leftover keeps its mode: start from a new file
     try:
-        with open(temporary, "wb") as handle:
+        created = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL,
+                          0o600 if private else 0o666)
+        with os.fdopen(created, "wb") as handle:
             yield handle
             handle.flush()
             os.fsync(handle.fileno())

@@ -55,7 +55,7 @@ PRIORITY_EPSILON = 1e-3  # keeps every item sampleable
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, ROLE)
     parser.add_argument("--id", default="0", help="learner id (default 0)")
     parser.add_argument("--device", help="cpu, cuda or auto (default learner.device)")
     parser.add_argument("--max-updates", type=int, help="stop after this many updates in all")

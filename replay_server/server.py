@@ -52,7 +52,7 @@ _QUERY_CHANNEL = 64  # sample queries waiting for a worker, at most
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, ROLE)
     parser.add_argument("--id", default="0", help="this server's id in status and liveliness keys")
 
 

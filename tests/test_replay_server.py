@@ -616,7 +616,7 @@ def test_priority_updates_steer_prioritized_sampling(router, session, tmp_path):
 
 def parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, "replay")
     return parser.parse_args(argv)
 
 

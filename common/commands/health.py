@@ -28,7 +28,7 @@ DEFAULT_IDS = {"replay": "0", "learner": "0"}  # the ids `hdqn replay` and `hdqn
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, "status")  # read-only
     parser.add_argument("role", choices=ROLES, help="the role of the process to look for")
     parser.add_argument("--id", help="its id (default 0; an actor: any actor of this host)")
     parser.add_argument("--timeout", type=float, default=3.0,

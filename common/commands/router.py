@@ -25,7 +25,7 @@ from hdqn.common.transport.session import (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, "router")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -28,7 +28,7 @@ from hdqn.common.transport.session import (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
-    add_zenoh_arguments(parser)
+    add_zenoh_arguments(parser, "status")  # read-only
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--timeout", type=float, default=2.0, help="seconds to wait for replies")
 

@@ -4,11 +4,16 @@ Starts a Zenoh router, the replay server, the learner and N actors, each with th
 line that docker compose gives it, shows one progress line, and stops them all in order on
 Ctrl-C, SIGTERM or when a bound is reached: actors first (they lose at most an unsent segment),
 then the learner (it checkpoints), the replay server (it snapshots) and the router.
+
+With `--secure [DIR]` the run uses Zenoh authentication and access control by role: the router
+takes DIR/router.json5, each process its role's credentials, the progress line the read-only
+status role. DIR defaults to <run_dir>/secure and is made with `hdqn secure init` if missing.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import signal
@@ -20,8 +25,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from hdqn.common.cli import add_config_arguments, config_from_args
-from hdqn.common.config import Config, to_dict
+from hdqn.common.config import Config, ConfigError, to_dict
 from hdqn.common.runtime import atomic_write, process_logger, stop_on_signals
+from hdqn.common.transport.access import config_path, run_of
 
 STOP_ORDER = ("actor", "learner", "replay", "router")
 GRACE_S = {"actor": 10.0, "learner": 60.0, "replay": 120.0, "router": 10.0}
@@ -38,6 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, help="stop after this many environment steps")
     parser.add_argument("--device", help="learner device: cpu, cuda, auto")
     parser.add_argument("--status-every", type=float, default=2.0, help="progress refresh, s")
+    parser.add_argument("--secure", nargs="?", const="", metavar="DIR",
+                        help="authentication and access control by role, from DIR (default "
+                             "<run_dir>/secure, made with hdqn secure init if missing)")
 
 
 @dataclass
@@ -53,11 +62,21 @@ class Child:
         return f"{self.role}/{self.ident}"
 
 
+def secure_directory(args: argparse.Namespace, config: Config) -> Path | None:
+    """The secure directory of `--secure [DIR]`, None without the option."""
+    if args.secure is None:
+        return None
+    return Path(args.secure or config.run.directory() / "secure").resolve()
+
+
 def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, str, list[str]]]:
     """(role, id, argv) of every process of the run, in start order."""
     hdqn = [sys.executable, "-m", "hdqn.common.cli", "--log-level", args.log_level]
     shared = ["--profile", args.profile, "--domain", config.run.domain, "--agent",
               config.run.agent, "--run", config.run.name]
+    secure = secure_directory(args, config)
+    if secure is not None:
+        shared += ["--secure", str(secure)]
     if args.config:
         shared += ["--config", args.config]
     for item in args.overrides:
@@ -159,6 +178,24 @@ def _progress_text(status: dict[str, dict], started: float) -> str:
             f"goal success {summary['goal_success']:.0%}")
 
 
+def _prepare_secure(directory: Path, run: str, endpoint: str) -> None:
+    """Make the secure directory if it is missing; refuse one made for another run."""
+    from hdqn.common.commands.secure import init_directory
+
+    if not config_path(directory, "router").exists():
+        try:
+            init_directory(directory, run, connect=endpoint, listen=endpoint)
+        except FileExistsError as error:  # a part of a secure directory
+            raise ConfigError(f"--secure: {error}") from None
+        print(f"hdqn train: wrote the credentials and access control of run {run!r} into "
+              f"{directory} (hdqn secure init)", file=sys.stderr)
+        return
+    guarded = run_of(directory)
+    if guarded != run:
+        raise ConfigError(f"--secure {directory} guards run {guarded!r}, not {run!r}: make one "
+                          f"for this run with `hdqn secure init DIR --run {run}`")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.run:
         args.overrides = [*args.overrides, f"run.name={args.run}"]
@@ -176,6 +213,13 @@ def run(args: argparse.Namespace) -> int:
         open_session,
     )
 
+    endpoint = f"tcp/127.0.0.1:{args.port}"
+    settings = ZenohSettings(run=config.run.name, connect=(endpoint,), connect_timeout_s=15.0,
+                             explicit_connect=True)
+    secure = secure_directory(args, config)
+    if secure is not None:
+        _prepare_secure(secure, config.run.name, endpoint)
+        settings = dataclasses.replace(settings, config_file=str(config_path(secure, "status")))
     launcher = Launcher(args, config)
     keys = Keys(config.run.name)
     started = time.monotonic()
@@ -184,8 +228,6 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals(launcher.request_stop):
         try:
             launcher.start()
-            settings = ZenohSettings(run=config.run.name, connect=(f"tcp/127.0.0.1:{args.port}",),
-                                     connect_timeout_s=15.0)
             with open_session(settings) as session:
                 last_line = 0.0
                 while not launcher.stop.wait(args.status_every):

@@ -2,7 +2,9 @@
 
 Every Zenoh subcommand takes the same options (`add_zenoh_arguments`), resolved against the
 config by `zenoh_settings`. Precedence, highest first: the command line, then a `--zenoh-config`
-JSON5 file where it sets a value, then the `zenoh` config section. Multicast scouting is off
+JSON5 file where it sets a value, then the `zenoh` config section. `--secure DIR` is the
+`--zenoh-config` of the command's role in a directory made by `hdqn secure init` (credentials
+and, for the router, access control: `access.py`). Multicast scouting is off
 unless asked for, a peer listens on loopback unless told otherwise, and a client waits a bounded
 time for its router, so that start order does not matter within that time.
 
@@ -19,7 +21,7 @@ import argparse
 import json
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +30,7 @@ import zenoh
 
 from hdqn.common.config import Config, ConfigError, set_value
 from hdqn.common.transport import codec
+from hdqn.common.transport.access import CONFIG_ROLES, config_path
 from hdqn.common.transport.keys import Keys, check_key_chunk
 from hdqn.common.transport.messages import Sender, Status
 
@@ -41,8 +44,12 @@ class ZenohSetupError(RuntimeError):
     """A Zenoh session that cannot be opened as configured; the message says which setting."""
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    """The Zenoh options of every networked subcommand."""
+def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
+    """The Zenoh options of every networked subcommand; `role` names its file in a secure
+    directory (router, replay, learner, actor, or status for read-only tools)."""
+    if role not in CONFIG_ROLES:
+        raise ValueError(f"role {role!r}: expected one of {', '.join(CONFIG_ROLES)}")
+    parser.set_defaults(zenoh_role=role)
     group = parser.add_argument_group("zenoh")
     group.add_argument("--connect", action="append", metavar="ENDPOINT",
                        help="endpoint to connect to, e.g. tcp/HOST:7447 (repeatable; default "
@@ -52,6 +59,9 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--zenoh-config", metavar="FILE",
                        help="a Zenoh JSON5 config file (TLS, access control); the options "
                             "above override it")
+    group.add_argument("--secure", metavar="DIR",
+                       help=f"a secure run's directory (hdqn secure init): use DIR/{role}.json5, "
+                            "this command's credentials, as --zenoh-config")
     group.add_argument("--mode", choices=("client", "peer"),
                        help="client: through the router; peer: direct links (default zenoh.mode)")
     group.add_argument("--run", metavar="NAME",
@@ -85,7 +95,18 @@ def zenoh_settings(args: argparse.Namespace, config: Config) -> ZenohSettings:
     connect = tuple(args.connect) if getattr(args, "connect", None) else tuple(z.connect)
     listen = tuple(args.listen) if getattr(args, "listen", None) else tuple(z.listen)
     config_file = getattr(args, "zenoh_config", None) or z.config_file
-    if config_file and not Path(config_file).is_file():
+    secure = getattr(args, "secure", None)
+    if secure:
+        if getattr(args, "zenoh_config", None):
+            raise ConfigError("--secure DIR and --zenoh-config FILE: give one of them")
+        if getattr(args, "mode", None) == "peer":
+            raise ConfigError("--secure runs in client mode: peers would link directly, past "
+                              "the router's access control")
+        config_file = str(config_path(secure, args.zenoh_role))
+        if not Path(config_file).is_file():
+            raise ConfigError(f"--secure: no {config_file}; make the directory with "
+                              f"`hdqn secure init {secure} --run {config.run.name}`")
+    elif config_file and not Path(config_file).is_file():
         raise ConfigError(f"--zenoh-config: no such file {config_file!r}")
     return ZenohSettings(
         run=config.run.name, mode=getattr(args, "mode", None) or z.mode, connect=connect,
@@ -261,12 +282,13 @@ def alive_members(session: zenoh.Session, keys: Keys, role: str = "*",
     return found
 
 
-def collect_status(session: zenoh.Session, keys: Keys, role: str = "*",
-                   timeout_s: float = 2.0) -> dict[str, dict[str, Any]]:
-    """'role/id' -> counters of every status queryable of `role` that answers in time, named
-    by the key each reply came on; replies that do not decode are left out."""
-    status: dict[str, dict[str, Any]] = {}
-    for reply in session.get(keys.status_of(role), timeout=timeout_s):
+def status_replies(session: zenoh.Session, keys: Keys, role: str = "*", timeout_s: float = 2.0,
+                   ) -> Iterator[tuple[tuple[str, str], dict[str, Any]]]:
+    """((role, id), counters) of every status reply of `role` ('*': any) that answers in time,
+    named by the key it came on; replies that do not decode are left out. Without access
+    control anyone may answer on a process's key, so one key can bring several replies."""
+    for reply in session.get(keys.status_of(role), timeout=timeout_s,
+                             consolidation=zenoh.ConsolidationMode.NONE):
         if reply.ok is None:
             continue
         member = keys.parse_member(str(reply.ok.key_expr), "status")
@@ -276,5 +298,12 @@ def collect_status(session: zenoh.Session, keys: Keys, role: str = "*",
             message = codec.decode(reply.ok.payload.to_bytes(), expected=Status)
         except codec.WireError:
             continue
-        status["/".join(member)] = dict(message.counters)
-    return status
+        yield member, dict(message.counters)
+
+
+def collect_status(session: zenoh.Session, keys: Keys, role: str = "*",
+                   timeout_s: float = 2.0) -> dict[str, dict[str, Any]]:
+    """'role/id' -> counters of every status queryable of `role` that answers in time, named
+    by the key each reply came on (`status_replies`)."""
+    return {"/".join(member): counters
+            for member, counters in status_replies(session, keys, role, timeout_s)}
