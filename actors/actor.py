@@ -7,6 +7,10 @@ no replay server is alive. "updateParams" happens in the learner: the actor asks
 parameters on start and applies newer broadcasts between steps as its `ParameterFollower`
 decides, along with the learner's exploration schedule; epsilon1 per goal adapts to the
 actor's own success rates.
+
+A broadcast's version can lie (anyone may put on `params` in a run without access control):
+every few seconds, and whenever a broadcast looks old, the actor compares its version with the
+one the live learner reports in its status, and resyncs when it is ahead.
 """
 
 from __future__ import annotations
@@ -29,10 +33,10 @@ from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config
 from hdqn.common.domains import make_domain
 from hdqn.common.model.params import unpack_networks
-from hdqn.common.runtime import process_logger, stop_on_signals
+from hdqn.common.runtime import process_logger, stop_on_signals, worth_logging
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys, check_key_chunk, default_actor_id
-from hdqn.common.transport.messages import Params, Sender, Stats, Status
+from hdqn.common.transport.messages import Params, Sender, Stats
 from hdqn.common.transport.session import (
     AliveWatcher,
     StatusResponder,
@@ -40,12 +44,16 @@ from hdqn.common.transport.session import (
     declare_data_publisher,
     declare_liveliness,
     open_session,
+    status_replies,
     zenoh_settings,
 )
 
 ROLE = "actor"
 PARAMS_WAIT_S = 10.0
 LINGER_S = 5.0
+LIVE_CHECK_S = 5.0  # how often the actor compares its version with the live learner's
+LIVE_CHECK_GAP_S = 1.0  # at most one check a second, however many broadcasts look old
+QUERY_TIMEOUT_S = 2.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -83,12 +91,17 @@ class Actor:
                                        self._on_episode, meta=config.run.agent == "hdqn")
         self.loop = make_loop(config, self.domain, self.networks, self.writer,
                               lambda _step: self.epsilon, seed, config.actor.envs)
+        self.learners = AliveWatcher(session, keys, "learner", self._on_learner)
         self.declared = [
             session.declare_subscriber(keys.params, self._on_params),
             AliveWatcher(session, keys, "replay", self._on_replay),
-            AliveWatcher(session, keys, "learner", self._on_learner),
+            self.learners,
             StatusResponder(session, keys, self.sender, self.counters, self.log, self.limits),
         ]
+        self._check_now = threading.Event()
+        self._closing = threading.Event()
+        self._live_checker = threading.Thread(target=self._follow_live_learner,
+                                              name="live-learner-check", daemon=True)
 
     # --- parameters -------------------------------------------------------------------
     def _on_replay(self, role: str, ident: str, joined: bool, alive: int) -> None:
@@ -109,28 +122,74 @@ class Actor:
             self.log.warning("learner %s left; acting with parameters v%d until one returns",
                              ident, self.follower.version)
 
-    def _offer(self, payload: bytes, what: str) -> None:
+    def _decode_params(self, payload: bytes, what: str) -> Params | None:
         try:
-            self.follower.offer(codec.decode(payload, self.limits, Params))
+            return codec.decode(payload, self.limits, Params)
         except codec.WireError as error:
             self.params_rejected += 1
-            self.log.warning("rejected %s: %s", what, error)
+            if worth_logging(self.params_rejected):
+                self.log.warning("rejected %s (%d rejected so far): %s", what,
+                                 self.params_rejected, error)
+            return None
 
     def _on_params(self, sample: zenoh.Sample) -> None:
-        self._offer(sample.payload.to_bytes(), "a parameter broadcast")
+        message = self._decode_params(sample.payload.to_bytes(), "a parameter broadcast")
+        if message is not None and not self.follower.offer(message):
+            self._check_now.set()  # it looks old: is this actor ahead of the live learner?
+
+    def _ask_latest(self) -> None:
+        """Offer what the learner answers on params/latest."""
+        for reply in self.session.get(self.keys.params_latest, timeout=QUERY_TIMEOUT_S):
+            if reply.ok is not None:
+                message = self._decode_params(reply.ok.payload.to_bytes(),
+                                              "the latest parameters")
+                if message is not None:
+                    self.follower.offer(message)
 
     def fetch_latest(self, timeout_s: float) -> None:
         """Ask the learner for its newest parameters; retries until the timeout."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not self.stop.is_set():
-            for reply in self.session.get(self.keys.params_latest, timeout=2.0):
-                if reply.ok is not None:
-                    self._offer(reply.ok.payload.to_bytes(), "the latest parameters")
+            self._ask_latest()
             if self.apply_params():
                 return
             self.stop.wait(0.5)
         self.log.info("no learner answered in %.0f s; acting with initial networks (v0) until "
                       "a broadcast arrives", timeout_s)
+
+    def live_learner_version(self) -> int | None:
+        """The lowest version the live learner's status replies report, None when it does not
+        answer. Without access control anyone may answer on its key too: a forged reply with a
+        higher version cannot hide the real one, one with a lower version costs a resync."""
+        alive = self.learners.ids()
+        versions = [counters.get("param_version") for (_, ident), counters in status_replies(
+            self.session, self.keys, "learner", QUERY_TIMEOUT_S) if ident in alive]
+        versions = [v for v in versions if type(v) is int and v >= 0]
+        return min(versions) if versions else None
+
+    def check_live_learner(self) -> None:
+        """Resync when this actor holds a version ahead of the live learner's, as a forged
+        broadcast leaves it: every real broadcast would look old from then on."""
+        live = self.live_learner_version()
+        if live is None:
+            return
+        held = self.follower.check_live(live)
+        if held is not None:
+            self.log.warning("parameters v%d are ahead of the live learner's v%d (a forged or "
+                             "stale broadcast): resyncing to its parameters", held, live)
+            self._ask_latest()
+
+    def _follow_live_learner(self) -> None:
+        while not (self.stop.is_set() or self._closing.is_set()):
+            self._check_now.wait(LIVE_CHECK_S)
+            self._check_now.clear()
+            if self.stop.is_set() or self._closing.is_set():
+                return
+            try:
+                self.check_live_learner()
+            except zenoh.ZError as error:  # the session is closing, or the router is away
+                self.log.debug("live learner check failed: %s", error)
+            self._closing.wait(LIVE_CHECK_GAP_S)
 
     def apply_params(self) -> bool:
         message = self.follower.take()
@@ -178,6 +237,8 @@ class Actor:
                     "phase": self.phase, "envs": len(self.loop.envs),
                     "mean_return": writer.mean_return, "goal_success": writer.goal_success,
                     "d1_sent": self.outbox.sent["d1"], "d2_sent": self.outbox.sent["d2"],
+                    "d1_steps_sent": writer.steps_sent,
+                    "d2_transitions_sent": writer.transitions_sent,
                     "held": self.outbox.held, "params_rejected": self.params_rejected,
                     "resyncs": self.follower.resyncs}
         counters.update({f"{event}s": writer.events.get(event, 0)
@@ -186,6 +247,7 @@ class Actor:
 
     def run(self, max_steps: int | None) -> None:
         self.fetch_latest(PARAMS_WAIT_S)
+        self._live_checker.start()
         while not self.stop.is_set():
             if max_steps is not None and self.loop.total_steps >= max_steps:
                 break
@@ -197,11 +259,10 @@ class Actor:
         Zenoh may drop what is still in flight when a session closes."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            for reply in self.session.get(self.keys.status_of("replay"), timeout=1.0):
+            for _, counters in status_replies(self.session, self.keys, "replay", 1.0):
                 try:
-                    status = codec.decode(reply.ok.payload.to_bytes(), self.limits, Status)
-                    received = int(status.counters["actors"][self.ident])
-                except (AttributeError, KeyError, TypeError, ValueError, codec.WireError):
+                    received = int(counters["actors"][self.ident])
+                except (KeyError, TypeError, ValueError):
                     continue
                 if received >= self.writer.steps_sent:
                     return
@@ -211,6 +272,10 @@ class Actor:
 
     def close(self) -> None:
         """Send what is complete and what is held, so a clean stop loses nothing sent."""
+        self._closing.set()
+        self._check_now.set()
+        if self._live_checker.is_alive():
+            self._live_checker.join(timeout=2 * QUERY_TIMEOUT_S)
         self.writer.flush()
         left = self.outbox.flush(timeout_s=5.0)
         if left:

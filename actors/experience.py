@@ -64,6 +64,7 @@ class ExperienceWriter:
         self.options: collections.deque[bool] = collections.deque(maxlen=RECENT)
         self.episodes = 0
         self.steps_sent = 0  # controller steps handed to `publish`
+        self.transitions_sent = 0  # meta transitions handed to `publish`
         self.events: collections.Counter[str] = collections.Counter()
 
     def controller_transition(self, t: ControllerTransition) -> None:
@@ -114,6 +115,7 @@ class ExperienceWriter:
             steps=np.array([t.steps for t in batch], np.int32),
             next_goals=np.stack([t.next_goals for t in batch]))
         self.publish("d2", codec.encode(message))
+        self.transitions_sent += len(batch)
 
     def episode_end(self, summary: EpisodeSummary) -> None:
         self._send_d2()

@@ -27,27 +27,31 @@ class ParameterFollower:
         self._take_any = False
         self._lock = threading.Lock()
 
-    def offer(self, message: Params) -> None:
-        """A decoded broadcast or `params/latest` answer arrived (any thread)."""
+    def offer(self, message: Params) -> bool:
+        """A decoded broadcast or `params/latest` answer arrived (any thread); False when it
+        is ignored as no newer than what this actor holds."""
         with self._lock:
             newest = self._incoming.version if self._incoming else self.version
             if message.version > newest or self._take_any:
                 self._incoming, self._take_any = message, False
+                return True
+            return False
 
     def learner_joined(self) -> None:
         with self._lock:
             self._take_any = True
 
-    def check_live(self, live_version: int) -> bool:
-        """The live learner says its newest version is `live_version`; True when this actor
-        was ahead of it (so it will resync)."""
+    def check_live(self, live_version: int) -> int | None:
+        """The live learner says its newest version is `live_version`. When this actor is
+        ahead of it, the version it held (so it resyncs: the next parameters are taken, and
+        pending ones are dropped); else None."""
         with self._lock:
             newest = self._incoming.version if self._incoming else self.version
             if newest <= live_version:
-                return False
+                return None
             self._incoming, self._take_any = None, True
             self.resyncs += 1
-            return True
+            return newest
 
     def take(self) -> Params | None:
         """The parameters to apply now, if any (the actor's own thread)."""

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from hdqn.common.config import Config
+from hdqn.common.runtime import worth_logging
 from hdqn.common.transport import codec
 from hdqn.common.transport.messages import (
     D1Segment,
@@ -221,7 +222,7 @@ class ReplayService:
         with self._counts_lock:
             self.rejected[name] += 1
             count = self.rejected[name]
-        if count == 10 ** (len(str(count)) - 1):
+        if worth_logging(count):
             self.log.warning("rejected a %s message from %s (%s: %d so far): %s", key, source,
                              name, count, detail[:200])
 

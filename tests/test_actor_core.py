@@ -65,12 +65,12 @@ def test_a_stop_unblocks_a_full_outbox_and_flush_reports_what_is_left():
 
 def test_only_newer_versions_are_applied():
     follower = ParameterFollower()
-    follower.offer(params(3))
-    follower.offer(params(2))
+    assert follower.offer(params(3))
+    assert not follower.offer(params(2))  # looks old: the actor then checks the live learner
     message = follower.take()
     assert message.version == 3 and follower.take() is None
     follower.applied(message)
-    follower.offer(params(3))
+    assert not follower.offer(params(3))
     assert follower.take() is None
 
 
@@ -87,8 +87,8 @@ def test_a_forged_version_ahead_of_the_live_learner_is_dropped_at_the_next_check
     follower.applied(params(2**40))  # a forged broadcast got through
     follower.offer(params(12))  # the real learner's: ignored, it looks old
     assert follower.take() is None
-    assert follower.check_live(12) and follower.resyncs == 1
-    follower.offer(params(12))
+    assert follower.check_live(12) == 2**40 and follower.resyncs == 1
+    assert follower.offer(params(12))
     assert follower.take().version == 12
     follower.applied(params(12))
-    assert not follower.check_live(12) and follower.resyncs == 1
+    assert follower.check_live(12) is None and follower.resyncs == 1
