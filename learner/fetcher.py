@@ -4,7 +4,9 @@ A few threads per table each ask the replay server for a minibatch, decode the a
 trust boundary: nothing after the codec checks again) and queue the batch, bounded; an answer
 that must wait (`not_ready`) is remembered with its reason and retried after a short pause.
 Every answer's `ReplayProgress` goes to `on_progress`, which is how the learner counts
-experience.
+experience. Without access control anyone may answer on `sample` too: every answer is decoded
+on its own and one that does not decode is counted and passed over, so garbage beside the
+replay server's answer costs nothing but its decoding.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import Any
 
 import zenoh
 
+from hdqn.common.runtime import worth_logging
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.messages import (
@@ -46,6 +49,7 @@ class Fetcher:
         self.not_ready = ""
         self.failures = 0
         self.received = 0
+        self.replies_rejected = 0  # answers that did not decode
         self._ids = itertools.count()
         self.threads = [threading.Thread(target=self._fetch, name=f"fetch-{table}-{i}",
                                          daemon=True) for i in range(in_flight)]
@@ -56,14 +60,10 @@ class Fetcher:
         while not self.stop.is_set():
             request = SampleRequest(self.sender, self.table, self.batch_size, next(self._ids))
             try:
-                replies = self.session.get(self.keys.sample, timeout=QUERY_TIMEOUT_S,
-                                           payload=codec.encode(request))
-                got = None
-                for reply in replies:
-                    if reply.ok is not None:
-                        got = codec.decode(reply.ok.payload.to_bytes(), self.limits,
-                                           (SampleReply, NotReady))
-            except (zenoh.ZError, codec.WireError) as error:
+                got = self._answer(self.session.get(
+                    self.keys.sample, timeout=QUERY_TIMEOUT_S, payload=codec.encode(request),
+                    consolidation=zenoh.ConsolidationMode.NONE))
+            except zenoh.ZError as error:
                 self.failures += 1
                 self.log.warning("sample query on %s failed: %s", self.table, error)
                 self.stop.wait(1.0)
@@ -85,6 +85,28 @@ class Fetcher:
                     break
                 except queue.Full:
                     continue
+
+    def _answer(self, replies: Any) -> SampleReply | NotReady | None:
+        """A batch of this table from the answers if one decodes, else the first `not_ready`
+        (all answers are read: the query ends with the last)."""
+        batch = waiting = None
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                answer = codec.decode(reply.ok.payload.to_bytes(), self.limits,
+                                      (SampleReply, NotReady))
+            except codec.WireError as error:
+                self.replies_rejected += 1
+                if worth_logging(self.replies_rejected):
+                    self.log.warning("rejected an answer to a %s sample query (%d so far): %s",
+                                     self.table, self.replies_rejected, error)
+                continue
+            if isinstance(answer, SampleReply) and answer.table == self.table:
+                batch = answer if batch is None else batch
+            elif waiting is None:
+                waiting = answer
+        return batch if batch is not None else waiting
 
     def take(self) -> Batch | None:
         try:

@@ -153,6 +153,7 @@ class Learner:
         for table, fetcher in self.fetchers.items():
             counters[f"{table}_waiting"] = fetcher.batches.qsize()
             counters[f"{table}_not_ready"] = fetcher.not_ready[:200]
+            counters[f"{table}_replies_rejected"] = fetcher.replies_rejected
         return counters
 
     # --- what the trainer decides ---------------------------------------------------------

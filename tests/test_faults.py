@@ -9,12 +9,13 @@ are started with the command lines `hdqn train` gives them (`child_commands`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import re
 import shutil
 import signal
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -55,16 +56,16 @@ def launcher_commands(port: int, run: str, run_dir: Path | str, *, profile: str 
 class LiveRun:
     """The processes of one run on loopback, their logs, and status read through Zenoh."""
 
-    def __init__(self, root: Path, processes: Processes) -> None:
-        self.root, self.processes = root, processes
+    def __init__(self, root: Path, processes: Processes, run: str,
+                 overrides: tuple[str, ...] = ()) -> None:
+        self.root, self.processes, self.run = root, processes, run
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.run_dir = root / "run"
         self.log_dir = root / "logs"
         self.log_dir.mkdir()
-        self.commands = launcher_commands(self.port, RUN, self.run_dir, actors=2,
-                                          overrides=(f"learner.checkpoint_every_s="
-                                                     f"{CHECKPOINT_EVERY_S}",))
+        self.commands = launcher_commands(self.port, run, self.run_dir, actors=2,
+                                          overrides=overrides)
         self.running: dict[tuple[str, str], subprocess.Popen] = {}
         self.logs: dict[tuple[str, str], Path] = {}
         self.session = None
@@ -89,8 +90,8 @@ class LiveRun:
         return wait_until(lambda: re.search(pattern, self.log(role, ident)), timeout_s,
                           f"{pattern!r} in the log of {role}/{ident}", every_s=0.5)
 
-    def status(self) -> dict[str, dict]:
-        return collect_status(self.session, Keys(RUN), timeout_s=1.0)
+    def status(self, role: str = "*") -> dict[str, dict]:
+        return collect_status(self.session, Keys(self.run), role, timeout_s=1.0)
 
     def wait_status(self, what: str, predicate: Callable[[dict], bool],
                     timeout_s: float = 60) -> dict:
@@ -108,23 +109,31 @@ def learner_updates(status: dict) -> int:
     return int(status.get("learner/0", {}).get("controller_updates", -1))
 
 
-@pytest.fixture(scope="module")
-def live_run(tmp_path_factory) -> LiveRun:
+@contextlib.contextmanager
+def started_run(root: Path, run: str, overrides: tuple[str, ...] = ()) -> Iterator[LiveRun]:
+    """Router, replay server, learner and actor-0 of `run`, once the learner is updating."""
     processes = Processes()
-    run = LiveRun(tmp_path_factory.mktemp("faults"), processes)
+    live = LiveRun(root, processes, run, overrides)
     try:
-        run.start("router", "0")
+        live.start("router", "0")
         time.sleep(0.5)
         for role, ident in (("replay", "0"), ("learner", "0"), ("actor", "actor-0")):
-            run.start(role, ident)
-        settings = ZenohSettings(run=RUN, connect=(run.endpoint,), connect_timeout_s=30)
+            live.start(role, ident)
+        settings = ZenohSettings(run=run, connect=(live.endpoint,), connect_timeout_s=30)
         with open_session(settings) as session:
-            run.session = session
-            run.wait_status("the learner updating on actor-0's data", lambda s: (
+            live.session = session
+            live.wait_status("the learner updating on actor-0's data", lambda s: (
                 learner_updates(s) >= 5 and d1(s).get("size", 0) >= D1_MIN_SIZE), timeout_s=150)
-            yield run
+            yield live
     finally:
         processes.end_all()
+
+
+@pytest.fixture(scope="module")
+def live_run(tmp_path_factory) -> Iterator[LiveRun]:
+    with started_run(tmp_path_factory.mktemp("faults"), RUN, overrides=(
+            f"learner.checkpoint_every_s={CHECKPOINT_EVERY_S}",)) as run:
+        yield run
 
 
 def test_actor_attached_from_another_shell_gets_latest_parameters_and_feeds_d1(live_run):
