@@ -24,8 +24,10 @@ import pytest
 import yaml
 
 from hdqn.common.cli import SUBCOMMANDS, config_from_args
+from hdqn.common.commands.secure import init_directory
 from hdqn.common.commands.train import GRACE_S, STOP_ORDER
 from hdqn.common.config import load_config, to_dict
+from hdqn.common.transport.access import SECURE_ENV, USERS_FILE, config_path
 from hdqn.common.transport.keys import Keys, check_key_chunk, host_actor_prefix
 from hdqn.common.transport.session import (
     ZenohSettings,
@@ -173,6 +175,59 @@ def test_services_run_the_launchers_command_lines():
     assert gpu["build"]["args"]["TORCH_INDEX_URL"].rsplit("/", 1)[-1].startswith("cu")
     device, = gpu["deploy"]["resources"]["reservations"]["devices"]
     assert device["driver"] == "nvidia" and "gpu" in device["capabilities"]
+
+
+def merged(base: dict, override: dict) -> dict:
+    """Services of `docker compose -f base -f override`, as compose merges the keys these files
+    use: lists and scalars are replaced, environment is merged, volumes by their target."""
+    services = {name: dict(service) for name, service in base["services"].items()}
+    for name, changes in override["services"].items():
+        service = services[name]
+        for key, value in changes.items():
+            if key == "environment":
+                service[key] = {**service.get(key, {}), **value}
+            elif key == "volumes":
+                kept = {v.split(":")[1]: v for v in service.get(key, [])}
+                service[key] = list({**kept, **{v.split(":")[1]: v for v in value}}.values())
+            else:
+                service[key] = value
+    return services
+
+
+def test_secure_override_gives_each_service_its_roles_credentials(tmp_path, monkeypatch):
+    base, override = compose(), compose("docker-compose.secure.yml")
+    assert set(override["services"]) == {"router", *HDQN_SERVICES}
+    services = merged(base, override)
+    mount = "./secure:/secure:ro"
+    target = mount.split(":")[1]
+
+    router = services["router"]
+    assert mount in router["volumes"] and router["image"] == base["services"]["router"]["image"]
+    command = router["command"]
+    assert command[command.index("-c") + 1] == f"{target}/{config_path('.', 'router').name}"
+    assert command[command.index("--cfg") + 1] == (
+        f'transport/auth/usrpwd/dictionary_file:"{target}/{USERS_FILE}"')
+    assert command[command.index("--listen") + 1] == "tcp/[::]:7447"
+    assert "--no-multicast-scouting" in command
+
+    # Each hdqn service finds its role's file through the environment, health checks too.
+    directory = tmp_path / "secure"
+    init_directory(directory, "default")
+    for name in HDQN_SERVICES:
+        service = services[name]
+        assert service["command"] == base["services"][name]["command"]
+        assert mount in service["volumes"]
+        assert set(base["services"][name].get("volumes", [])) <= set(service["volumes"])
+        assert service["environment"][SECURE_ENV] == target
+        assert service["environment"]["PYTHONUNBUFFERED"] == "1"
+        monkeypatch.setenv(SECURE_ENV, str(directory))
+        for argv, role in ((service["command"], name), (service["healthcheck"]["test"][2:],
+                                                        "status")):
+            args = parse_hdqn(argv)
+            settings = zenoh_settings(args, config_from_args(args))
+            assert settings.config_file == str(directory / f"{role}.json5"), (name, argv)
+    assert compose("docker-compose.secure.yml", {"HDQN_SECURE_DIR": "/etc/hdqn"})[
+        "services"]["actor"]["volumes"] == ["/etc/hdqn:/secure:ro"]
 
 
 def test_dockerfile_installs_the_cpu_torch_then_the_package_for_every_role():

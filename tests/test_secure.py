@@ -32,7 +32,7 @@ import zenoh
 from hdqn.common.cli import main as hdqn_main
 from hdqn.common.commands.secure import secure_files
 from hdqn.common.config import Config, ConfigError
-from hdqn.common.transport.access import USERS, config_path, run_of
+from hdqn.common.transport.access import SECURE_ENV, USERS, config_path, run_of
 from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.session import (
     ZenohSettings,
@@ -88,12 +88,14 @@ def test_secure_init_writes_private_credentials_and_keeps_existing_ones(tmp_path
 
 
 def parse(role: str, argv: list[str]) -> argparse.Namespace:
+    """`role`'s Zenoh options of run RUN unless `argv` names another."""
     parser = argparse.ArgumentParser()
     add_zenoh_arguments(parser, role)
-    return parser.parse_args(argv)
+    return parser.parse_args(["--run", RUN, *argv])
 
 
-def test_every_command_takes_its_roles_file_and_the_command_line_still_wins(tmp_path):
+def test_every_command_takes_its_roles_file_and_the_command_line_still_wins(tmp_path,
+                                                                            monkeypatch):
     directory = tmp_path / "secure"
     assert secure_init(directory) == 0
     for role in ("router", *USERS):
@@ -111,6 +113,18 @@ def test_every_command_takes_its_roles_file_and_the_command_line_still_wins(tmp_
         zenoh_settings(parse("actor", ["--secure", str(directory), "--mode", "peer"]), Config())
     with pytest.raises(ConfigError, match="hdqn secure init"):
         zenoh_settings(parse("actor", ["--secure", str(tmp_path / "missing")]), Config())
+    with pytest.raises(ConfigError, match=f"guards run {RUN!r}, not 'other'"):
+        zenoh_settings(parse("actor", ["--secure", str(directory), "--run", "other"]), Config())
+
+    # In a container the directory comes from the environment; a given file wins over it.
+    monkeypatch.setenv(SECURE_ENV, str(directory))
+    assert zenoh_settings(parse("status", []), Config()).config_file == str(
+        directory / "status.json5")
+    other = tmp_path / "other.json5"
+    other.write_text("{}")
+    assert zenoh_settings(parse("status", ["--zenoh-config", str(other)]),
+                          Config()).config_file == str(other)
+    monkeypatch.delenv(SECURE_ENV)
 
     # `hdqn train --secure DIR` gives every process its role's file from DIR.
     commands = launcher_commands(7447, RUN, tmp_path / "run", actors=2,
@@ -120,6 +134,10 @@ def test_every_command_takes_its_roles_file_and_the_command_line_still_wins(tmp_
     default = launcher_commands(7447, RUN, tmp_path / "run", options=("--secure",))
     for argv in default.values():
         assert argv[argv.index("--secure") + 1] == str((tmp_path / "run" / "secure").resolve())
+    # ... and refuses, before starting anything, a directory made for another run.
+    assert hdqn_main(["train", "--secure", str(directory), "--run", "other", "--run-dir",
+                      str(tmp_path / "other")]) == 2
+    assert not (tmp_path / "other").exists()
 
 
 # --- a router from the generated config, and clients holding each role's credentials ---------

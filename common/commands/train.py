@@ -27,7 +27,7 @@ from pathlib import Path
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config, ConfigError, to_dict
 from hdqn.common.runtime import atomic_write, process_logger, stop_on_signals
-from hdqn.common.transport.access import config_path, run_of
+from hdqn.common.transport.access import SECURE_ENV, check_guards, config_path
 
 STOP_ORDER = ("actor", "learner", "replay", "router")
 GRACE_S = {"actor": 10.0, "learner": 60.0, "replay": 120.0, "router": 10.0}
@@ -117,6 +117,7 @@ class Launcher:
         with atomic_write(self.run_dir / "config.json") as handle:
             handle.write(json.dumps(to_dict(self.config), indent=1).encode())
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env.pop(SECURE_ENV, None)  # secure or not as this run says, not as the shell does
         for role, ident, argv in child_commands(self.args, self.config):
             log_path = self.log_dir / f"{role}-{ident}.log"
             with open(log_path, "ab") as log_file:
@@ -190,10 +191,7 @@ def _prepare_secure(directory: Path, run: str, endpoint: str) -> None:
         print(f"hdqn train: wrote the credentials and access control of run {run!r} into "
               f"{directory} (hdqn secure init)", file=sys.stderr)
         return
-    guarded = run_of(directory)
-    if guarded != run:
-        raise ConfigError(f"--secure {directory} guards run {guarded!r}, not {run!r}: make one "
-                          f"for this run with `hdqn secure init DIR --run {run}`")
+    check_guards(directory, run)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -32,6 +32,7 @@ ROUTER = "router"
 CONFIG_ROLES = (ROUTER, *USERS)  # each has its <role>.json5 in a secure directory
 USERS_FILE = "users.txt"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+SECURE_ENV = "HDQN_SECURE"  # a secure directory for commands given no --secure (containers)
 
 Rule = tuple[str, tuple[str, ...], tuple[str, ...]]  # id, messages, keys under hdqn/<run>/
 
@@ -146,3 +147,15 @@ def run_of(directory: str | Path) -> str:
     if len(runs) != 1:
         raise ConfigError(f"{path}: expected the rules of one run, found {sorted(runs)}")
     return check_key_chunk(runs.pop(), f"the run of {path}")
+
+
+def check_guards(directory: str | Path, run: str) -> None:
+    """ConfigError when the directory's router config guards another run's keys (with it,
+    every message of `run` would be denied); a directory without one (an actor's copy on
+    another host) is not checked."""
+    if not config_path(directory, ROUTER).exists():
+        return
+    guarded = run_of(directory)
+    if guarded != run:
+        raise ConfigError(f"{directory} guards run {guarded!r}, not {run!r}: make one for this "
+                          f"run with `hdqn secure init DIR --run {run}`")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -30,7 +31,7 @@ import zenoh
 
 from hdqn.common.config import Config, ConfigError, set_value
 from hdqn.common.transport import codec
-from hdqn.common.transport.access import CONFIG_ROLES, config_path
+from hdqn.common.transport.access import CONFIG_ROLES, SECURE_ENV, check_guards, config_path
 from hdqn.common.transport.keys import Keys, check_key_chunk
 from hdqn.common.transport.messages import Sender, Status
 
@@ -61,7 +62,8 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
                             "above override it")
     group.add_argument("--secure", metavar="DIR",
                        help=f"a secure run's directory (hdqn secure init): use DIR/{role}.json5, "
-                            "this command's credentials, as --zenoh-config")
+                            f"this command's credentials, as --zenoh-config (default "
+                            f"${SECURE_ENV} unless --zenoh-config is given)")
     group.add_argument("--mode", choices=("client", "peer"),
                        help="client: through the router; peer: direct links (default zenoh.mode)")
     group.add_argument("--run", metavar="NAME",
@@ -96,6 +98,8 @@ def zenoh_settings(args: argparse.Namespace, config: Config) -> ZenohSettings:
     listen = tuple(args.listen) if getattr(args, "listen", None) else tuple(z.listen)
     config_file = getattr(args, "zenoh_config", None) or z.config_file
     secure = getattr(args, "secure", None)
+    if not secure and not getattr(args, "zenoh_config", None):
+        secure = os.environ.get(SECURE_ENV)  # how docker-compose.secure.yml sets it
     if secure:
         if getattr(args, "zenoh_config", None):
             raise ConfigError("--secure DIR and --zenoh-config FILE: give one of them")
@@ -106,6 +110,7 @@ def zenoh_settings(args: argparse.Namespace, config: Config) -> ZenohSettings:
         if not Path(config_file).is_file():
             raise ConfigError(f"--secure: no {config_file}; make the directory with "
                               f"`hdqn secure init {secure} --run {config.run.name}`")
+        check_guards(secure, config.run.name)
     elif config_file and not Path(config_file).is_file():
         raise ConfigError(f"--zenoh-config: no such file {config_file!r}")
     return ZenohSettings(
