@@ -4,9 +4,9 @@ Every Zenoh subcommand takes the same options (`add_zenoh_arguments`), resolved 
 config by `zenoh_settings`. Precedence, highest first: the command line, then a `--zenoh-config`
 JSON5 file where it sets a value, then the `zenoh` config section. `--secure DIR` is the
 `--zenoh-config` of the command's role in a directory made by `hdqn secure init` (credentials
-and, for the router, access control: `access.py`). Multicast scouting is off
-unless asked for, a peer listens on loopback unless told otherwise, and a client waits a bounded
-time for its router, so that start order does not matter within that time.
+and, for the router, access control: `access.py`). Multicast scouting is off unless asked for,
+a peer listens on loopback unless told otherwise, and a client waits a bounded time for its
+router, so that start order does not matter within that time.
 
 Client mode (everything through the router) is the default. Peer mode links processes directly
 once the router has introduced them; here it lost the first data messages of a publisher while
@@ -110,7 +110,8 @@ def zenoh_settings(args: argparse.Namespace, config: Config) -> ZenohSettings:
         if not Path(config_file).is_file():
             raise ConfigError(f"--secure: no {config_file}; make the directory with "
                               f"`hdqn secure init {secure} --run {config.run.name}`")
-        check_guards(secure, config.run.name)
+        if args.zenoh_role != "router":  # a router routes whatever run its rules name
+            check_guards(secure, config.run.name)
     elif config_file and not Path(config_file).is_file():
         raise ConfigError(f"--zenoh-config: no such file {config_file!r}")
     return ZenohSettings(
