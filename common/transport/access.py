@@ -8,11 +8,11 @@ through what it sends on (egress) within the run's keys, so a message reaches a 
 if its sender was allowed to send it. A denied message is dropped by the router without an
 error to its sender.
 
-Rules match a key expression a rule includes: `d1/*` covers `d1/actor-3`, and a wildcard
-request (`**`) is covered only by a rule on `**`, so none of the narrow rules below lets a
-wildcard through. The egress rule allows declarations too, because Zenoh's writer-side
-filtering sends nothing from a declared publisher (querier) that sees no subscriber
-(queryable) declared to it.
+A rule matches the key expressions it includes: `d1/*` covers `d1/actor-3` and a put on
+`d1/*`, not one on `**`; no ingress rule is on the whole key space, so no one may put, answer
+or subscribe there with a wildcard. The egress rule allows declarations too, because Zenoh's
+writer-side filtering sends nothing from a declared publisher (querier) that sees no
+subscriber (queryable) declared to it.
 
 This module builds the files' contents and names them; `hdqn secure init` writes them.
 """
@@ -62,10 +62,6 @@ _SENDS: dict[str, tuple[Rule, ...]] = {
         ("status_watches_stats", ("declare_subscriber",), ("stats/**",)),
     ),
 }
-# Each process announces itself and answers status on its own role's keys only.
-for _role in PROCESS_ROLES:
-    _SENDS[_role] += ((f"{_role}_presence", ("liveliness_token",), (f"alive/{_role}/*",)),
-                      (f"{_role}_status", ("declare_queryable", "reply"), (f"status/{_role}/*",)))
 # What the router passes on to any user, within the run's keys.
 _DELIVER: Rule = ("deliver", ("put", "query", "reply", "liveliness_token", "declare_subscriber",
                               "declare_queryable"), ("**",))
@@ -79,6 +75,15 @@ def config_path(directory: str | Path, role: str) -> Path:
     return Path(directory) / f"{role}.json5"
 
 
+def _sends(user: str) -> tuple[Rule, ...]:
+    """What `user` may send: its role's rules, and for a process its presence and status on
+    its own role's keys only."""
+    if user not in PROCESS_ROLES:
+        return _SENDS[user]
+    return (*_SENDS[user], (f"{user}_presence", ("liveliness_token",), (f"alive/{user}/*",)),
+            (f"{user}_status", ("declare_queryable", "reply"), (f"status/{user}/*",)))
+
+
 def _rule(prefix: str, rule: Rule, flow: str) -> dict[str, Any]:
     rule_id, messages, keys = rule
     return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
@@ -89,7 +94,7 @@ def access_control(run: str) -> dict[str, Any]:
     """The router's `access_control` section for run `run`: default deny, one subject a user."""
     prefix = Keys(run).prefix
     rules = [_rule(prefix, rule, "ingress") for rule in _EVERYONE]
-    rules += [_rule(prefix, rule, "ingress") for user in USERS for rule in _SENDS[user]]
+    rules += [_rule(prefix, rule, "ingress") for user in USERS for rule in _sends(user)]
     rules.append(_rule(prefix, _DELIVER, "egress"))
     common = [rule[0] for rule in _EVERYONE] + [_DELIVER[0]]
     return {
@@ -98,7 +103,7 @@ def access_control(run: str) -> dict[str, Any]:
         "rules": rules,
         "subjects": [{"id": user, "usernames": [user]} for user in USERS],
         "policies": [{"id": user, "subjects": [user],
-                      "rules": common + [rule[0] for rule in _SENDS[user]]} for user in USERS],
+                      "rules": common + [rule[0] for rule in _sends(user)]} for user in USERS],
     }
 
 
