@@ -348,7 +348,7 @@ def test_secure_local_run_trains_and_outsiders_cannot_join(tmp_path, processes):
                 and learner.get("param_version", 0) >= version)
 
     with open_session(settings) as session:
-        wait_until(lambda: learning(collect_status(session, KEYS, timeout_s=1.0)), 120,
+        wait_until(lambda: learning(collect_status(session, KEYS, timeout_s=1.0)), 90,
                    "learner updates and the actor following two new versions", every_s=1.0)
 
     def status_command(*zenoh_options: str) -> subprocess.CompletedProcess:
