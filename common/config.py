@@ -383,6 +383,9 @@ def check_consistency(config: Config) -> None:
         if low > cap:
             raise ConfigError(f"replay.{table}_min_size: expected at most replay.{table}_capacity "
                               f"({cap}), got {low}")
+    if rp.insert_slack_env_steps and not rp.rate_limit:
+        raise ConfigError("replay.insert_slack_env_steps: actors follow the rate limiter's pace, "
+                          "so it needs replay.rate_limit = true (or set it to 0)")
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),

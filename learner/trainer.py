@@ -102,9 +102,14 @@ class Trainer:
                 self._seen.pop(next(iter(self._seen)))
 
     def wants(self, name: str) -> bool:
-        """Whether network `name` is owed an update by the experience so far."""
+        """Whether network `name` is owed an update by the experience so far. When actors
+        follow the replay server's pace (`replay.insert_slack_env_steps`), its rate limiter
+        alone sets the cadence: a second count here could wait for experience the actors hold
+        back until samples come, and neither would move."""
         if name == "meta" and self.phase == 1 and self.config.learner.pretrain_controller_only:
             return False
+        if self.config.replay.insert_slack_env_steps:
+            return self.env_steps > 0
         return owed_update(self.learners[name].updates, self.env_steps, self.origins.get(name),
                            self.config.learner.updates_per_env_step)
 

@@ -13,6 +13,7 @@ from hdqn.common.config import load_config
 from hdqn.common.domains import make_domain
 from hdqn.common.transport.messages import ReplayProgress, Sender
 from hdqn.learner.trainer import EpisodeStats, Trainer
+from hdqn.replay_server.rate_limiter import RateLimiter
 from tests.conftest import d1_batch, d2_batch
 
 CPU = torch.device("cpu")
@@ -59,6 +60,39 @@ def test_both_networks_make_updates_per_env_step_from_their_first_batch_without_
     updates = {name: learner.updates for name, learner in core.learners.items()}
     assert updates["controller"] == updates["meta"]
     assert 0.05 * 24 * 40 <= updates["controller"] <= 0.05 * 25 * 40  # from the first batch
+
+
+def test_paced_actors_and_a_learner_that_starts_late_both_keep_moving():
+    """Actors held to the learner's pace, a learner that only starts once experience ran far
+    ahead: the limiters alone set the cadence, so neither side waits for the other forever."""
+    core = trainer("run.domain=minigrid", "replay.insert_slack_env_steps=200",
+                   "learner.updates_per_env_step=0.25")
+    shapes = core.domain.shapes
+    limiters = {name: RateLimiter(min_size=100, samples_per_insert=0.25 * 4, error_buffer=8,
+                                  insert_slack=200 if name == "controller" else 0)
+                for name in ("controller", "meta")}
+    rng, steps = np.random.default_rng(0), 0
+
+    def act(env_steps: int) -> int:
+        for limiter in limiters.values():
+            limiter.on_insert(env_steps, size=steps + env_steps)
+        return steps + env_steps
+
+    while steps < 700:  # the learner is late: experience is 600 steps past ready
+        steps = act(50)
+    for _ in range(300):
+        if not limiters["controller"].inserts_ahead():
+            steps = act(10)
+        core.observe("0", ReplayProgress(1, steps))
+        for name, limiter in limiters.items():
+            for _ in range(4):  # a learner faster than the actor
+                if core.wants(name) and limiter.check(steps, 4) is None:
+                    limiter.on_sample(4)
+                    batch = (d2_batch if name == "meta" else d1_batch)(rng, 4, shapes)
+                    core.train(name, batch)
+    assert steps >= 700 + 2_500  # the actors were let go on again and again
+    for learner in core.learners.values():  # at Algorithm 1's cadence, within the buffer
+        assert abs(learner.updates - 0.25 * (steps - 100)) <= 8 / 4 + 0.25 * 200
 
 
 def test_the_controller_may_pretrain_alone_in_phase_1():

@@ -5,8 +5,8 @@ up), the door (when open) and the goal square (when the agent stands on it, whic
 episode). A goal already achieved cannot be chosen: the key while carried, the door while open.
 A goal's mask is the plane of its entity in the state itself (the key where it lies, the door
 whatever its state, the goal square), so masks need no table and follow the entities. The
-network is two 3x3 same-padding convolutions over the grid's planes, then 256 units: the
-paper's Atari network is built for 84x84 screens, where here every cell is an entity.
+network is two layers of 256 units over every plane of every cell (`grid_torso`): the paper's
+Atari network is built to find entities in 84x84 screens, where here every cell is one.
 """
 
 from __future__ import annotations
