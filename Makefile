@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test lint mdp bench clean
+.PHONY: setup run test test-compose lint mdp bench clean
 
 setup: $(STAMP)
 
@@ -23,6 +23,11 @@ run: setup
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+
+test-compose: setup
+	# docker-compose.yml built and run for real (docs/compose.md): as root it installs and
+	# starts the engine if none answers, builds the images, runs a stack and removes it.
+	$(BIN)/python -m scripts.compose_run
 
 lint: setup
 	$(BIN)/ruff check .

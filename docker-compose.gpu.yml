@@ -14,7 +14,7 @@ services:
       args:
         TORCH_INDEX_URL: ${HDQN_TORCH_INDEX_URL:-https://download.pytorch.org/whl/cu128}
     command: ["--log-level", "${HDQN_LOG_LEVEL:-INFO}", "learner",
-              "--connect", "tcp/router:7447",
+              "--connect", "${HDQN_CONNECT:-tcp/router:7447}",
               "--profile", "${HDQN_PROFILE:-paper}", "--domain", "${HDQN_DOMAIN:-montezuma}",
               "--agent", "${HDQN_AGENT:-hdqn}", "--run", "${HDQN_RUN:-default}",
               "--set", "run.run_dir=/runs/${HDQN_RUN:-default}",

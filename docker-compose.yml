@@ -10,10 +10,13 @@
 # default "default"), HDQN_PROFILE ("paper" by default; "test" for a small machine),
 # HDQN_DOMAIN ("montezuma" by default, or "minigrid"), HDQN_AGENT ("hdqn", or "dqn": flat DQN),
 # HDQN_LOG_LEVEL (INFO), HDQN_ROUTER_PORT (the router's port on the host, 7447, where actors
-# on other hosts attach), HDQN_TENSORBOARD_PORT (6006).
+# on other hosts attach), HDQN_TENSORBOARD_PORT (6006), HDQN_IMAGE (hdqn:latest) and
+# HDQN_CONNECT (the endpoint every hdqn service connects to and checks its health through,
+# tcp/router:7447; another only where the router is not this file's router service, as in
+# tests/compose/docker-compose.test.yml, whose services share the host's network).
 #
 # Every hdqn service runs the command line that `hdqn train` gives the same process
-# (common/launcher.py, child_commands) with tcp/router:7447 as the endpoint, and an actor's id
+# (common/commands/train.py, child_commands) with tcp/router:7447 as the endpoint, and an actor's id
 # defaults to actor-<container hostname>-<pid>, unique per replica. The dependencies give the
 # stop order of `hdqn train`: actors, then the learner (it checkpoints), then the replay server
 # (it snapshots), then the router; the grace periods are the launcher's.
@@ -43,7 +46,7 @@ services:
   replay:
     <<: *hdqn
     command: ["--log-level", "${HDQN_LOG_LEVEL:-INFO}", "replay",
-              "--connect", "tcp/router:7447",
+              "--connect", "${HDQN_CONNECT:-tcp/router:7447}",
               "--profile", "${HDQN_PROFILE:-paper}", "--domain", "${HDQN_DOMAIN:-montezuma}",
               "--agent", "${HDQN_AGENT:-hdqn}", "--run", "${HDQN_RUN:-default}",
               "--set", "run.run_dir=/runs/${HDQN_RUN:-default}"]
@@ -55,8 +58,8 @@ services:
         condition: service_healthy
     stop_grace_period: 120s
     healthcheck:
-      test: ["CMD", "hdqn", "health", "replay", "--connect", "tcp/router:7447",
-             "--run", "${HDQN_RUN:-default}"]
+      test: ["CMD", "hdqn", "health", "replay",
+             "--connect", "${HDQN_CONNECT:-tcp/router:7447}", "--run", "${HDQN_RUN:-default}"]
       interval: 30s
       timeout: 20s
       retries: 3
@@ -65,7 +68,7 @@ services:
   learner:
     <<: *hdqn
     command: ["--log-level", "${HDQN_LOG_LEVEL:-INFO}", "learner",
-              "--connect", "tcp/router:7447",
+              "--connect", "${HDQN_CONNECT:-tcp/router:7447}",
               "--profile", "${HDQN_PROFILE:-paper}", "--domain", "${HDQN_DOMAIN:-montezuma}",
               "--agent", "${HDQN_AGENT:-hdqn}", "--run", "${HDQN_RUN:-default}",
               "--set", "run.run_dir=/runs/${HDQN_RUN:-default}"]
@@ -79,8 +82,8 @@ services:
         condition: service_started
     stop_grace_period: 60s
     healthcheck:
-      test: ["CMD", "hdqn", "health", "learner", "--connect", "tcp/router:7447",
-             "--run", "${HDQN_RUN:-default}"]
+      test: ["CMD", "hdqn", "health", "learner",
+             "--connect", "${HDQN_CONNECT:-tcp/router:7447}", "--run", "${HDQN_RUN:-default}"]
       interval: 30s
       timeout: 20s
       retries: 3
@@ -89,7 +92,7 @@ services:
   actor:
     <<: *hdqn
     command: ["--log-level", "${HDQN_LOG_LEVEL:-INFO}", "actor",
-              "--connect", "tcp/router:7447",
+              "--connect", "${HDQN_CONNECT:-tcp/router:7447}",
               "--profile", "${HDQN_PROFILE:-paper}", "--domain", "${HDQN_DOMAIN:-montezuma}",
               "--agent", "${HDQN_AGENT:-hdqn}", "--run", "${HDQN_RUN:-default}",
               "--set", "run.run_dir=/runs/${HDQN_RUN:-default}"]
@@ -101,8 +104,8 @@ services:
     stop_grace_period: 10s
     healthcheck:
       # Without --id: an actor of this container (its id starts with actor-<hostname>-).
-      test: ["CMD", "hdqn", "health", "actor", "--connect", "tcp/router:7447",
-             "--run", "${HDQN_RUN:-default}"]
+      test: ["CMD", "hdqn", "health", "actor",
+             "--connect", "${HDQN_CONNECT:-tcp/router:7447}", "--run", "${HDQN_RUN:-default}"]
       interval: 30s
       timeout: 20s
       retries: 3

@@ -1,10 +1,12 @@
-"""docker-compose.yml without docker: its structure, its command lines, and a run made of them.
+"""docker-compose.yml without an engine: its structure, its command lines, and a run made of them.
 
-Docker cannot run here, so the file is read as compose reads it (its `${NAME:-default}`
-variables filled in from the environment given) and every hdqn service's command is started as a
-local process with the service's environment: the router replaced by `hdqn router` on a free
-loopback port, tcp/router:7447 rewritten to it, and each named volume a folder of a temporary
-directory, mounted where the service mounts it.
+`make test-compose` (scripts/compose_run.py) builds and runs the files for real where Docker can
+run; these tests need no engine. Compose's own reading of the files (`config`) is checked where
+docker compose or docker-compose is installed. Otherwise the file is read as compose reads it
+(its `${NAME:-default}` variables filled in from the environment given) and every hdqn service's
+command is started as a local process with the service's environment: the router replaced by
+`hdqn router` on a free loopback port, tcp/router:7447 rewritten to it, and each named volume a
+folder of a temporary directory, mounted where the service mounts it.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from tests.conftest import free_port, hdqn_command, wait_until
 from tests.test_faults import launcher_commands
 
 REPO = Path(__file__).parents[1]
+COMPOSE_TEST = REPO / "tests/compose/docker-compose.test.yml"  # make test-compose's override
 ROUTER = "tcp/router:7447"
 HDQN_SERVICES = ("replay", "learner", "actor")  # the services that run `hdqn ROLE`
 _VARIABLE = re.compile(r"\$\{(\w+)(?::-([^}]*))?\}")
@@ -178,25 +181,119 @@ def test_services_run_the_launchers_command_lines():
 def test_dockerfile_installs_the_cpu_torch_then_the_package_for_every_role():
     text = (REPO / "Dockerfile").read_text()
     lines = [line.strip() for line in text.splitlines() if line and not line.startswith("#")]
-    assert lines[0] == "FROM python:3.11-slim"
-    assert "ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu" in lines
-    torch_at = next(i for i, line in enumerate(lines) if 'torch==${TORCH_VERSION}' in line)
-    package_at = next(i for i, line in enumerate(lines) if "pip install ." in line)
+    assert lines[0] == "ARG BASE_IMAGE=python:3.11-slim"  # the default base, for users
+    stages = [i for i, line in enumerate(lines) if line.startswith("FROM ")]
+    assert [lines[i] for i in stages] == ["FROM ${BASE_IMAGE} AS base", "FROM base AS build",
+                                          "FROM base"]
+    build, final = lines[stages[1]:stages[2]], lines[stages[2]:]
+    assert "ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu" in build
+    assert "ARG TORCH_VERSION=2.13.0" in build
+    torch_at = next(i for i, line in enumerate(build) if 'torch==${TORCH_VERSION}' in line)
+    package_at = next(i for i, line in enumerate(build) if "pip install ." in line)
     assert torch_at < package_at
-    assert 'ENTRYPOINT ["hdqn"]' in lines
-    assert "ARG TORCH_VERSION=2.13.0" in lines
+    # Offline, torch's wheel alone comes from TORCH_FIND_LINKS (never an index's build).
+    offline = " ".join(build[torch_at - 2:torch_at + 1])
+    assert '--no-index --find-links "${TORCH_FIND_LINKS}" --no-deps' in offline
+    # Only the environment reaches the image: not the wheels, not pip's build settings.
+    assert [line for line in final if line.startswith("COPY")] == [
+        "COPY --from=build /opt/hdqn /opt/hdqn"]
+    assert not any(line.startswith("ENV PIP_CERT") or "PIP_INDEX_URL=" in line
+                   for line in lines if line.startswith("ENV"))
+    assert {"ARG PIP_CERT", "ARG PIP_INDEX_URL"} <= set(build)
+    assert 'ENTRYPOINT ["hdqn"]' in final
 
     # Every package folder is copied, and the build context lets exactly that through.
     pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
     folders = set(pyproject["tool"]["setuptools"]["package-dir"].values())
-    copied = {line.split()[1] for line in lines if line.startswith("COPY ")}
-    assert folders <= copied
+    copied = {line.split()[1].rstrip("/") for line in build if line.startswith("COPY ")}
+    assert folders | {"wheels"} <= copied
     ignore = [line for line in (REPO / ".dockerignore").read_text().splitlines()
               if line and not line.startswith("#")]
     assert ignore[0] == "*"
     allowed = {line[1:].rstrip("/") for line in ignore if line.startswith("!")}
     assert copied - {"pyproject.toml", "README.md"} <= allowed
     assert {"pyproject.toml", "README.md"} <= allowed
+    assert (REPO / "wheels" / "README.md").is_file()  # COPY wheels/ needs the folder
+
+
+def test_connect_variable_reaches_every_service_and_health_check():
+    endpoint = "tcp/127.0.0.1:17447"
+    for name in ("docker-compose.yml", "docker-compose.gpu.yml"):
+        default = yaml.safe_dump(compose(name))
+        text = yaml.safe_dump(compose(name, env={"HDQN_CONNECT": endpoint}))
+        assert text == default.replace(ROUTER, endpoint), name
+        assert ROUTER not in text
+    services = compose(env={"HDQN_CONNECT": endpoint})["services"]
+    for name in HDQN_SERVICES:
+        for argv in (services[name]["command"], services[name]["healthcheck"]["test"]):
+            assert argv[argv.index("--connect") + 1] == endpoint, name
+
+
+def test_test_override_swaps_only_the_router_the_network_and_the_actor_pids():
+    override = yaml.safe_load(COMPOSE_TEST.read_text())
+    assert set(override) == {"services"}
+    services = override["services"]
+    assert {name: set(service) for name, service in services.items()} == {
+        "router": {"image", "command", "network_mode", "healthcheck"},
+        "replay": {"network_mode"}, "learner": {"network_mode"},
+        "actor": {"network_mode", "pid"}}
+    assert all(service["network_mode"] == "host" for service in services.values())
+    assert services["actor"]["pid"] == "host"  # ids actor-<hostname>-<pid> unique on one host
+    port = "17447"
+    router = interpolate(services["router"], {"HDQN_ROUTER_PORT": port,
+                                              "HDQN_IMAGE": "hdqn:x"})
+    assert router["image"] == "hdqn:x"
+    assert compose()["services"]["replay"]["image"] == "hdqn:latest"  # HDQN_IMAGE's default
+    args = parse_hdqn(router["command"])
+    assert args.command == "router" and args.listen == [f"tcp/127.0.0.1:{port}"]
+    assert router["healthcheck"]["test"][-1] == port
+
+
+def compose_cli() -> list[str] | None:
+    """docker compose (v2) or docker-compose (v1), whichever is installed; None if neither."""
+    for argv in (["docker", "compose"], ["docker-compose"]):
+        try:
+            if subprocess.run([*argv, "version"], capture_output=True,
+                              timeout=30).returncode == 0:
+                return argv
+        except (OSError, subprocess.TimeoutExpired):
+            continue
+    return None
+
+
+def compose_config(*files: str, env: dict[str, str] | None = None) -> dict:
+    """The configuration compose itself makes of these files (no engine needed)."""
+    cli = compose_cli()
+    if cli is None:
+        pytest.skip("neither docker compose nor docker-compose is installed")
+    argv = [*cli, *(arg for name in files for arg in ("-f", str(REPO / name))), "config"]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=REPO,
+                          env=dict(os.environ, **(env or {})))
+    assert done.returncode == 0, done.stderr
+    return yaml.safe_load(done.stdout)
+
+
+def test_compose_reads_the_gpu_override_as_the_learner_on_cuda():
+    services = compose_config("docker-compose.yml", "docker-compose.gpu.yml")["services"]
+    assert services["learner"]["command"] == [
+        *compose()["services"]["learner"]["command"], "--device", "cuda"]
+    device, = services["learner"]["deploy"]["resources"]["reservations"]["devices"]
+    assert device["driver"] == "nvidia" and device["capabilities"] == ["gpu"]
+    assert services["learner"]["image"] == "hdqn:cuda"
+    assert services["actor"]["image"] == "hdqn:latest"
+
+
+def test_compose_reads_the_test_override_as_a_run_on_the_hosts_network():
+    env = {"HDQN_ROUTER_PORT": "17447", "HDQN_CONNECT": "tcp/127.0.0.1:17447",
+           "HDQN_PROFILE": "test"}
+    services = compose_config("docker-compose.yml", str(COMPOSE_TEST), env=env)["services"]
+    expected = compose(env=env)["services"]
+    for name in HDQN_SERVICES:
+        assert services[name]["network_mode"] == "host"
+        assert services[name]["command"] == expected[name]["command"], name
+        assert services[name]["healthcheck"]["test"] == expected[name]["healthcheck"]["test"]
+    assert services["router"]["command"] == ["router", "--listen", "tcp/127.0.0.1:17447"]
+    assert services["actor"]["pid"] == "host"
 
 
 def _mount(volumes: Path, root: Path, mount: str) -> None:
