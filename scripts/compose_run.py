@@ -338,20 +338,14 @@ def compose_command(chosen: str | None) -> list[str]:
 
 
 def check_configs(compose: Compose) -> None:
-    """Compose's own reading of the files: the GPU override and the test override."""
-    learner = compose.config("docker-compose.yml", "docker-compose.gpu.yml")["services"]["learner"]
-    if learner["command"][-2:] != ["--device", "cuda"]:
-        raise Failure(f"the GPU override's learner command: {learner['command']}")
-    device, = learner["deploy"]["resources"]["reservations"]["devices"]
-    if device["driver"] != "nvidia":
-        raise Failure(f"the GPU override's device request: {device}")
+    """Compose's own reading of the files (their content: tests/test_compose.py): the GPU
+    override makes a configuration, and the test override leaves no service needing a network
+    (compose would make a bridge for it)."""
+    compose.config("docker-compose.yml", "docker-compose.gpu.yml")
     services = compose.config("docker-compose.yml", str(OVERRIDE))["services"]
-    for name in ("router", *HDQN_SERVICES):
-        if services[name].get("network_mode") != "host":
-            raise Failure(f"{name} is not on the host's network in the test override")
-        command = " ".join(services[name]["command"])
-        if name != "router" and f"--connect {compose.connect}" not in command:
-            raise Failure(f"{name} does not connect to {compose.connect}: {command}")
+    for name, service in services.items():
+        if service.get("network_mode") != "host":
+            raise Failure(f"{name} is not on the host's network in {OVERRIDE}")
 
 
 # --- the run ---------------------------------------------------------------------------------

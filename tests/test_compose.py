@@ -236,7 +236,7 @@ def test_test_override_swaps_only_the_router_the_network_and_the_actor_pids():
     assert {name: set(service) for name, service in services.items()} == {
         "router": {"image", "command", "network_mode", "healthcheck"},
         "replay": {"network_mode"}, "learner": {"network_mode"},
-        "actor": {"network_mode", "pid"}}
+        "actor": {"network_mode", "pid"}, "tensorboard": {"network_mode"}}
     assert all(service["network_mode"] == "host" for service in services.values())
     assert services["actor"]["pid"] == "host"  # ids actor-<hostname>-<pid> unique on one host
     port = "17447"
@@ -288,8 +288,8 @@ def test_compose_reads_the_test_override_as_a_run_on_the_hosts_network():
            "HDQN_PROFILE": "test"}
     services = compose_config("docker-compose.yml", str(COMPOSE_TEST), env=env)["services"]
     expected = compose(env=env)["services"]
+    assert all(service["network_mode"] == "host" for service in services.values())  # no bridge
     for name in HDQN_SERVICES:
-        assert services[name]["network_mode"] == "host"
         assert services[name]["command"] == expected[name]["command"], name
         assert services[name]["healthcheck"]["test"] == expected[name]["healthcheck"]["test"]
     assert services["router"]["command"] == ["router", "--listen", "tcp/127.0.0.1:17447"]

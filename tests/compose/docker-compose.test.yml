@@ -26,3 +26,5 @@ services:
   actor:
     network_mode: host
     pid: host
+  tensorboard:  # not started (its profile is off), but compose v1 makes a network for it else
+    network_mode: host
