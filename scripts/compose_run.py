@@ -34,13 +34,14 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TypeVar
 
 import yaml
 
-from tests.conftest import free_port, wait_until
+from tests.conftest import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 OVERRIDE = REPO / "tests/compose/docker-compose.test.yml"
@@ -56,6 +57,7 @@ PACKAGES = {"docker": "docker.io", "dockerd": "docker.io", "docker-compose": "do
             "debootstrap": "debootstrap"}
 HDQN_SERVICES = ("replay", "learner", "actor")
 LOG_DIR = REPO / "runs" / "compose-test"
+T = TypeVar("T")
 
 
 class Failure(Exception):
@@ -85,24 +87,46 @@ class Phases:
         return "\n".join(["timings:", *lines, f"  {'total':<{width}}  {total:7.1f} s"])
 
 
+class CommandFailed(Failure):
+    """A command that exited non-zero or ran too long (a wait retries those)."""
+
+
 def sh(argv: list[str], timeout_s: float, env: dict[str, str] | None = None,
        log: Path | None = None, stdin: int | None = None) -> str:
-    """Runs argv; its stdout, or Failure naming the command and the end of what it printed."""
+    """Runs argv; its stdout (or its whole output into log), or CommandFailed naming the command
+    and the end of what it printed."""
     out = open(log, "w") if log else subprocess.PIPE  # noqa: SIM115
     try:
-        done = subprocess.run(argv, stdout=out, stderr=subprocess.STDOUT, stdin=stdin,
-                              text=True, timeout=timeout_s, env=env)
+        done = subprocess.run(argv, stdout=out, stderr=subprocess.STDOUT if log else
+                              subprocess.PIPE, stdin=stdin, text=True, timeout=timeout_s, env=env)
     except subprocess.TimeoutExpired:
-        raise Failure(f"{shlex.join(argv)} did not finish in {timeout_s:.0f} s") from None
+        raise CommandFailed(f"{shlex.join(argv)} did not finish in {timeout_s:.0f} s") from None
     finally:
         if log:
             out.close()
-    text = log.read_text(errors="replace") if log else done.stdout
-    if done.returncode != 0:
-        tail = "\n    ".join(text.splitlines()[-25:])
-        where = f" (whole output: {log})" if log else ""
-        raise Failure(f"{shlex.join(argv)} exited with {done.returncode}{where}:\n    {tail}")
-    return text
+    if done.returncode == 0:
+        return "" if log else done.stdout
+    text = log.read_text(errors="replace") if log else done.stderr + done.stdout
+    tail = "\n    ".join(text.splitlines()[-25:])
+    where = f" (whole output: {log})" if log else ""
+    raise CommandFailed(f"{shlex.join(argv)} exited with {done.returncode}{where}:\n    {tail}")
+
+
+def poll(probe: Callable[[], T], timeout_s: float, what: str, every_s: float = 3.0) -> T:
+    """probe()'s first truthy result, a failed command counting as "not yet"; Failure naming
+    `what` and the last result (or error) after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            result = probe()
+            if result:
+                return result
+            last = repr(result)
+        except CommandFailed as error:
+            last = f"error: {error}"
+        if time.monotonic() > deadline:
+            raise Failure(f"not within {timeout_s:.0f} s: {what}; last: {last}")
+        time.sleep(every_s)
 
 
 def succeeds(argv: list[str], timeout_s: float = 20) -> bool:
@@ -153,7 +177,7 @@ class Engine:
                 raise Failure(f"dockerd exited with {self.process.returncode}:\n    {tail}")
             return succeeds(["docker", "info"], 5)
 
-        wait_until(answers, 90, "dockerd answering `docker info`", 1.0)
+        poll(answers, 90, "dockerd answering `docker info`", 1.0)
 
     def stop(self) -> None:
         if self.process is None or self.process.poll() is not None:
@@ -368,7 +392,7 @@ def wait_healthy(compose: Compose, expected: dict[str, int], timeout_s: float) -
             return None
         return ", ".join(sorted(states))
 
-    print(f"   {wait_until(healthy, timeout_s, f'healthy containers {expected}', 2.0)}")
+    print(f"   {poll(healthy, timeout_s, f'healthy containers {expected}', 2.0)}")
 
 
 def learner_updates(compose: Compose) -> int:
@@ -387,7 +411,7 @@ def log_line(compose: Compose, service: str, pattern: str, timeout_s: float) -> 
         return next((line for line in compose.logs(service).splitlines()
                      if re.search(pattern, line)), None)
 
-    line = wait_until(found, timeout_s, f"{service} logging {pattern!r}", 2.0)
+    line = poll(found, timeout_s, f"{service} logging {pattern!r}", 2.0)
     print(f"   {service}: {line.strip()[-160:]}")
     return line
 
@@ -406,17 +430,17 @@ def run_stack(compose: Compose, phases: Phases) -> None:
         wait_healthy(compose, {"router": 1, "replay": 1, "learner": 1, "actor": 2}, 300)
 
     with phases("learner updates rising"):
-        first = wait_until(lambda: learner_updates(compose), 300, "learner updates > 0", 3.0)
-        later = wait_until(lambda: (n := learner_updates(compose)) > first and n, 120,
-                           f"learner updates past {first}", 3.0)
+        first = poll(lambda: learner_updates(compose), 300, "learner updates > 0", 3.0)
+        later = poll(lambda: (n := learner_updates(compose)) > first and n, 120,
+                     f"learner updates past {first}", 3.0)
         print(f"   updates {first} -> {later}")
 
     with phases("--scale actor=3: a third actor's steps in D1"):
         before = d1_actors(compose)
         compose("up", "-d", "--no-build", "--scale", "actor=3")
-        new = wait_until(lambda: {a: n for a, n in d1_actors(compose).items()
-                                  if a not in before and n > 0}, 180,
-                         f"a new actor id with steps in D1 besides {sorted(before)}", 3.0)
+        new = poll(lambda: {a: n for a, n in d1_actors(compose).items()
+                            if a not in before and n > 0}, 180,
+                   f"a new actor id with steps in D1 besides {sorted(before)}", 3.0)
         print(f"   new actor in D1: {new}")
         wait_healthy(compose, {"router": 1, "replay": 1, "learner": 1, "actor": 3}, 120)
 
@@ -427,8 +451,9 @@ def run_stack(compose: Compose, phases: Phases) -> None:
         line = log_line(compose, "learner", r"resumed from \S+/checkpoints/", 180)
         if resumed_updates(line) < at_stop:
             raise Failure(f"the learner resumed with fewer updates than {at_stop}: {line}")
-        wait_until(lambda: learner_updates(compose) > resumed_updates(line), 180,
-                   "learner updates rising after its restart", 3.0)
+        poll(lambda: learner_updates(compose) > resumed_updates(line), 180,
+             "learner updates rising after its restart", 3.0)
+        wait_healthy(compose, {"router": 1, "replay": 1, "learner": 1, "actor": 3}, 120)
 
     with phases("down: a checkpoint and a snapshot left in the volumes"):
         compose("down", timeout_s=300)
