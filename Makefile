@@ -27,7 +27,8 @@ test: setup
 test-compose: setup
 	# docker-compose.yml built and run for real (docs/compose.md): as root it installs and
 	# starts the engine if none answers, builds the images, runs a stack and removes it.
-	$(BIN)/python -m scripts.compose_run
+	# TEST_COMPOSE_ARGS=--cold: both images rebuilt from nothing.
+	$(BIN)/python -m scripts.compose_run $(TEST_COMPOSE_ARGS)
 
 lint: setup
 	$(BIN)/ruff check .

@@ -215,16 +215,19 @@ def ca_bundle() -> Path:
 
 
 def build_base_image(name: str) -> None:
-    """Debian bookworm by debootstrap, the host's CA bundle at the same path, as an image."""
+    """Debian bookworm by debootstrap, with the host's CA bundle, as an image."""
     mirror = apt_mirror()
     with tempfile.TemporaryDirectory(prefix="hdqn-rootfs-") as root:
         print(f"   debootstrap --variant=minbase {SUITE} from {mirror}", flush=True)
         sh(["debootstrap", "--variant=minbase", SUITE, root, mirror], 900,
            log=LOG_DIR / "debootstrap.log")
+        # Where pip is told it is (PIP_CERT), and among the local CAs, so that installing
+        # ca-certificates in the image (python3 pulls it in) rebuilds the bundle with them.
         bundle = ca_bundle()
-        target = Path(root) / str(bundle).lstrip("/")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(bundle, target)
+        for target in (Path(root) / str(bundle).lstrip("/"),
+                       Path(root) / "usr/local/share/ca-certificates/host-bundle.crt"):
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(bundle, target)
         tar = subprocess.Popen(["tar", "-C", root, "-c", "."], stdout=subprocess.PIPE)
         try:
             sh(["docker", "import", "--change", f"ENV {PATH_ENV}", "-", name], 600,
@@ -277,6 +280,13 @@ def build_image(base: str, cold: bool) -> None:
 # --- compose ---------------------------------------------------------------------------------
 
 
+def container_logs(ident: str, tail: str = "all") -> str:
+    """What a container printed, stdout and stderr (where hdqn logs) in one."""
+    done = subprocess.run(["docker", "logs", "--tail", tail, ident], capture_output=True,
+                          text=True, timeout=30)
+    return done.stdout + done.stderr
+
+
 class Compose:
     """docker compose (v2) or docker-compose (v1) on the project, with the test's variables."""
 
@@ -286,13 +296,14 @@ class Compose:
                         HDQN_LOG_LEVEL="INFO", HDQN_ROUTER_PORT=str(port),
                         HDQN_CONNECT=f"tcp/127.0.0.1:{port}")
         self.connect = self.env["HDQN_CONNECT"]
+        self.file = LOG_DIR / "docker-compose.merged.yml"
 
     def files(self, *names: str) -> list[str]:
         return [arg for name in names for arg in ("-f", str(REPO / name))]
 
     def __call__(self, *args: str, timeout_s: float = 300) -> str:
-        files = self.files("docker-compose.yml", str(OVERRIDE))
-        return sh([*self.command, "-p", PROJECT, *files, *args], timeout_s, self.env)
+        return sh([*self.command, "-p", PROJECT, "-f", str(self.file), *args], timeout_s,
+                  self.env)
 
     def config(self, *names: str) -> dict:
         """The configuration compose makes of these files (checked by compose itself)."""
@@ -313,7 +324,7 @@ class Compose:
         return found[0]
 
     def logs(self, service: str) -> str:
-        return sh(["docker", "logs", self.container(service)["Id"]], 30)
+        return container_logs(self.container(service)["Id"])
 
     def status(self) -> dict:
         """`hdqn status --json`, run in the learner's container."""
@@ -345,9 +356,7 @@ class Compose:
             lines.append(f"--- {c['Name']}: {c['State']['Status']}, health "
                          f"{health.get('Status', 'none')}, restarts {c['RestartCount']}"
                          + (f", last check: {last[-300:]}" if last else ""))
-            done = subprocess.run(["docker", "logs", "--tail", "15", c["Id"]],
-                                  capture_output=True, text=True, timeout=30)
-            lines.extend("    " + line for line in (done.stdout + done.stderr).splitlines())
+            lines.extend("    " + line for line in container_logs(c["Id"], "15").splitlines())
         return "\n".join(lines)
 
 
@@ -361,15 +370,21 @@ def compose_command(chosen: str | None) -> list[str]:
     raise Failure("neither `docker compose` (v2) nor docker-compose (v1) is installed")
 
 
-def check_configs(compose: Compose) -> None:
-    """Compose's own reading of the files (their content: tests/test_compose.py): the GPU
-    override makes a configuration, and the test override leaves no service needing a network
-    (compose would make a bridge for it)."""
+def write_config(compose: Compose) -> None:
+    """What the run is made of: compose's own merge of docker-compose.yml and the test override,
+    with one change an override cannot make in compose v1 (v2 has `!reset`): the router's
+    published ports are left out. On the host's network the engine discards them anyway, but
+    v1's client refuses to create a container with both. Every service must be on the host's
+    network (for one that is not, compose would make a bridge). The GPU override must make a
+    configuration too (what it holds: tests/test_compose.py)."""
     compose.config("docker-compose.yml", "docker-compose.gpu.yml")
-    services = compose.config("docker-compose.yml", str(OVERRIDE))["services"]
-    for name, service in services.items():
+    config = compose.config("docker-compose.yml", str(OVERRIDE))
+    for name, service in config["services"].items():
         if service.get("network_mode") != "host":
             raise Failure(f"{name} is not on the host's network in {OVERRIDE}")
+    config["services"]["router"].pop("ports", None)
+    compose.file.write_text(yaml.safe_dump(config, sort_keys=False))
+    print(f"   {compose.file}")
 
 
 # --- the run ---------------------------------------------------------------------------------
@@ -503,7 +518,7 @@ def main() -> int:
             raise Failure(f"project {PROJECT} already has {compose.leftovers()}: "
                           f"remove them (docker-compose -p {PROJECT} down -v) and rerun")
         with phases("compose config (GPU and test overrides)"):
-            check_configs(compose)
+            write_config(compose)
         if args.cold:
             for image in (IMAGE, base):
                 if succeeds(["docker", "image", "inspect", image]):

@@ -9,7 +9,10 @@
 #   the default ids actor-<hostname>-<pid> would collide between replicas (each one's pid the
 #   same) unless the pids are the host's. Their health check then finds any actor of the host.
 #
-# The base image and the torch wheel are build arguments of the script's `docker build`.
+# The router keeps the base file's `ports`, which the engine discards on the host's network; an
+# override cannot remove them in compose v1, whose client refuses them beside network_mode host,
+# so the script runs compose's merge of the two files less those (scripts/compose_run.py,
+# write_config). The base image and the torch wheel are build arguments of its `docker build`.
 services:
   router:
     image: ${HDQN_IMAGE:-hdqn:latest}
