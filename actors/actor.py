@@ -21,7 +21,6 @@ import time
 import zlib
 from typing import Any
 
-import torch
 import zenoh
 
 from hdqn.actors.experience import ExperienceWriter
@@ -32,7 +31,7 @@ from hdqn.common.algo.loop import EpisodeSummary
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config
 from hdqn.common.domains import make_domain
-from hdqn.common.model.networks import pick_device
+from hdqn.common.model.networks import pick_device, prepare_torch
 from hdqn.common.model.params import unpack_networks
 from hdqn.common.runtime import process_logger, stop_on_signals, worth_logging
 from hdqn.common.transport import codec
@@ -310,7 +309,7 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
     ident = check_key_chunk(args.id or default_actor_id(), "--id")
-    torch.set_num_threads(config.actor.torch_threads)
+    prepare_torch(config.actor.torch_threads)
     log = process_logger(ROLE, ident)
     keys = Keys(config.run.name)
     with stop_on_signals() as stop, open_session(settings) as session:

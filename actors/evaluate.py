@@ -22,7 +22,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import torch
 from torch import nn
 
 from hdqn.actors.policy import make_loop, make_networks
@@ -31,6 +30,7 @@ from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary, MetaTran
 from hdqn.common.config import Config, ConfigError, apply_overrides, from_dict
 from hdqn.common.domains import Domain, make_domain
 from hdqn.common.model.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from hdqn.common.model.networks import prepare_torch
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
 VIDEO_WIDTH = 480  # pixels a video is scaled to, about, unless --scale says otherwise
@@ -315,7 +315,7 @@ def run(args: argparse.Namespace) -> int:
     except CheckpointError as error:
         print(f"hdqn eval: {error}", file=sys.stderr)
         return 2
-    torch.set_num_threads(agent.config.actor.torch_threads)
+    prepare_torch(agent.config.actor.torch_threads)
     counters = agent.counters
     updates = " / ".join(f"{counters.get(f'{name}_updates', 0)} {name}"
                          for name in agent.networks)

@@ -40,6 +40,7 @@ from hdqn.common.algo.loop import HierarchicalLoop
 from hdqn.common.config import Config
 from hdqn.common.domains import make_domain
 from hdqn.common.domains.montezuma.env import N_ACTIONS, make_atari
+from hdqn.common.model.networks import prepare_torch
 from hdqn.common.transport.messages import Sender
 
 TARGET_RATIO = 0.4
@@ -107,7 +108,7 @@ def main() -> int:
     args = parser.parse_args()
     if args.rounds < 1 or args.block_seconds <= 0:
         parser.error("--rounds must be at least 1 and --block-seconds positive")
-    torch.set_num_threads(1)
+    prepare_torch(1)
     config = Config()
     sides = {"raw": RawAle(config), "envs1": GreedyActorLoop(config, 1),
              "envs8": GreedyActorLoop(config, 8)}

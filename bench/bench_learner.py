@@ -25,6 +25,7 @@ import torch
 
 from bench.bench_replay import HDQN, free_port, stop_all
 from bench.bench_update import bare_update_rate, make_learner
+from hdqn.common.model.networks import prepare_torch
 from hdqn.common.runtime import process_logger
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
@@ -98,7 +99,7 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (learner default 1)")
     parser.add_argument("--in-flight", type=int, default=4)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    prepare_torch(args.threads)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     keys = Keys(RUN)
     processes: list[subprocess.Popen] = []

@@ -20,6 +20,7 @@ import torch
 
 from bench.bench_update import NETWORKS, bare_update_rate
 from hdqn.common.config import LearnerConfig
+from hdqn.common.model.networks import prepare_torch
 
 BATCH_SIZES = (32, 256)
 PRECISIONS = ("float32", "bfloat16")
@@ -41,7 +42,7 @@ def main() -> None:
     planned = len(cpu_cells) * args.cpu_seconds + (len(cells) * args.seconds if cuda else 0)
     if planned > BUDGET_S:
         parser.error(f"these timings would take about {planned:.0f} s, over {BUDGET_S:.0f} s")
-    torch.set_num_threads(args.threads)
+    prepare_torch(args.threads)
     if cuda:
         torch.backends.cudnn.benchmark = True  # fixed input shapes: pick the fastest kernels
         print(f"CUDA device: {torch.cuda.get_device_name(0)}, torch {torch.__version__}")

@@ -18,6 +18,7 @@ import torch
 
 from hdqn.common.config import LearnerConfig, load_config
 from hdqn.common.domains import make_domain
+from hdqn.common.model.networks import prepare_torch
 from hdqn.common.transport.messages import D1Batch, D2Batch
 from hdqn.learner.dqn import DQNLearner, make_learners
 from tests.conftest import d1_batch, d2_batch
@@ -71,7 +72,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(),
                         help="torch CPU threads (default: torch's choice)")
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    prepare_torch(args.threads)
     print(f"bare torch update on the CPU, batch {args.batch}, {args.threads} torch thread(s), "
           f"torch {torch.__version__}")
     for network in NETWORKS:

@@ -28,11 +28,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from hdqn.actors.evaluate import load_agent
 from hdqn.actors.policy import NetworkQ
 from hdqn.common.algo.exploration import epsilon_greedy
+from hdqn.common.model.networks import prepare_torch
 from tests.conftest import hdqn_command
 
 TRAINING = (
@@ -84,7 +84,7 @@ def attempt(env, critic, q: NetworkQ | None, goal: int, max_steps: int,
 def evaluate(run_dir: Path, attempts: int, max_steps: int, seed: int) -> dict:
     agent = load_agent(run_dir)
     domain = agent.domain
-    torch.set_num_threads(1)
+    prepare_torch(1)
     q = NetworkQ(domain, agent.networks)
     env, critic = domain.make_env(seed), domain.make_critic()
     n_actions = domain.shapes.n_actions

@@ -23,9 +23,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from hdqn.actors.evaluate import load_agent, play
+from hdqn.common.model.networks import prepare_torch
 from tests.conftest import free_port, hdqn_command
 
 METHODS = ("hdqn", "dqn")
@@ -54,7 +54,7 @@ def train(env_id: str, method: str, seed: int, steps: int, run_dir: Path,
 def greedy(run_dir: Path, seed: int) -> tuple[float, float, int]:
     """(greedy success, mean extrinsic return, env steps trained) of the newest checkpoint."""
     agent = load_agent(run_dir)
-    torch.set_num_threads(1)
+    prepare_torch(1)
     summaries = play(agent, EPISODES, epsilon=0.0, seed=10_000 + seed)
     success = np.mean([s.events.get("goal", 0) > 0 for s in summaries])
     ret = np.mean([s.extrinsic_return for s in summaries])

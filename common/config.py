@@ -87,6 +87,10 @@ class MinigridConfig:
     option_limit_per_side: int = _f(4, lo=0, doc="an option ends unreached after this many "
                                     "times the grid's side in steps; 0: no limit")
     reward_scale: float = _f(1.0, lo=0.0, doc="the extrinsic reward (at most 1) times this")
+    hidden: int = _f(256, lo=8, hi=4096, doc="units of each of the network's two hidden layers")
+    step_cost: float = _f(0.0, lo=0.0, hi=1.0, doc="intrinsic reward -step_cost for each step "
+                          "that does not reach the goal (the authors' -0.1 a step against +50): "
+                          "it widens the gap between a step towards the goal and one wasted")
 
 
 @dataclass
@@ -144,6 +148,10 @@ class LearnerConfig:
                                  "difference between actions")
     batch_size: int = _f(32, lo=1, hi=4096)
     updates_per_env_step: float = _f(0.25, lo=0.0, doc="one update per 4 env steps per network")
+    meta_update_ratio: float = _f(1.0, lo=0.0, hi=1.0, doc="the meta-controller's updates per "
+                                  "controller update, still counted in env steps: 1 is "
+                                  "Algorithm 1; lower where options are long and D2 small, "
+                                  "so its few transitions are not replayed hundreds of times")
     target_update: str = _f("soft", choices=("soft", "hard"),
                             doc="soft: Polyak averaging after every update (the authors'); "
                             "hard: a copy every target_every_env_steps")
@@ -266,6 +274,12 @@ DOMAIN_PROFILES: dict[tuple[str, str], dict[str, Any]] = {
         "learner.broadcast_every": 25,
     },
 }
+
+
+def updates_per_env_step(learner: LearnerConfig, table: str) -> float:
+    """Updates per env step of the network that learns from `table` (d1 or d2)."""
+    ratio = learner.meta_update_ratio if table == "d2" else 1.0
+    return learner.updates_per_env_step * ratio
 
 
 def run_choices(name: str) -> tuple[str, ...]:

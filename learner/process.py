@@ -27,7 +27,7 @@ from hdqn.common.model.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from hdqn.common.model.networks import pick_device
+from hdqn.common.model.networks import pick_device, prepare_torch
 from hdqn.common.runtime import process_logger, stop_on_signals
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
@@ -255,7 +255,7 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
     log = process_logger(ROLE, args.id)
-    torch.set_num_threads(config.learner.torch_threads)
+    prepare_torch(config.learner.torch_threads)
     try:
         device = pick_device(config.learner.device)
     except ValueError as error:

@@ -3,8 +3,8 @@
 - **Experience** is counted in env steps from the `ReplayProgress` every sample answer carries
   (per replay server and incarnation, so a restarted server is not counted twice).
 - **Cadence**: each network makes `updates_per_env_step` updates per env step (Algorithm 1
-  updates both networks at every step), counted from the step at which its table first gave a
-  batch, so readiness brings no burst of updates.
+  updates both networks at every step; `meta_update_ratio` may slow the meta-controller's),
+  counted from the step at which its table first gave a batch, so readiness brings no burst.
 - **Targets**: soft after every update (in the learner), or a hard copy every
   `target_every_env_steps` env steps, here.
 - **Parameters** go out every `broadcast_every` updates, with a version and the exploration
@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from hdqn.common.algo.exploration import LinearSchedule
-from hdqn.common.config import Config, to_dict
+from hdqn.common.config import Config, to_dict, updates_per_env_step
 from hdqn.common.domains import Domain
 from hdqn.common.model.params import pack_networks
 from hdqn.common.transport.messages import Batch, Params, ReplayProgress, Sender
@@ -111,15 +111,17 @@ class Trainer:
         if self.config.replay.insert_slack_env_steps:
             return self.env_steps > 0
         return owed_update(self.learners[name].updates, self.env_steps, self.origins.get(name),
-                           self.config.learner.updates_per_env_step)
+                           self._per_env_step(name))
+
+    def _per_env_step(self, name: str) -> float:
+        return updates_per_env_step(self.config.learner, self.learners[name].table)
 
     def train(self, name: str, batch: Batch) -> Figures:
         """One update of network `name`; FloatingPointError (counted in `skipped`) when the batch
         diverged, and the step was not taken."""
         learner = self.learners[name]
         if name not in self.origins:
-            self.origins[name] = origin_at(self.env_steps,
-                                           self.config.learner.updates_per_env_step)
+            self.origins[name] = origin_at(self.env_steps, self._per_env_step(name))
         try:
             figures = learner.update(batch)
         except FloatingPointError:

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hdqn.common.config import Config
+from hdqn.common.config import Config, updates_per_env_step
 from hdqn.common.runtime import worth_logging
 from hdqn.common.transport import codec
 from hdqn.common.transport.messages import (
@@ -181,13 +181,14 @@ class ReplayService:
         except FileNotFoundError:
             stores = self._new_stores()
         learner = self.config.learner
-        ratio = learner.updates_per_env_step * learner.batch_size if replay.rate_limit else 0.0
         tables = {}
         seeds = np.random.SeedSequence(self.config.run.seed).spawn(2)
         for (name, store), seed in zip(stores.items(), seeds, strict=True):
             saved = counts.get(name, {})
             ready_at = saved.get("ready_at")
-            limiter = RateLimiter(getattr(replay, f"{name}_min_size"), ratio,
+            ratio = updates_per_env_step(learner, name) * learner.batch_size
+            limiter = RateLimiter(getattr(replay, f"{name}_min_size"),
+                                  ratio if replay.rate_limit else 0.0,
                                   replay.error_buffer, name=name,
                                   inserts=int(saved.get("inserts", 0)),
                                   samples=int(saved.get("samples", 0)),

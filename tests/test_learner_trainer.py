@@ -62,6 +62,22 @@ def test_both_networks_make_updates_per_env_step_from_their_first_batch_without_
     assert 0.05 * 24 * 40 <= updates["controller"] <= 0.05 * 25 * 40  # from the first batch
 
 
+def test_the_meta_controller_may_update_at_a_fraction_of_the_controllers_cadence():
+    core = trainer("run.domain=minigrid", "replay.insert_slack_env_steps=0",
+                   "learner.updates_per_env_step=0.05",
+                   "learner.meta_update_ratio=0.5")
+    rng, steps = np.random.default_rng(0), 0
+    for _ in range(20):
+        steps += 100
+        core.observe("0", ReplayProgress(1, steps))
+        for name in ("controller", "meta"):
+            while core.wants(name):
+                batch = (d2_batch if name == "meta" else d1_batch)(rng, 4, core.domain.shapes)
+                core.train(name, batch)
+    updates = {name: learner.updates for name, learner in core.learners.items()}
+    assert abs(updates["meta"] - updates["controller"] / 2) <= 2
+
+
 def test_paced_actors_and_a_learner_that_starts_late_both_keep_moving():
     """Actors held to the learner's pace, a learner that only starts once experience ran far
     ahead: the limiters alone set the cadence, so neither side waits for the other forever."""

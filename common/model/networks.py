@@ -207,6 +207,14 @@ def load_arrays(module: nn.Module, arrays: Mapping[str, np.ndarray]) -> None:
             tensor.copy_(torch.from_numpy(np.array(arrays[name])))  # wire arrays are read-only
 
 
+def prepare_torch(threads: int) -> None:
+    """How every process computes: `threads` CPU threads, and denormal floats flushed to zero,
+    without which Adam's decaying moments and soft target updates fall into denormals and an
+    update costs several times more on a CPU."""
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+
+
 def pick_device(name: str) -> torch.device:
     """'cpu', 'cuda' or 'auto' (cuda when available) as a torch device; cuda must exist."""
     if name == "auto":

@@ -30,7 +30,11 @@ GOAL_PLANES = {"key": ("key",), "door": ("door_locked", "door_closed", "door_ope
 
 
 class DoorKeyCritic:
-    """Intrinsic reward 1 when the goal is achieved: key carried, door open, goal square."""
+    """Intrinsic reward 1 when the goal is achieved (key carried, door open, goal square),
+    -`step_cost` for every other step."""
+
+    def __init__(self, step_cost: float) -> None:
+        self.step_cost = step_cost
 
     def reset(self, info: dict[str, Any]) -> None:
         """Stateless: the grid says what is achieved."""
@@ -40,7 +44,7 @@ class DoorKeyCritic:
         events = tuple(info["events"])
         if reached:
             return Assessment(1.0, True, (*events, f"goal:{GOALS[goal]}"))
-        return Assessment(0.0, False, events)
+        return Assessment(-self.step_cost, False, events)
 
     def available(self, info: dict[str, Any]) -> np.ndarray:
         return np.array([not info["carrying"], not info["door_open"], True])
@@ -50,11 +54,11 @@ class MinigridDomain(Domain):
     name = "minigrid"
     goal_names = GOALS
     pixel_scale = 1.0
-    hidden = 256
     events = ("key", "door", "goal")
 
     def __init__(self, cfg: MinigridConfig) -> None:
         self.cfg = cfg
+        self.hidden = cfg.hidden
         probe = DoorKeyEnv(cfg.env_id)
         self.height, self.width = probe.height, probe.width
         probe.close()
@@ -71,7 +75,7 @@ class MinigridDomain(Domain):
         return DoorKeyEnv(self.cfg.env_id, seed)
 
     def make_critic(self) -> DoorKeyCritic:
-        return DoorKeyCritic()
+        return DoorKeyCritic(self.cfg.step_cost)
 
     def torso(self, in_channels: int) -> nn.Sequential:
         return grid_torso(in_channels, self.height, self.width, self.hidden)
