@@ -93,7 +93,8 @@ def test_the_loss_falls_on_a_fixed_batch_with_the_default_optimiser(make_learner
 
 
 def test_the_controller_target_is_intrinsic_plus_gamma_max_q_target_unless_done():
-    learner = _controller(LearnerConfig(gamma=0.9))
+    # The controller discounts by its own gamma; the meta-controller's must not leak in.
+    learner = _controller(LearnerConfig(gamma=0.5, controller_gamma=0.9))
     batch = _d1(8)
     with torch.no_grad():
         next_q = learner.target(torch.from_numpy(stacks(batch.frames, batch.next_state)),
