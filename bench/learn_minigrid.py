@@ -8,7 +8,7 @@ episodes that reach the goal square) and mean extrinsic return; the learning cur
 of training episodes that reached the goal, by env steps, with exploration) go to
 <out>/learn_minigrid.png, every number to <out>/learn_minigrid.json.
 
-Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-8x8-v0] [--seeds 3]
+Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-6x6-v0] [--seeds 3]
      .venv/bin/python -m bench.learn_minigrid --quick      # 5x5, one seed each, a few minutes
 """
 
@@ -29,7 +29,7 @@ from hdqn.common.model.networks import prepare_torch
 from tests.conftest import free_port, hdqn_command
 
 METHODS = ("hdqn", "dqn")
-BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 150_000,
+BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000,
            "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000}
 EPISODES = 100
 
@@ -101,7 +101,7 @@ def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="MiniGrid-DoorKey-8x8-v0", choices=sorted(BUDGETS))
+    parser.add_argument("--env", default="MiniGrid-DoorKey-6x6-v0", choices=sorted(BUDGETS))
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--steps", type=int, help="env steps per run (default: per env)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)

@@ -150,8 +150,10 @@ class LearnerConfig:
     updates_per_env_step: float = _f(0.25, lo=0.0, doc="one update per 4 env steps per network")
     meta_update_ratio: float = _f(1.0, lo=0.0, hi=1.0, doc="the meta-controller's updates per "
                                   "controller update, still counted in env steps: 1 is "
-                                  "Algorithm 1; lower where options are long and D2 small, "
-                                  "so its few transitions are not replayed hundreds of times")
+                                  "Algorithm 1; lower where the meta-controller's problem is "
+                                  "small and the learner short of compute, so the controller "
+                                  "gets the time (MiniGrid on 2 cores: 0.125, solved twice "
+                                  "as fast in wall time)")
     target_update: str = _f("soft", choices=("soft", "hard"),
                             doc="soft: Polyak averaging after every update (the authors'); "
                             "hard: a copy every target_every_env_steps")
@@ -241,6 +243,7 @@ DOMAIN_DEFAULTS: dict[str, dict[str, Any]] = {
         "learner.controller_gamma": 0.9,
         "learner.target_tau": 0.005,
         "learner.updates_per_env_step": 0.25,
+        "learner.meta_update_ratio": 0.125,
         "replay.insert_slack_env_steps": 2_000,
         "learner.broadcast_every": 50,
         "learner.checkpoint_every_s": 60.0,

@@ -16,7 +16,7 @@ from tests.conftest import free_port, hdqn_command
 pytestmark = pytest.mark.slow
 
 ENV_ID = "MiniGrid-DoorKey-5x5-v0"
-STEPS = 60_000  # env steps of training
+STEPS = 40_000  # env steps of training: solved by about 30,000 on every seed tried
 EPISODES = 100
 BAR = 0.8
 
@@ -31,8 +31,8 @@ def test_hdqn_solves_doorkey_5x5_through_the_real_processes(tmp_path, processes)
     run_dir = tmp_path / "run"
     launcher = processes.start(hdqn_command(
         "train", "--profile", "test", "--domain", "minigrid", "--run", "learns", "--run-dir",
-        str(run_dir), "--port", str(free_port()), "--steps", str(STEPS), "--duration", "150",
+        str(run_dir), "--port", str(free_port()), "--steps", str(STEPS), "--duration", "120",
         "--set", f"minigrid.env_id={ENV_ID}"), log_path=tmp_path / "train.log")
-    assert launcher.wait(timeout=220) == 0, (tmp_path / "train.log").read_text()[-3000:]
+    assert launcher.wait(timeout=180) == 0, (tmp_path / "train.log").read_text()[-3000:]
     success = greedy_success(run_dir)
     assert success >= BAR, f"greedy success {success:.2f} over {EPISODES} episodes"
