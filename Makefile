@@ -17,12 +17,15 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: setup
-	# A short local training (two-core test profile); it prints where its results are.
-	$(BIN)/hdqn train --profile test --duration 120
+	# A short local training (two-core test profile): h-DQN solves MiniGrid's DoorKey-5x5 in
+	# about a minute, then plays it greedily. Montezuma: drop --domain minigrid.
+	$(BIN)/hdqn train --profile test --domain minigrid --run doorkey --steps 50000 --duration 120
+	$(BIN)/hdqn eval runs/doorkey --episodes 20 --epsilon 0
 
 test: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	# Two workers: most tests wait on processes and sockets, so two share the two cores well.
+	$(BIN)/python -m pytest -q -n 2
 
 test-compose: setup
 	# docker-compose.yml built and run for real (docs/compose.md): as root it installs and

@@ -50,9 +50,9 @@ def test_hdqn_solves_doorkey_5x5_through_the_real_processes(tmp_path, processes)
     run_dir = tmp_path / "run"
     launcher = processes.start(hdqn_command(
         "train", "--profile", "test", "--domain", "minigrid", "--run", "learns", "--run-dir",
-        str(run_dir), "--port", str(free_port()), "--steps", str(STEPS), "--duration", "120",
+        str(run_dir), "--port", str(free_port()), "--steps", str(STEPS), "--duration", "150",
         "--set", f"minigrid.env_id={ENV_ID}"), log_path=tmp_path / "train.log")
-    assert launcher.wait(timeout=180) == 0, (tmp_path / "train.log").read_text()[-3000:]
+    assert launcher.wait(timeout=200) == 0, (tmp_path / "train.log").read_text()[-3000:]
     agent = load_agent(run_dir)
     assert agent.domain.goal_names == ("key", "door", "goal")
     success = greedy_success(agent)
