@@ -170,8 +170,6 @@ class LearnerConfig:
     pretrain_controller_only: bool = _f(False, doc="phase 1 trains Q1 alone (the paper's "
                                         "controller pre-training); false: Algorithm 1 as "
                                         "written, both networks at every step")
-    meta_reward_scale: float = _f(1.0, lo=0.0, doc="F is multiplied by this in Q2's target "
-                                  "(Montezuma pays 100 and 300; DQN clipped rewards to 1)")
     grad_clip: float = _f(10.0, lo=0.0, doc="0 disables gradient-norm clipping")
     broadcast_every: int = _f(100, lo=1, doc="parameters sent every K updates")
     broadcast_dtype: str = _f("float32", choices=("float32", "float16"))
@@ -235,6 +233,7 @@ DOMAIN_DEFAULTS: dict[str, dict[str, Any]] = {
         "exploration.anneal_steps": 100_000,
         "exploration.epsilon1_mode": "adaptive_annealed",
         "exploration.epsilon1_anneal_steps": 100_000,
+        "exploration.dqn_anneal_steps": 100_000,  # flat DQN explores on h-DQN's schedule
         "learner.optimizer": "adam",
         "learner.controller_lr": 5e-4,
         "learner.meta_lr": 5e-4,
@@ -274,6 +273,7 @@ DOMAIN_PROFILES: dict[tuple[str, str], dict[str, Any]] = {
         "exploration.phase1_steps": 5_000,
         "exploration.anneal_steps": 30_000,
         "exploration.epsilon1_anneal_steps": 30_000,
+        "exploration.dqn_anneal_steps": 30_000,
         "learner.broadcast_every": 25,
     },
 }
