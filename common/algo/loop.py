@@ -10,13 +10,19 @@ update in the paper's first experiment and an outgoing Zenoh segment in the dist
 The loop drives a batch of environments in lock step so that the deep actor can batch its
 network inference across them; the tabular experiment runs a batch of one. Flat DQN is this
 loop with one goal that is never reached: an option is then an episode.
+
+The batch steps in groups (`EnvBatch.groups`): while one group's environments step, which they
+may do in other processes, the loop chooses the next group's actions (a pipeline). Each
+environment still takes one step per `step()`, in the same order, with the same transitions; a
+plain list of environments is one group stepped in place.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -49,6 +55,58 @@ class QFunctions(Protocol):
 
     def action_values(self, states: Sequence[Any], goals: np.ndarray) -> np.ndarray:  # (B, A)
         ...
+
+
+StepResult = tuple[Any, float, bool, bool, Mapping[str, Any]]  # gymnasium's step()
+
+
+@runtime_checkable
+class EnvBatch(Protocol):
+    """Environments stepped by groups: `step_async` starts one group's steps, `step_wait`
+    returns the results of the oldest group started, so that the loop can choose a group's
+    actions while another group steps."""
+
+    groups: tuple[tuple[int, ...], ...]  # every index once; a group steps as one request
+
+    def __len__(self) -> int: ...
+
+    def reset(self, index: int, seed: int | None) -> tuple[Any, Mapping[str, Any]]:
+        """Only for an environment with no step in flight."""
+        ...
+
+    def step_async(self, indices: Sequence[int], actions: Sequence[int]) -> None: ...
+
+    def step_wait(self) -> list[StepResult]:
+        """The results of the oldest `step_async`, in the order of its indices."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class InProcessEnvs:
+    """A list of gymnasium environments as one group, stepped in place by `step_async`."""
+
+    def __init__(self, envs: Sequence[Any]) -> None:
+        self.envs = envs
+        self.groups = (tuple(range(len(envs))),)
+        self._results: deque[list[StepResult]] = deque(maxlen=1)  # one group, one in flight
+
+    def __len__(self) -> int:
+        return len(self.envs)
+
+    def reset(self, index: int, seed: int | None) -> tuple[Any, Mapping[str, Any]]:
+        return self.envs[index].reset(seed=seed)
+
+    def step_async(self, indices: Sequence[int], actions: Sequence[int]) -> None:
+        self._results.append([self.envs[index].step(int(action))
+                              for index, action in zip(indices, actions, strict=True)])
+
+    def step_wait(self) -> list[StepResult]:
+        return self._results.popleft()
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
 
 
 @dataclass(frozen=True)
@@ -122,15 +180,18 @@ class _EnvState:
 
 
 class HierarchicalLoop:
-    """Runs Algorithm 1 over `envs` (gymnasium API), one `step()` at a time."""
+    """Runs Algorithm 1 over `envs` (gymnasium environments, or an `EnvBatch`), one `step()`
+    at a time."""
 
-    def __init__(self, envs: Sequence[Any], critics: Sequence[Critic], q: QFunctions,
+    def __init__(self, envs: Sequence[Any] | EnvBatch, critics: Sequence[Critic], q: QFunctions,
                  n_goals: int, n_actions: int, epsilon2: Callable[[int], float],
                  epsilon1: GoalEpsilon, sink: TransitionSink, rng: np.random.Generator,
                  seed: int | None = None, max_option_steps: int = 0) -> None:
         if len(envs) != len(critics) or not envs:
             raise ValueError("one critic per environment, and at least one environment")
         self.envs, self.critics, self.q, self.sink, self.rng = envs, critics, q, sink, rng
+        self.batch: EnvBatch = envs if isinstance(envs, EnvBatch) else InProcessEnvs(envs)
+        self._in_flight: deque[tuple[tuple[int, ...], np.ndarray]] = deque()
         self.n_goals, self.n_actions = n_goals, n_actions
         self.epsilon2, self.epsilon1 = epsilon2, epsilon1
         self.max_option_steps = max_option_steps
@@ -138,14 +199,14 @@ class HierarchicalLoop:
         self.episodes_started = 0
         self._seed = seed
         self._all_goals = np.ones(n_goals, bool)
-        self._states = [_EnvState() for _ in envs]
+        self._states = [_EnvState() for _ in range(len(envs))]
         for index in range(len(envs)):
             self._begin_episode(index, first=True)
 
     def _begin_episode(self, index: int, first: bool = False) -> None:
         # Seed each env once: gymnasium keeps its RNG going across later resets.
         seed = self._seed + index if first and self._seed is not None else None
-        observation, info = self.envs[index].reset(seed=seed)
+        observation, info = self.batch.reset(index, seed)
         self.critics[index].reset(info)
         self._states[index] = _EnvState(
             observation=observation, info=info,
@@ -155,8 +216,8 @@ class HierarchicalLoop:
     def _available(self, index: int, info: Mapping[str, Any]) -> np.ndarray | None:
         return self.critics[index].available(info)
 
-    def _choose_goals(self) -> None:
-        rows = [i for i, st in enumerate(self._states) if st.goal < 0]
+    def _choose_goals(self, group: tuple[int, ...]) -> None:
+        rows = [i for i in group if self._states[i].goal < 0]
         if not rows:
             return
         masks = [self._available(i, self._states[i].info) for i in rows]
@@ -173,27 +234,49 @@ class HierarchicalLoop:
             st.option_return, st.option_steps = 0.0, 0
             st.summary.goals_chosen.append(int(goal))
 
-    def _choose_actions(self) -> np.ndarray:
-        goals = np.array([st.goal for st in self._states])
+    def _choose_actions(self, group: tuple[int, ...]) -> np.ndarray:
+        goals = np.array([self._states[i].goal for i in group])
         eps = np.array([self.epsilon1.value(int(g), self.total_steps) for g in goals])
         return epsilon_greedy(
             self.rng, eps, self.n_actions,
-            lambda greedy: self.q.action_values([self._states[i].observation for i in greedy],
-                                                goals[greedy]))
+            lambda greedy: self.q.action_values([self._states[group[g]].observation
+                                                 for g in greedy], goals[greedy]))
 
-    def step(self) -> int:
-        """One environment step in every environment; returns the number of episodes ended."""
-        self._choose_goals()
-        actions = self._choose_actions()
+    def _send(self, group: tuple[int, ...]) -> None:
+        """Choose the group's goals and actions and start its steps."""
+        self._choose_goals(group)
+        actions = self._choose_actions(group)
+        self.batch.step_async(group, actions)
+        self._in_flight.append((group, actions))
+
+    def _collect(self) -> int:
+        """Finish the oldest group's steps; returns the number of episodes ended."""
+        group, actions = self._in_flight.popleft()
+        results = self.batch.step_wait()
         ended = 0
-        for index, (env, action) in enumerate(zip(self.envs, actions, strict=True)):
-            ended += self._advance(index, env, int(action))
-        self.total_steps += len(self.envs)
+        for index, action, result in zip(group, actions, results, strict=True):
+            ended += self._advance(index, int(action), result)
+        self.total_steps += len(group)
         return ended
 
-    def _advance(self, index: int, env: Any, action: int) -> int:
+    def step(self) -> int:
+        """One environment step in every environment; returns the number of episodes ended.
+
+        With groups A and B, A is in flight between calls: send B, collect A, send A,
+        collect B. The transitions reach the sink in the order of the environments."""
+        groups = self.batch.groups
+        if len(self._in_flight) < len(groups) - 1:  # the first call fills the pipeline
+            for group in groups[:-1]:
+                self._send(group)
+        ended = 0
+        for position in range(len(groups)):
+            self._send(groups[position - 1])
+            ended += self._collect()
+        return ended
+
+    def _advance(self, index: int, action: int, result: StepResult) -> int:
         st = self._states[index]
-        next_observation, extrinsic, terminated, truncated, info = env.step(action)
+        next_observation, extrinsic, terminated, truncated, info = result
         verdict = self.critics[index].assess(st.goal, info, terminated)
         self.sink.controller_transition(ControllerTransition(
             env_index=index, episode=st.summary.episode, step=st.step, state=st.observation,
@@ -239,6 +322,10 @@ class HierarchicalLoop:
                 max_episodes is None or episodes < max_episodes):
             episodes += self.step()
             steps += len(self.envs)
+
+    def close(self) -> None:
+        """Close the environments (and end their worker processes, if any)."""
+        self.batch.close()
 
 
 class TaskCritic:
