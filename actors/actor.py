@@ -23,6 +23,7 @@ from typing import Any
 
 import zenoh
 
+from hdqn.actors.env_pool import EnvPool
 from hdqn.actors.experience import ExperienceWriter
 from hdqn.actors.follower import ParameterFollower
 from hdqn.actors.outbox import OUTBOX_LIMIT, Outbox
@@ -63,6 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--id", default="",
                         help="actor id (default actor-<hostname>-<pid>: unique per container)")
     parser.add_argument("--envs", type=int, help="environments, inference batched (actor.envs)")
+    parser.add_argument("--env-workers", type=int,
+                        help="processes that step the envs, 0: in this one (actor.env_workers)")
     parser.add_argument("--device", help="inference on cpu, cuda or auto (actor.device)")
     parser.add_argument("--max-steps", type=int, help="stop after this many env steps")
 
@@ -93,7 +96,8 @@ class Actor:
                                        config.actor.segment_steps, self.outbox.publish,
                                        self._on_episode, meta=config.run.agent == "hdqn")
         self.loop = make_loop(config, self.domain, self.networks, self.writer,
-                              lambda _step: self.epsilon, seed, config.actor.envs)
+                              lambda _step: self.epsilon, seed, config.actor.envs,
+                              env_workers=config.actor.env_workers)
         self.learners = AliveWatcher(session, keys, "learner", self._on_learner)
         self.declared = [
             session.declare_subscriber(keys.params, self._on_params),
@@ -297,13 +301,14 @@ class Actor:
                              left)
         else:
             self._linger(timeout_s=LINGER_S)
-        for env in self.loop.envs:
-            env.close()
+        self.loop.close()
 
 
 def run(args: argparse.Namespace) -> int:
     if args.envs:
         args.overrides = [*args.overrides, f"actor.envs={args.envs}"]
+    if args.env_workers is not None:
+        args.overrides = [*args.overrides, f"actor.env_workers={args.env_workers}"]
     if args.device:
         args.overrides = [*args.overrides, f"actor.device={args.device}"]
     config = config_from_args(args)
@@ -315,9 +320,11 @@ def run(args: argparse.Namespace) -> int:
     with stop_on_signals() as stop, open_session(settings) as session:
         token = declare_liveliness(session, keys, ROLE, ident)
         actor = Actor(config, ident, session, keys, stop)
-        log.info("joined run %s (%s on %s) with %d env(s), goals %s", config.run.name,
+        envs = actor.loop.envs
+        log.info("joined run %s (%s on %s) with %d env(s) %s, goals %s", config.run.name,
                  config.run.agent, actor.domain.name, config.actor.envs,
-                 ", ".join(actor.domain.goal_names))
+                 f"in worker processes {envs.pids}" if isinstance(envs, EnvPool)
+                 else "in this process", ", ".join(actor.domain.goal_names))
         try:
             actor.run(args.max_steps)
         finally:

@@ -2,19 +2,23 @@
 
 `make_loop` builds the one hierarchical loop around N environments of a domain, their critics
 and the local networks; the actor process, the benchmarks and `hdqn eval` all play through it.
+The environments live in the calling process, or in worker processes (`EnvPool`).
 h-DQN acts with Q2 over goals and Q1 over actions; flat DQN is the loop with one goal, the
 task, and its Q over actions.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from gymnasium.wrappers import TimeLimit
 from torch import nn
 
+from hdqn.actors.env_pool import EnvPool
 from hdqn.common.algo.exploration import (
     AdaptiveGoalEpsilon,
     AnnealedGoalEpsilon,
@@ -91,25 +95,38 @@ def controller_epsilon(config: Config, n_goals: int) -> GoalEpsilon:
     return CappedGoalEpsilon(adaptive, schedule)
 
 
+def _new_env(domain: Domain, max_episode_steps: int | None) -> Any:
+    """One environment of the domain (a module function: an env worker receives it pickled)."""
+    env = domain.make_env()
+    return env if max_episode_steps is None else TimeLimit(env, max_episode_steps)
+
+
 def make_loop(config: Config, domain: Domain, networks: dict[str, nn.Module],
               sink: TransitionSink, epsilon: Callable[[int], float], seed: int, n_envs: int,
-              epsilon1: GoalEpsilon | None = None,
-              max_episode_steps: int | None = None) -> HierarchicalLoop:
+              epsilon1: GoalEpsilon | None = None, max_episode_steps: int | None = None,
+              env_workers: int = 0) -> HierarchicalLoop:
     """The loop of `config.run.agent` over `n_envs` new environments. `epsilon` is the
     learner's schedule: h-DQN's epsilon2, or flat DQN's epsilon over actions; `epsilon1`
     replaces h-DQN's controller exploration (evaluation plays at a fixed epsilon);
-    `max_episode_steps` truncates episodes sooner than the domain does."""
-    envs = [domain.make_env() for _ in range(n_envs)]
-    if max_episode_steps is not None:
-        envs = [TimeLimit(env, max_episode_steps) for env in envs]
+    `max_episode_steps` truncates episodes sooner than the domain does; `env_workers` > 0
+    steps the environments in that many processes (close the loop to end them)."""
+    make_env = functools.partial(_new_env, domain, max_episode_steps)
+    envs: Sequence[Any] | EnvPool = (EnvPool(make_env, n_envs, env_workers) if env_workers
+                                     else [make_env() for _ in range(n_envs)])
     q = NetworkQ(domain, networks)
     if q.flat:
-        return HierarchicalLoop(
-            envs, [TaskCritic() for _ in envs], q, 1, domain.shapes.n_actions,
-            epsilon2=lambda _step: 1.0, epsilon1=epsilon1 or AnnealedGoalEpsilon(epsilon),
-            sink=sink, rng=np.random.default_rng(seed), seed=seed)
-    return HierarchicalLoop(
-        envs, [domain.make_critic() for _ in envs], q, domain.n_goals, domain.shapes.n_actions,
-        epsilon2=epsilon, epsilon1=epsilon1 or controller_epsilon(config, domain.n_goals),
-        sink=sink, rng=np.random.default_rng(seed), seed=seed,
-        max_option_steps=domain.max_option_steps)
+        levels = {"critics": [TaskCritic() for _ in range(n_envs)], "n_goals": 1,
+                  "epsilon2": lambda _step: 1.0,
+                  "epsilon1": epsilon1 or AnnealedGoalEpsilon(epsilon)}
+    else:
+        levels = {"critics": [domain.make_critic() for _ in range(n_envs)],
+                  "n_goals": domain.n_goals, "epsilon2": epsilon,
+                  "epsilon1": epsilon1 or controller_epsilon(config, domain.n_goals),
+                  "max_option_steps": domain.max_option_steps}
+    try:
+        return HierarchicalLoop(envs, q=q, n_actions=domain.shapes.n_actions, sink=sink,
+                                rng=np.random.default_rng(seed), seed=seed, **levels)
+    except BaseException:  # the first resets failed: end the workers too
+        if isinstance(envs, EnvPool):
+            envs.close()
+        raise
