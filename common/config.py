@@ -188,9 +188,9 @@ class LearnerConfig:
 class ActorConfig:
     envs: int = _f(1, lo=1, hi=256, doc="environments per actor, inference batched")
     env_workers: int = _f(0, lo=0, hi=64, doc="processes that step the environments (ALE "
-                          "holds the GIL while it emulates); 2 or more pipeline two halves "
-                          "of the envs, one stepping while the other's actions are inferred; "
-                          "0: the envs step in the actor's process")
+                          "holds the GIL while it emulates), two halves of the envs pipelined: "
+                          "one half steps while the other's actions are inferred; 1 fits two "
+                          "cores; 0: the envs step in the actor's process")
     segment_steps: int = _f(100, lo=1, hi=1000, doc="D1 segment length")
     device: str = _f("cpu", choices=("cpu", "cuda", "auto"), doc="where the actor's "
                      "networks act (cuda: a GPU on the actor's host)")

@@ -1,8 +1,8 @@
 """Environments in worker processes (`EnvPool`) play the very game of in-process ones.
 
 The loop over real Montezuma's Revenge, with greedy seeded networks as bench_actor plays, emits
-the same transitions, frames, options and episode ends when its environments step in two
-pipelined worker processes as when they step in place. A worker that dies or fails raises a
+the same transitions, frames, options and episode ends when its environments step in a worker
+process, two halves pipelined, as when they step in place. A worker that dies or fails raises a
 clear error at once instead of hanging the actor; closing the pool ends its workers, and its
 workers end when the actor is killed. The process tests use CartPole, which starts in a blink.
 """
@@ -81,17 +81,17 @@ def _greedy_play(env_workers: int, steps: int) -> tuple[list[tuple], list[int], 
     return recorder.records, pids, len(loop.batch.groups)
 
 
-@pytest.mark.slow  # two workers import torch, ale-py and OpenCV: seconds on two loaded cores
+@pytest.mark.slow  # a worker imports torch, ale-py and OpenCV: seconds on two loaded cores
 def test_env_workers_play_the_same_game_as_in_process_envs() -> None:
     torch.set_num_threads(1)
     in_process, _, one_group = _greedy_play(0, 400)
-    in_workers, pids, groups = _greedy_play(2, 400)
+    in_workers, pids, groups = _greedy_play(1, 400)  # both halves queued in one worker
     assert (one_group, groups) == (1, 2)
     assert sum(record[0] == "step" for record in in_process) == 400
     assert sum(record[0] == "episode" for record in in_process) >= 4  # resets in the play
     assert len({record[5] for record in in_process if record[0] == "step"}) > 1  # actions vary
     assert in_workers == in_process
-    assert len(pids) == 2 and all(_gone(pid) for pid in pids)
+    assert len(pids) == 1 and _gone(pids[0])
 
 
 def _twin_step(seed: int, action: int) -> np.ndarray:
@@ -101,23 +101,41 @@ def _twin_step(seed: int, action: int) -> np.ndarray:
     return twin.step(action)[0]
 
 
-def test_a_pool_steps_resets_and_splits_its_workers_into_two_groups() -> None:
-    with EnvPool(CARTPOLE, n_envs=5, n_workers=3) as pool:
-        assert len(pool) == 5 and pool.groups == ((0, 1, 2), (3, 4))  # workers of 2, 1, 2
+def test_a_pool_steps_resets_and_gives_every_worker_some_of_each_half() -> None:
+    with EnvPool(CARTPOLE, n_envs=5, n_workers=2) as pool:
+        assert len(pool) == 5 and pool.groups == ((0, 1, 2), (3, 4))
         observation, _ = pool.reset(4, seed=3)
         expected, _ = gym.make("CartPole-v1").reset(seed=3)
         assert observation.dtype == np.float32 and np.array_equal(observation, expected)
         pool.reset(0, seed=1)
-        pool.step_async([4, 0], [1, 0])  # any order: the results follow it
+        pool.step_async([4, 0], [1, 0])  # two workers, any order: the results follow it
         (four, *_), (zero, *_) = pool.step_wait()
         assert np.array_equal(four, _twin_step(3, 1)) and np.array_equal(zero, _twin_step(1, 0))
     assert all(_gone(pid) for pid in pool.pids)
 
 
+def test_an_episode_that_ends_is_reset_in_its_worker_without_a_round_trip() -> None:
+    twin = gym.make("CartPole-v1")
+    twin.reset(seed=5)
+    with EnvPool(CARTPOLE, n_envs=1, n_workers=1) as pool:
+        pool.reset(0, seed=5)
+        for _ in range(40):  # pushing right topples the pole in about ten steps
+            pool.step_async([0], [1])
+            (observation, _, terminated, truncated, _), = pool.step_wait()
+            expected, _, *over = twin.step(1)
+            assert np.array_equal(observation, expected) and [terminated, truncated] == over[:2]
+            if terminated or truncated:
+                break
+        assert terminated
+        os.kill(pool.pids[0], signal.SIGKILL)  # that reset was done: it needs no worker
+        observation, _ = pool.reset(0, seed=None)
+        assert np.array_equal(observation, twin.reset()[0])
+
+
 def test_a_killed_worker_raises_a_clear_error_at_once() -> None:
-    with EnvPool(CARTPOLE, n_envs=2, n_workers=2) as pool:
-        pool.reset(0, seed=0)
-        pool.reset(1, seed=1)
+    with EnvPool(CARTPOLE, n_envs=4, n_workers=2) as pool:
+        for index in range(4):
+            pool.reset(index, seed=index)
         os.kill(pool.pids[1], signal.SIGKILL)
         started = time.monotonic()
         with pytest.raises(EnvWorkerError, match=rf"worker 1 \(pid {pool.pids[1]}\) died"):
@@ -139,7 +157,7 @@ def test_the_workers_end_when_the_actor_is_killed() -> None:
     script = ("import functools, sys, time, gymnasium as gym\n"
               "from hdqn.actors.env_pool import EnvPool\n"
               "if __name__ == '__main__':\n"
-              "    pool = EnvPool(functools.partial(gym.make, 'CartPole-v1'), 2, 2)\n"
+              "    pool = EnvPool(functools.partial(gym.make, 'CartPole-v1'), 4, 2)\n"
               "    print(*pool.pids, flush=True)\n"
               "    time.sleep(60)\n")
     actor = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
