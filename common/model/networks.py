@@ -99,10 +99,12 @@ class ControllerInference:
     The first convolution is linear, so conv1([scale * frames, mask]) equals
     conv(frames, scale * W_frames) + (conv(mask, W_mask) + bias). The bracket depends on the
     goal alone: it is computed once per goal, and the scale is folded into the weights, so a
-    call concatenates nothing, scales nothing and convolves the state's channels only. For
-    batches of two and more, the hidden layer's weight is reordered once for oneDNN rather
-    than by every call (a quarter to a third off that layer where torch has oneDNN). The other
-    layers are the controller's own, their ReLUs in place. What is derived is rebuilt when the
+    call concatenates nothing, scales nothing and convolves the state's channels only. The
+    hidden layer's weight is transposed once, so that the layer is one plain matrix product
+    x @ W^T with W^T contiguous: measured at batch 1 to 8 on a CPU, about half the time of
+    `F.linear` or oneDNN with a reordered weight (the layer streams 6.4 MB of weights a call,
+    so an actor that pipelines two half batches pays it twice). The other layers are the
+    controller's own, their ReLUs in place. What is derived is rebuilt when the
     parameters it comes from change (a parameter load or an optimiser step bumps their version
     counters; writes through `.data` are not seen), a few ms.
     """
@@ -122,7 +124,7 @@ class ControllerInference:
         self._built_from: tuple[tuple[int, int], ...] | None = None
         self._frame_weight = torch.empty(0)
         self._goal_terms = torch.empty(0)
-        self._hidden_weight = torch.empty(0)
+        self._hidden_weight_t = torch.empty(0)
         self._gathered = torch.empty(0)  # the batch's goal terms; reused, grown as needed
 
     def _rebuild_if_changed(self) -> None:
@@ -135,15 +137,11 @@ class ControllerInference:
             self._frame_weight = (weight[:, :channels] * self.controller.pixel_scale).contiguous()
             self._goal_terms = F.conv2d(self._masks, weight[:, channels:], bias,
                                         stride=self._first.stride, padding=self._first.padding)
-            if torch.backends.mkldnn.is_available() and weight.device.type == "cpu":
-                self._hidden_weight = self._hidden.weight.detach().to_mkldnn()
+            self._hidden_weight_t = self._hidden.weight.detach().t().contiguous()
         self._built_from = source
 
     def _hidden_layer(self, x: torch.Tensor) -> torch.Tensor:
-        if self._hidden_weight.is_mkldnn and len(x) > 1:
-            return torch.ops.aten.mkldnn_linear(x.to_mkldnn(), self._hidden_weight,
-                                                self._hidden.bias.detach()).to_dense()
-        return self._hidden(x)
+        return torch.addmm(self._hidden.bias.detach(), x, self._hidden_weight_t)
 
     def __call__(self, state: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         """state uint8 (B, stack, *frame), goals int64 (B,) -> Q values (B, n_actions)."""
