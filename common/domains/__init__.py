@@ -95,6 +95,20 @@ class Domain(abc.ABC):
         return self.goal_names.index(name)
 
 
+class FirstResetSeed:
+    """The seed an env was built with, for its first reset only: gymnasium keeps an env's RNG
+    going across later resets, and a seed passed to reset itself wins."""
+
+    def __init__(self, seed: int | None) -> None:
+        self._pending = seed
+
+    def take(self, seed: int | None) -> int | None:
+        """The seed for this reset."""
+        chosen = self._pending if seed is None else seed
+        self._pending = None
+        return chosen
+
+
 class StaticGoalMasks:
     """Goal masks that depend on the goal alone, looked up per device."""
 

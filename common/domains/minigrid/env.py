@@ -26,6 +26,8 @@ import numpy as np
 from gymnasium import spaces
 from minigrid.core.actions import Actions
 
+from hdqn.common.domains import FirstResetSeed
+
 gym.register_envs(minigrid)
 
 PLANES = ("wall", "key", "door_locked", "door_closed", "door_open", "goal", "agent_right",
@@ -60,7 +62,7 @@ class DoorKeyEnv(gym.Env):
         self.observation_space = spaces.Box(0, 1, (1, len(PLANES), self.height, self.width),
                                             np.uint8)
         self.action_space = spaces.Discrete(len(ACTIONS))
-        self._first_seed = seed
+        self._first_seed = FirstResetSeed(seed)
         self._frame = np.zeros(self.observation_space.shape[1:], np.uint8)
         self._door: Any = None
         self._key: Any = None
@@ -106,10 +108,7 @@ class DoorKeyEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        if seed is None:
-            seed, self._first_seed = self._first_seed, None
-        else:
-            self._first_seed = None
+        seed = self._first_seed.take(seed)
         super().reset(seed=seed)
         self.task.reset(seed=seed)
         self._door, self._key = self._find("door"), self._find("key")

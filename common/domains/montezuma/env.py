@@ -27,6 +27,7 @@ import numpy as np
 from gymnasium import spaces
 
 from hdqn.common.config import MontezumaConfig
+from hdqn.common.domains import FirstResetSeed
 from hdqn.common.domains.montezuma.detector import (
     SCREEN_SHAPE,
     SKULL_RGB,
@@ -141,7 +142,7 @@ class MontezumaEnv(gym.Env):
         self.observation_space = spaces.Box(0, 255, (cfg.frame_stack, FRAME_SIZE, FRAME_SIZE),
                                             np.uint8)
         self._actions = self.ale.getLegalActionSet()
-        self._first_seed = seed
+        self._first_seed = FirstResetSeed(seed)
         self._indices = np.zeros(SCREEN_SHAPE, np.uint8)  # the screen, as palette indices
         self._palette = Palette()
         self._stack = np.zeros(self.observation_space.shape, np.uint8)
@@ -209,10 +210,7 @@ class MontezumaEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        if seed is None:
-            seed, self._first_seed = self._first_seed, None
-        else:
-            self._first_seed = None
+        seed = self._first_seed.take(seed)
         super().reset(seed=seed)
         if seed is not None or self._start_state is None:
             self._atari.reset(seed=seed)
