@@ -82,8 +82,9 @@ class MontezumaConfig:
 
 @dataclass
 class MinigridConfig:
-    env_id: str = _f("MiniGrid-DoorKey-8x8-v0", doc="a DoorKey task of Farama's minigrid: "
-                     "MiniGrid-DoorKey-5x5-v0, -6x6-v0, -8x8-v0 or -16x16-v0")
+    env_id: str = _f("MiniGrid-DoorKey-6x6-v0", doc="a DoorKey task of Farama's minigrid: "
+                     "MiniGrid-DoorKey-5x5-v0, -6x6-v0, -8x8-v0 or -16x16-v0 (6x6: the "
+                     "largest that learns within minutes on 2 cores)")
     option_limit_per_side: int = _f(4, lo=0, doc="an option ends unreached after this many "
                                     "times the grid's side in steps; 0: no limit")
     reward_scale: float = _f(1.0, lo=0.0, doc="the extrinsic reward (at most 1) times this")
