@@ -305,13 +305,8 @@ class Actor:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.envs:
-        args.overrides = [*args.overrides, f"actor.envs={args.envs}"]
-    if args.env_workers is not None:
-        args.overrides = [*args.overrides, f"actor.env_workers={args.env_workers}"]
-    if args.device:
-        args.overrides = [*args.overrides, f"actor.device={args.device}"]
-    config = config_from_args(args)
+    config = config_from_args(args, {"envs": "actor.envs", "env_workers": "actor.env_workers",
+                                     "device": "actor.device"})
     settings = zenoh_settings(args, config)
     ident = check_key_chunk(args.id or default_actor_id(), "--id")
     prepare_torch(config.actor.torch_threads)

@@ -10,6 +10,7 @@ import argparse
 import importlib
 import logging
 import sys
+from collections.abc import Mapping
 
 from hdqn.common.config import Config, ConfigError, load_config, run_choices
 
@@ -49,11 +50,16 @@ def add_config_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="SECTION.NAME=VALUE", help="override one value (repeatable)")
 
 
-def config_from_args(args: argparse.Namespace) -> Config:
-    """The config of a subcommand's options: --domain and --agent come before every --set."""
+def config_from_args(args: argparse.Namespace, flags: Mapping[str, str] | None = None,
+                     ) -> Config:
+    """The config of a subcommand's options: --domain and --agent come before every --set;
+    `flags` (option name -> config key, e.g. envs -> actor.envs) name a command's own options
+    that set a config value, and those given win over --set."""
     chosen = [f"run.{name}={getattr(args, name)}" for name in ("domain", "agent")
               if getattr(args, name, None)]
-    return load_config(args.config, [*chosen, *args.overrides], args.profile)
+    given = [f"{key}={getattr(args, name)}" for name, key in (flags or {}).items()
+             if getattr(args, name, None) is not None]
+    return load_config(args.config, [*chosen, *args.overrides, *given], args.profile)
 
 
 def main(argv: list[str] | None = None) -> int:

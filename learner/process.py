@@ -250,9 +250,7 @@ class Learner:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.device:
-        args.overrides = [*args.overrides, f"learner.device={args.device}"]
-    config = config_from_args(args)
+    config = config_from_args(args, {"device": "learner.device"})
     settings = zenoh_settings(args, config)
     log = process_logger(ROLE, args.id)
     prepare_torch(config.learner.torch_threads)
