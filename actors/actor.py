@@ -21,6 +21,7 @@ import time
 import zlib
 from typing import Any
 
+import torch
 import zenoh
 
 from hdqn.actors.env_pool import EnvPool
@@ -52,7 +53,7 @@ from hdqn.common.transport.session import (
 ROLE = "actor"
 PARAMS_WAIT_S = 10.0
 LINGER_S = 5.0
-PACE_EVERY_S = 0.1
+PACE_EVERY_S = 0.05  # how often a paced actor asks the replay server whether to hold
 LIVE_CHECK_S = 5.0  # how often the actor compares its version with the live learner's
 LIVE_CHECK_GAP_S = 1.0  # at most one check a second, however many broadcasts look old
 QUERY_TIMEOUT_S = 2.0
@@ -81,6 +82,8 @@ class Actor:
         self.sender = Sender(config.run.name, ROLE, ident)
         self.domain = make_domain(config)
         self.limits = codec.WireLimits.of_run(self.domain.shapes, config.zenoh.max_message_mib)
+        seed = config.run.seed * 10_000 + zlib.crc32(ident.encode()) % 10_000
+        torch.manual_seed(seed)  # its first steps, before the learner's parameters arrive
         self.networks = make_networks(config.run.agent, self.domain,
                                       pick_device(config.actor.device))
         self.follower = ParameterFollower()
@@ -91,7 +94,6 @@ class Actor:
                       "d2": declare_data_publisher(session, keys.d2(ident))}
         self.outbox = Outbox(lambda table, payload: publishers[table].put(payload), stop)
         self.stats_publisher = session.declare_publisher(keys.stats(ROLE, ident))
-        seed = config.run.seed * 10_000 + zlib.crc32(ident.encode()) % 10_000
         self.writer = ExperienceWriter(self.sender, config.actor.envs,
                                        config.actor.segment_steps, self.outbox.publish,
                                        self._on_episode, meta=config.run.agent == "hdqn")
@@ -247,6 +249,8 @@ class Actor:
                     "d1_steps_sent": writer.steps_sent,
                     "d2_transitions_sent": writer.transitions_sent,
                     "held": self.outbox.held, "holding": self.outbox.holding,
+                    "held_s": round(self.outbox.held_s, 3),
+                    "no_replay_s": round(self.outbox.no_replay_s, 3),
                     "params_rejected": self.params_rejected,
                     "resyncs": self.follower.resyncs}
         counters.update({f"{event}s": writer.events.get(event, 0)
@@ -255,14 +259,14 @@ class Actor:
 
     def _follow_pace(self) -> None:
         """Hold data while a replay server says experience runs ahead of the learner
-        (`replay.insert_slack_env_steps`), asking it a few times a second."""
+        (`replay.pacing = cadence`), asking it many times a second."""
         while not self.stop.wait(PACE_EVERY_S):
             replies = status_replies(self.session, self.keys, "replay", 1.0)
             self.outbox.hold(any(counters.get(HOLD_INSERTS) is True for (_, ident), counters
                                  in replies if ident in self.outbox.replays))
 
     def run(self, max_steps: int | None) -> None:
-        if self.config.replay.insert_slack_env_steps:
+        if self.config.replay.pacing == "cadence":
             threading.Thread(target=self._follow_pace, name="pace", daemon=True).start()
         self.fetch_latest(PARAMS_WAIT_S)
         self._live_checker.start()

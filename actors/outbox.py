@@ -1,10 +1,13 @@
 """What an actor does with its data while no replay server takes it: hold it, bounded.
 
-Messages go straight out while a replay server is alive and not asking to hold. Otherwise they
-wait in a queue of at most `limit`; when it is full, `publish` blocks (the actor stops acting)
-until a server returns (a restart of the replay server loses no data), or stops asking to hold
-(experience had run ahead of the learner), or the actor is told to stop. The sending itself is
-the shell's (`send(table, payload)`); this class only decides when.
+Messages go straight out while a replay server is alive and not asking to hold. While a replay
+server asks to hold (experience runs ahead of the learner: Algorithm 1's cadence), `publish`
+blocks at once, so the actor stops acting within one message. While none is alive, messages
+wait in a queue of at most `limit`, and when it is full `publish` blocks until a server returns
+(a restart of the replay server loses no data). A stop ends the wait with the message queued,
+for `flush` to send. The time spent waiting is counted by cause (`held_s`: the pace;
+`no_replay_s`: no server). The sending itself is the shell's (`send(table, payload)`); this
+class only decides when.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ class Outbox:
         self.replays: set[str] = set()
         self.holding = False  # a replay server asked to hold: experience runs ahead
         self.sent = {"d1": 0, "d2": 0}
+        self.held_s = 0.0  # time publish waited because a replay server asked to hold
+        self.no_replay_s = 0.0  # time it waited with its queue full and no server alive
         self._changed = threading.Condition()
 
     def replay_changed(self, ident: str, alive: bool) -> None:
@@ -54,13 +59,24 @@ class Outbox:
             self.send(table, payload)
             self.sent[table] += 1
 
+    def _may_queue(self) -> bool:
+        if self.replays:
+            return not self.holding
+        return len(self.pending) < self.limit
+
     def publish(self, table: str, payload: bytes) -> None:
-        """Send now, or hold; blocks while the queue is full and no replay server is alive."""
+        """Send now, or queue; blocks while a replay server asks to hold, and while the queue
+        is full and no replay server is alive."""
         with self._changed:
-            while len(self.pending) >= self.limit and not self._open:
-                if self.stop.is_set():
-                    return
+            while not self._may_queue() and not self.stop.is_set():
+                holding = bool(self.replays)
+                started = time.monotonic()
                 self._changed.wait(0.5)
+                waited = time.monotonic() - started
+                if holding:
+                    self.held_s += waited
+                else:
+                    self.no_replay_s += waited
             self.pending.append((table, payload))
             self._send_pending()
 

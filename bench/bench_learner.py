@@ -111,7 +111,7 @@ def main() -> int:
         processes.append(subprocess.Popen(
             [HDQN, "replay", "--connect", endpoint, "--run", RUN,
              "--set", f"run.run_dir={workdir}", "--set", "replay.d1_capacity=20000",
-             "--set", "replay.d1_min_size=1", "--set", "replay.rate_limit=false",
+             "--set", "replay.d1_min_size=1", "--set", "replay.pacing=off",
              "--set", "replay.snapshot_interval_s=0"], stdout=log, stderr=subprocess.STDOUT))
         settings = ZenohSettings(run=RUN, connect=(endpoint,), connect_timeout_s=20)
         with open_session(settings) as session:

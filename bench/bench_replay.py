@@ -302,7 +302,7 @@ def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
         processes.append(subprocess.Popen(
             [HDQN, "replay", "--connect", endpoint, "--run", RUN, "--mode", args.mode,
              "--set", f"run.run_dir={workdir}", "--set", f"replay.d1_capacity={args.capacity}",
-             "--set", "replay.d1_min_size=1", "--set", "replay.rate_limit=false",
+             "--set", "replay.d1_min_size=1", "--set", "replay.pacing=off",
              "--set", "replay.snapshot_interval_s=0"],
             stdout=logs["replay"], stderr=subprocess.STDOUT))
         bare = subprocess.Popen(

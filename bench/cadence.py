@@ -1,106 +1,139 @@
-"""How many updates each network gets over a paper-length run: the real rate limiter and the
-learner's cadence, replayed without networks.
+"""Does Algorithm 1's cadence hold when the learner is slower than the actors? The real rate
+limiters (built as the replay server builds them) and the real `Trainer` (which networks learn
+in which phase), replayed over a paper-length run without networks or processes.
 
-4.3M env steps (phase 1 2.3M, then 2M of annealing) arrive; every step goes into D1 and every
-option (of a fixed length, as random play has about 30-70 steps) into D2. A learner that is never
-the bottleneck (a GPU) samples a batch whenever both the replay server's `RateLimiter` and the
-learner's own cadence (`owed_update`) allow it. Printed per network: updates, updates per env
-step, the burst allowed the moment its table became ready, and how often its target network is
-refreshed, under two rule sets:
+Actors make `--actor-steps-per-s` env steps a second unless a replay server asks them to hold,
+which they learn `--poll-s` late (a paced actor asks that often); every step goes into D1 and
+every option of `--option-steps` into D2. The learner computes `--learner-updates-per-s`
+updates a second, whichever network, and trains on every batch the limiters answer. Printed
+per table, for each `replay.pacing`: env steps made, samples per env step (configured and
+measured since the table was first asked for a batch), updates, the share of time the actors
+were held and the learner idle, and whether the run reached its end (no deadlock).
 
-- before (this project until the redesign): samples_per_insert 8 per inserted item, so one per
-  option in D2; error buffer 100,000; the learner's cadence counted from env step 0; a hard
-  target copy every 10,000 updates of each network;
-- now: both tables counted in env steps (8 samples per env step, one batch of 32 per 4 steps),
-  error buffer 1,024 from the moment a table is ready, the cadence counted from a network's first
-  batch; targets soft with tau 0.001 (one time constant is 1,000 updates) or hard every 40,000
-  env steps.
-
-Run: .venv/bin/python -m bench.cadence [--option-steps 67 30] [--env-steps 4300000]
+Run: .venv/bin/python -m bench.cadence [--env-steps 4300000] [--pretrain-controller-only]
 """
 
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-from hdqn.common.config import load_config
-from hdqn.learner.trainer import origin_at, owed_update
-from hdqn.replay_server.rate_limiter import RateLimiter
+import torch
 
-CHUNK = 10  # env steps between the learner's looks
+from hdqn.common.config import Config, load_config
+from hdqn.common.domains import make_domain
+from hdqn.common.transport.messages import ReplayProgress
+from hdqn.learner.trainer import Trainer
+from hdqn.replay_server.rate_limiter import RateLimiter, configured_ratio, limiter_for
 
 
 @dataclass
-class Network:
-    name: str
-    limiter: RateLimiter
-    updates: int = 0
-    origin: int | None = None
-    burst: int = 0  # updates in the first look after the table became ready
+class Replayed:
+    """What one replayed run did."""
+
+    pacing: str
+    env_steps: int = 0
+    seconds: float = 0.0
+    held_s: float = 0.0
+    idle_s: float = 0.0
+    finished: bool = False
+    updates: dict[str, int] = field(default_factory=dict)
+    configured: dict[str, float] = field(default_factory=dict)
+    measured: dict[str, float | None] = field(default_factory=dict)
+    meta_started_at: int | None = None  # env steps at the meta-controller's first update
 
 
-def replay(env_steps: int, option_steps: int, rules: str) -> dict[str, Network]:
-    config = load_config()
-    replay, learner = config.replay, config.learner
-    batch, per_step = learner.batch_size, learner.updates_per_env_step
-    before = rules == "before"
-    limiters = {
-        name: RateLimiter(getattr(replay, f"{name}_min_size"), 8.0 if before else per_step * batch,
-                          100_000.0 if before else replay.error_buffer, name,
-                          ready_at=getattr(replay, f"{name}_min_size") if before else None)
-        for name in ("d1", "d2")}
-    networks = {"controller": Network("controller", limiters["d1"]),
-                "meta": Network("meta", limiters["d2"])}
-    sizes = {"d1": 0, "d2": 0}
-    capacity = {"d1": replay.d1_capacity, "d2": replay.d2_capacity}
-    first_look: dict[str, bool] = {}
-    for step in range(CHUNK, env_steps + 1, CHUNK):
-        sizes["d1"] = min(capacity["d1"], sizes["d1"] + CHUNK)
-        limiters["d1"].on_insert(CHUNK, sizes["d1"])
-        if step % option_steps < CHUNK:
-            sizes["d2"] = min(capacity["d2"], sizes["d2"] + 1)
-            limiters["d2"].on_insert(1 if before else option_steps, sizes["d2"])
-        for network, table in zip(networks.values(), ("d1", "d2"), strict=True):
-            limiter = network.limiter
-            if limiter.check(sizes[table], batch) is not None:
-                continue
-            start = network.updates
-            while limiter.check(sizes[table], batch) is None and owed_update(
-                    network.updates, step, 0 if before else network.origin, per_step):
-                if network.origin is None:
-                    network.origin = origin_at(step, per_step)
-                limiter.on_sample(batch)
-                network.updates += 1
-            if not first_look.get(network.name):
-                first_look[network.name] = True
-                network.burst = network.updates - start
-    return networks
+def simulate(config: Config, env_steps: int, actor_steps_per_s: float,
+             learner_updates_per_s: float, option_steps: int = 67, poll_s: float = 0.05,
+             dt: float = 0.01, max_seconds: float = 1e7) -> Replayed:
+    """One run of `env_steps` under `config`'s pacing, in ticks of `dt` simulated seconds."""
+    trainer = Trainer(config, make_domain(config), torch.device("cpu"))
+    limiters: dict[str, RateLimiter] = {t: limiter_for(config, t) for t in ("d1", "d2")}
+    tables = {name: learner.table for name, learner in trainer.learners.items()}
+    capacity = {"d1": config.replay.d1_capacity, "d2": config.replay.d2_capacity}
+    batch = config.learner.batch_size
+    result = Replayed(config.replay.pacing, updates=dict.fromkeys(tables, 0),
+                      configured={t: configured_ratio(config, t) for t in set(tables.values())})
+    steps = options = 0
+    budget = carry = 0.0
+    held = False
+    next_poll = 0.0
+    now = 0.0
+    while steps < env_steps and now < max_seconds:
+        if now >= next_poll:  # what the actors saw when they last asked
+            held = any(limiter.inserts_ahead() for limiter in limiters.values())
+            next_poll = now + poll_s
+        if held:
+            result.held_s += dt
+        else:
+            carry += actor_steps_per_s * dt
+            made, carry = int(carry), carry - int(carry)
+            limiters["d1"].on_insert(made)
+            before, steps = steps, steps + made
+            ended = steps // option_steps - before // option_steps
+            if ended:
+                options += ended
+                limiters["d2"].on_insert(ended * option_steps)
+        trainer.observe("replay", ReplayProgress(1, steps))
+        sizes = {"d1": min(steps, capacity["d1"]), "d2": min(options, capacity["d2"])}
+        budget += learner_updates_per_s * dt
+        while budget >= 1:
+            trained = False
+            for name, table in tables.items():
+                if budget >= 1 and trainer.wants(name) and \
+                        limiters[table].try_sample(sizes[table], batch) is None:
+                    result.updates[name] += 1
+                    budget -= 1
+                    trained = True
+                    if name == "meta" and result.meta_started_at is None:
+                        result.meta_started_at = steps
+            if not trained:
+                result.idle_s += dt * min(1.0, budget / max(learner_updates_per_s * dt, 1e-9))
+                budget = 0.0
+        now += dt
+    result.env_steps, result.seconds, result.finished = steps, now, steps >= env_steps
+    result.measured = {t: limiters[t].samples_per_env_step() for t in result.configured}
+    return result
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--option-steps", type=int, nargs="+", default=[67, 30])
     parser.add_argument("--env-steps", type=int, default=4_300_000)
+    parser.add_argument("--actor-steps-per-s", type=float, default=15_000.0,
+                        help="what the actors make unheld (a 16-core box: 14 actors of 8 envs)")
+    parser.add_argument("--learner-updates-per-s", type=float, default=500.0,
+                        help="updates a second, any network (here: the slower side)")
+    parser.add_argument("--option-steps", type=int, default=67)
+    parser.add_argument("--poll-s", type=float, default=0.05)
+    parser.add_argument("--pretrain-controller-only", action="store_true",
+                        help="phase 1 trains Q1 alone, then both (the phase switch)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE")
     args = parser.parse_args()
-    config = load_config()
-    tau = config.learner.target_tau
-    every = config.learner.target_every_env_steps
-    print(f"paper profile, {args.env_steps:,} env steps, batch {config.learner.batch_size}, "
-          f"{config.learner.updates_per_env_step:g} updates per env step per network")
-    print(f"{'rules':<7} {'option':>6} {'network':<10} {'updates':>10} {'per env step':>12} "
-          f"{'burst at ready':>14} {'target refreshes':>28}")
-    for option_steps in args.option_steps:
-        for rules in ("before", "now"):
-            for network in replay(args.env_steps, option_steps, rules).values():
-                if rules == "before":
-                    targets = f"{network.updates // 10_000} hard copies"
-                else:
-                    targets = (f"{network.updates * tau:,.0f} soft (tau {tau:g}), or "
-                               f"{args.env_steps // every} hard")
-                print(f"{rules:<7} {option_steps:>6} {network.name:<10} {network.updates:>10,} "
-                      f"{network.updates / args.env_steps:>12.4f} {network.burst:>14,} "
-                      f"{targets:>28}")
+    base = [*args.overrides]
+    if args.pretrain_controller_only:
+        base.append("learner.pretrain_controller_only=true")
+    print(f"paper profile{', ' + ', '.join(base) if base else ''}: {args.env_steps:,} env "
+          f"steps; actors {args.actor_steps_per_s:,.0f} env steps/s unheld, learner "
+          f"{args.learner_updates_per_s:,.0f} updates/s, options of {args.option_steps}")
+    print(f"{'pacing':<11} {'table':<5} {'configured':>10} {'measured':>9} {'updates':>11} "
+          f"{'env steps':>11} {'sim hours':>9} {'held':>6} {'idle':>6} {'finished':>8}")
+    for pacing in ("cadence", "throughput"):
+        config = load_config(overrides=[*base, f"replay.pacing={pacing}"])
+        seconds = args.env_steps / args.actor_steps_per_s * 40 + 3600
+        result = simulate(config, args.env_steps, args.actor_steps_per_s,
+                          args.learner_updates_per_s, args.option_steps, args.poll_s,
+                          max_seconds=seconds)
+        for name, table in (("controller", "d1"), ("meta", "d2")):
+            measured = result.measured.get(table)
+            print(f"{pacing:<11} {table:<5} {result.configured[table]:>10.2f} "
+                  f"{'-' if measured is None else f'{measured:.2f}':>9} "
+                  f"{result.updates[name]:>11,} {result.env_steps:>11,} "
+                  f"{result.seconds / 3600:>9.2f} {result.held_s / result.seconds:>6.0%} "
+                  f"{result.idle_s / result.seconds:>6.0%} {result.finished!s:>8}")
+        if result.meta_started_at is not None and args.pretrain_controller_only:
+            print(f"{'':<11} the meta-controller's first update at {result.meta_started_at:,} "
+                  f"env steps (phase 1 ends at {config.exploration.phase1_steps:,})")
 
 
 if __name__ == "__main__":

@@ -119,11 +119,19 @@ class ReplayConfig:
     d2_capacity: int = _f(50_000, lo=16)
     d1_min_size: int = _f(50_000, lo=1, doc="rate limiter MinSize for D1")
     d2_min_size: int = _f(1_000, lo=1, doc="rate limiter MinSize for D2")
-    insert_slack_env_steps: int = _f(0, lo=0, doc="> 0: experience waits while it runs more "
-                                     "than this many env steps ahead of the learner's samples "
-                                     "(actors held to the learner's pace); 0: actors never wait")
-    rate_limit: bool = _f(True, doc="hold sampling to learner.updates_per_env_step batches per "
-                          "env step, per table (Reverb's SampleToInsertRatio); false: MinSize only")
+    pacing: str = _f("cadence", choices=("cadence", "throughput", "off"),
+                     doc="cadence: Algorithm 1's replay ratio holds whatever the machine: each "
+                     "table is sampled learner.updates_per_env_step x batch_size times per env "
+                     "step, and actors wait while the learner is behind (Reverb's "
+                     "SampleToInsertRatio blocks both sides); throughput: actors never wait, "
+                     "sampling is only capped at that ratio, so a slower learner samples each "
+                     "transition less (hdqn status shows how much less); off: MinSize only, "
+                     "the learner samples as fast as it computes")
+    insert_slack_env_steps: int = _f(2_000, lo=1, doc="cadence: actors wait while experience "
+                                     "runs more than this many env steps ahead of what the "
+                                     "samples so far call for; larger keeps a fast learner fed "
+                                     "across the actors' reaction time, smaller keeps a short "
+                                     "run's measured ratio nearer the configured one")
     error_buffer: float = _f(1_024.0, lo=0.0, doc="samples a table may run ahead of (or behind) "
                              "that ratio; counted from the moment the table is ready")
     sampler: str = _f("uniform", choices=("uniform", "prioritized"))
@@ -180,7 +188,9 @@ class LearnerConfig:
     precision: str = _f("float32", choices=("float32", "bfloat16"),
                         doc="bfloat16: forward passes under autocast (see bench_learner_cuda)")
     channels_last: bool = _f(False, doc="keep convolution weights channels-last")
-    torch_threads: int = _f(1, lo=1, hi=256)
+    torch_threads: int = _f(0, lo=0, hi=256, doc="0: one, except under hdqn train, which gives "
+                            "a CPU learner every core of the host when actors are paced (they "
+                            "wait while it computes)")
 
 
 @dataclass
@@ -248,7 +258,6 @@ DOMAIN_DEFAULTS: dict[str, dict[str, Any]] = {
         "learner.target_tau": 0.005,
         "learner.updates_per_env_step": 0.25,
         "learner.meta_update_ratio": 0.125,
-        "replay.insert_slack_env_steps": 2_000,
         "learner.broadcast_every": 50,
         "learner.checkpoint_every_s": 60.0,
         "actor.segment_steps": 50,
@@ -262,6 +271,7 @@ PROFILES: dict[str, dict[str, Any]] = {
         "replay.d1_min_size": 500,
         "replay.d2_min_size": 20,
         "replay.snapshot_interval_s": 30.0,
+        "replay.insert_slack_env_steps": 250,  # a few minutes' run measures near the ratio
         "learner.broadcast_every": 10,
         "learner.checkpoint_every_s": 30.0,
         "learner.prefetch": 2,
@@ -281,6 +291,13 @@ DOMAIN_PROFILES: dict[tuple[str, str], dict[str, Any]] = {
         "exploration.dqn_anneal_steps": 30_000,
         "learner.broadcast_every": 25,
     },
+}
+
+
+# Keys that were renamed or folded into others: naming one is an error that says what to use.
+RENAMED: dict[str, str] = {
+    "replay.rate_limit": "replay.pacing (off: MinSize only; throughput: sampling capped at the "
+                         "ratio; cadence, the default: both sides held to it)",
 }
 
 
@@ -351,6 +368,8 @@ def _annotation(section: Any, name: str) -> Any:
 
 def set_value(config: Config, key: str, value: Any, *, from_text: bool = False) -> None:
     """Set `section.name` on config, validating type, bounds and choices."""
+    if key in RENAMED:
+        raise ConfigError(f"{key} is no longer a config key: use {RENAMED[key]}")
     section_name, _, name = key.partition(".")
     sections = _field_map(config)
     if not name or section_name not in sections:
@@ -405,9 +424,6 @@ def check_consistency(config: Config) -> None:
         if low > cap:
             raise ConfigError(f"replay.{table}_min_size: expected at most replay.{table}_capacity "
                               f"({cap}), got {low}")
-    if rp.insert_slack_env_steps and not rp.rate_limit:
-        raise ConfigError("replay.insert_slack_env_steps: actors follow the rate limiter's pace, "
-                          "so it needs replay.rate_limit = true (or set it to 0)")
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),

@@ -2,7 +2,9 @@
 
 A few threads per table each ask the replay server for a minibatch, decode the answer (the
 trust boundary: nothing after the codec checks again) and queue the batch, bounded; an answer
-that must wait (`not_ready`) is remembered with its reason and retried after a short pause.
+that must wait (`not_ready`) is remembered with its reason and retried after a short pause. A
+table whose network does not learn now (`wanted`) is not asked: every batch answered counts as
+sampled in the replay server's rate limiter.
 Every answer's `ReplayProgress` goes to `on_progress`, which is how the learner counts
 experience. Without access control anyone may answer on `sample` too: every answer is decoded
 on its own and one that does not decode is counted and passed over, so garbage beside the
@@ -41,10 +43,11 @@ class Fetcher:
     def __init__(self, session: zenoh.Session, keys: Keys, sender: Sender, table: str,
                  batch_size: int, in_flight: int, limits: codec.WireLimits,
                  stop: threading.Event, log: Any,
-                 on_progress: Callable[[str, ReplayProgress], None]) -> None:
+                 on_progress: Callable[[str, ReplayProgress], None],
+                 wanted: Callable[[], bool] = lambda: True) -> None:
         self.session, self.keys, self.sender, self.table = session, keys, sender, table
         self.batch_size, self.limits, self.stop, self.log = batch_size, limits, stop, log
-        self.on_progress = on_progress
+        self.on_progress, self.wanted = on_progress, wanted
         self.batches: queue.Queue[Batch] = queue.Queue(maxsize=in_flight)
         self.not_ready = ""
         self.failures = 0
@@ -58,6 +61,9 @@ class Fetcher:
 
     def _fetch(self) -> None:
         while not self.stop.is_set():
+            if not self.wanted():  # a batch taken is a sample counted against the cadence
+                self.stop.wait(NOT_READY_BACKOFF_S)
+                continue
             request = SampleRequest(self.sender, self.table, self.batch_size, next(self._ids))
             try:
                 got = self._answer(self.session.get(

@@ -1,7 +1,8 @@
 """`hdqn learner`: the Zenoh shell around the `Trainer`.
 
-Fetcher threads keep sample queries in flight per table; the main loop counts experience from
-their answers, updates each network when the trainer says it is owed an update, publishes
+Fetcher threads keep sample queries in flight per table (the replay server's rate limiter
+answers only as Algorithm 1's cadence allows); the main loop counts experience from their
+answers, updates each network on every batch that comes while it learns, publishes
 parameters (and priorities, under prioritized replay), checkpoints, and writes metrics. It
 answers `params/latest` for actors that join late and status on its own key, follows the actors
 alive and gathers their episode statistics. A second learner on a run is refused.
@@ -37,13 +38,14 @@ from hdqn.common.transport.session import (
     StatusResponder,
     add_zenoh_arguments,
     alive_members,
+    collect_status,
     declare_data_publisher,
     declare_liveliness,
     open_session,
     zenoh_settings,
 )
 from hdqn.learner.fetcher import Fetcher
-from hdqn.learner.metrics import Metrics
+from hdqn.learner.metrics import Metrics, PaceWatch
 from hdqn.learner.trainer import EpisodeStats, Figures, Trainer
 
 ROLE = "learner"
@@ -86,10 +88,13 @@ class Learner:
         self._lock = threading.Lock()  # the latest parameters, progress and episode stats
         self._progress: dict[str, ReplayProgress] = {}
         lc = config.learner
-        tables = {learner.table for learner in self.trainer.learners.values()}
-        self.fetchers = {table: Fetcher(session, keys, self.sender, table, lc.batch_size,
-                                        lc.prefetch, self.limits, stop, self.log,
-                                        self._on_progress) for table in sorted(tables)}
+        self.fetchers = {learner.table: Fetcher(
+            session, keys, self.sender, learner.table, lc.batch_size, lc.prefetch, self.limits,
+            stop, self.log, self._on_progress, wanted=lambda name=name: self.trainer.wants(name))
+            for name, learner in self.trainer.learners.items()}
+        self.pace = PaceWatch()
+        self._pace_thread = threading.Thread(target=self._watch_pace, name="pace-watch",
+                                             daemon=True)
         self.declared = [
             session.declare_queryable(keys.params_latest, self._on_latest),
             StatusResponder(session, keys, self.sender, self.counters, self.log, self.limits),
@@ -185,6 +190,19 @@ class Learner:
             self.metrics.scalars(self.trainer.env_steps, episodes)
             self.metrics.flush()  # `hdqn plot` of a run in progress sees the last second
 
+    def _watch_pace(self) -> None:
+        """The cadence as the replay server measures it and the actors' time held, into the
+        metrics every few seconds."""
+        while not self.stop.wait(RATE_EVERY_S):
+            try:
+                status = collect_status(self.session, self.keys, timeout_s=2.0)
+            except zenoh.ZError as error:  # the session is closing, or the router is away
+                self.log.debug("pace watch: %s", error)
+                continue
+            values = self.pace.scalars(status, time.monotonic())
+            if values:
+                self.metrics.scalars(self.trainer.env_steps, values)
+
     def _write_progress(self) -> None:
         self.metrics.scalars(self.trainer.env_steps, {
             **self.trainer.progress_scalars(), "learner/updates_per_s": self.updates_per_s})
@@ -192,6 +210,7 @@ class Learner:
     # --- the loop ------------------------------------------------------------------------
     def run(self, max_updates: int | None) -> None:
         trainer = self.trainer
+        self._pace_thread.start()
         self.broadcast()
         self.log.info("broadcast parameters v%d; waiting for experience", trainer.version)
         last_summary = last_log = last_rate = time.monotonic()
@@ -241,6 +260,8 @@ class Learner:
 
     def close(self) -> None:
         self.stop.set()
+        if self._pace_thread.is_alive():
+            self._pace_thread.join(timeout=5.0)  # it writes metrics
         self.checkpoint()
         self._summarise()
         self._write_progress()
@@ -253,7 +274,7 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args, {"device": "learner.device"})
     settings = zenoh_settings(args, config)
     log = process_logger(ROLE, args.id)
-    prepare_torch(config.learner.torch_threads)
+    prepare_torch(config.learner.torch_threads or 1)
     try:
         device = pick_device(config.learner.device)
     except ValueError as error:

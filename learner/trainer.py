@@ -2,9 +2,9 @@
 
 - **Experience** is counted in env steps from the `ReplayProgress` every sample answer carries
   (per replay server and incarnation, so a restarted server is not counted twice).
-- **Cadence**: each network makes `updates_per_env_step` updates per env step (Algorithm 1
-  updates both networks at every step; `meta_update_ratio` may slow the meta-controller's),
-  counted from the step at which its table first gave a batch, so readiness brings no burst.
+- **Cadence** is the replay server's rate limiter's alone: it answers a batch only when Algorithm
+  1's ratio allows one, and holds the actors when the learner is behind. The trainer says which
+  networks learn now (`wants`) and trains on whatever batch comes, as fast as it computes.
 - **Targets**: soft after every update (in the learner), or a hard copy every
   `target_every_env_steps` env steps, here.
 - **Parameters** go out every `broadcast_every` updates, with a version and the exploration
@@ -16,7 +16,6 @@ status with `counters()`.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -33,22 +32,7 @@ from hdqn.common.transport.messages import Batch, Params, ReplayProgress, Sender
 from hdqn.learner.dqn import DQNLearner, make_learners
 
 MAX_EPISODE_STATS = 10_000  # actor episodes waiting to be summarised, at most
-_ORIGIN = "origin."  # checkpoint counters: env step at which a network started learning
-_SEEN = "replay_seen."  # and how many env steps of each replay incarnation were counted
-
-
-def owed_update(updates: int, env_steps: int, origin: int | None, per_env_step: float) -> bool:
-    """Algorithm 1's cadence: a network is owed an update while it has made fewer than
-    `per_env_step` per env step since its origin (None: it has not started; any experience
-    lets it start)."""
-    if origin is None:
-        return env_steps > 0
-    return updates < per_env_step * (env_steps - origin)
-
-
-def origin_at(env_steps: int, per_env_step: float) -> int:
-    """The origin of a network starting now: its first update is owed at once, no more."""
-    return env_steps - (math.ceil(1 / per_env_step) if per_env_step > 0 else 0)
+_SEEN = "replay_seen."  # checkpoint counters: env steps of each replay incarnation counted
 
 
 @dataclass
@@ -69,6 +53,7 @@ class Trainer:
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.config, self.domain, self.clock = config, domain, clock
         self.agent = config.run.agent
+        torch.manual_seed(config.run.seed)  # the same run.seed starts from the same weights
         self.learners: dict[str, DQNLearner] = make_learners(self.agent, config.learner, domain,
                                                              device)
         ex = config.exploration
@@ -81,7 +66,6 @@ class Trainer:
             self.phase1_steps = ex.phase1_steps
         self.env_steps = 0
         self.version = 0
-        self.origins: dict[str, int] = {}
         self._seen: dict[str, int] = {}  # "<server>.<incarnation>" -> env steps counted
         lc = config.learner
         self._next_copy = {name: lc.target_every_env_steps for name in self.learners}
@@ -102,26 +86,16 @@ class Trainer:
                 self._seen.pop(next(iter(self._seen)))
 
     def wants(self, name: str) -> bool:
-        """Whether network `name` is owed an update by the experience so far. When actors
-        follow the replay server's pace (`replay.insert_slack_env_steps`), its rate limiter
-        alone sets the cadence: a second count here could wait for experience the actors hold
-        back until samples come, and neither would move."""
+        """Whether network `name` learns now: its table has a ratio, and it is not the
+        meta-controller while the controller is pre-trained alone."""
         if name == "meta" and self.phase == 1 and self.config.learner.pretrain_controller_only:
             return False
-        if self.config.replay.insert_slack_env_steps:
-            return self.env_steps > 0
-        return owed_update(self.learners[name].updates, self.env_steps, self.origins.get(name),
-                           self._per_env_step(name))
-
-    def _per_env_step(self, name: str) -> float:
-        return updates_per_env_step(self.config.learner, self.learners[name].table)
+        return updates_per_env_step(self.config.learner, self.learners[name].table) > 0
 
     def train(self, name: str, batch: Batch) -> Figures:
         """One update of network `name`; FloatingPointError (counted in `skipped`) when the batch
         diverged, and the step was not taken."""
         learner = self.learners[name]
-        if name not in self.origins:
-            self.origins[name] = origin_at(self.env_steps, self._per_env_step(name))
         try:
             figures = learner.update(batch)
         except FloatingPointError:
@@ -178,8 +152,6 @@ class Trainer:
         counters = {"env_steps": self.env_steps, "param_version": self.version,
                     **{f"{name}_updates": learner.updates
                        for name, learner in self.learners.items()},
-                    **{f"{_ORIGIN}{name}": max(0, origin) for name, origin in
-                       self.origins.items()},
                     **{f"{_SEEN}{key}": seen for key, seen in self._seen.items()}}
         return {"networks": {name: learner.state_dict()
                              for name, learner in self.learners.items()},
@@ -198,8 +170,6 @@ class Trainer:
         counters = state["counters"]
         self.env_steps = int(counters["env_steps"])
         self.version = int(counters["param_version"])
-        self.origins = {key[len(_ORIGIN):]: int(value) for key, value in counters.items()
-                        if key.startswith(_ORIGIN)}
         self._seen = {key[len(_SEEN):]: int(value) for key, value in counters.items()
                       if key.startswith(_SEEN)}
         every = self.config.learner.target_every_env_steps

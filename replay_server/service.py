@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hdqn.common.config import Config, updates_per_env_step
+from hdqn.common.config import Config
 from hdqn.common.runtime import worth_logging
 from hdqn.common.transport import codec
 from hdqn.common.transport.messages import (
@@ -40,7 +40,7 @@ from hdqn.common.transport.messages import (
 )
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
-from hdqn.replay_server.rate_limiter import RateLimiter
+from hdqn.replay_server.rate_limiter import RateLimiter, configured_ratio, limiter_for
 from hdqn.replay_server.snapshot import load_snapshot, save_snapshot
 
 SNAPSHOT_NAME = "snapshot.npz"
@@ -115,6 +115,7 @@ class Table:
     rng: np.random.Generator
     lock: threading.Lock
     inserted: int = 0  # items inserted by this process
+    env_steps: int = 0  # the env steps they hold (a D2 item: its option's)
     sampled: int = 0  # items sampled by this process
 
 
@@ -180,24 +181,17 @@ class ReplayService:
                                      "%d", name, stores[name].capacity, capacity)
         except FileNotFoundError:
             stores = self._new_stores()
-        learner = self.config.learner
         tables = {}
         seeds = np.random.SeedSequence(self.config.run.seed).spawn(2)
         for (name, store), seed in zip(stores.items(), seeds, strict=True):
-            saved = counts.get(name, {})
-            ready_at = saved.get("ready_at")
-            ratio = updates_per_env_step(learner, name) * learner.batch_size
-            limiter = RateLimiter(getattr(replay, f"{name}_min_size"),
-                                  ratio if replay.rate_limit else 0.0,
-                                  replay.error_buffer, name=name,
-                                  inserts=int(saved.get("inserts", 0)),
-                                  samples=int(saved.get("samples", 0)),
-                                  ready_at=None if ready_at is None else int(ready_at),
-                                  insert_slack=replay.insert_slack_env_steps if name == "d1"
-                                  else 0)
-            tables[name] = Table(name, store, limiter, np.random.default_rng(seed),
-                                 threading.Lock())
+            tables[name] = Table(name, store, limiter_for(self.config, name, counts.get(name)),
+                                 np.random.default_rng(seed), threading.Lock())
         return tables
+
+    def holds_inserts(self) -> bool:
+        """Whether actors should hold their data: a table's experience runs ahead of its
+        samples (`replay.pacing = cadence`)."""
+        return any(table.limiter.inserts_ahead() for table in self.tables.values())
 
     @contextlib.contextmanager
     def _all_locked(self) -> Iterator[None]:
@@ -251,7 +245,6 @@ class ReplayService:
         try:
             with table.lock:
                 added = table.store.add(message)
-                size = len(table.store)
         except ValueError as error:
             self.reject(name, "inconsistent", str(error), message.sender.id)
             return
@@ -265,8 +258,9 @@ class ReplayService:
                     self.actor_steps.popitem(last=False)
         else:
             experience = int(message.steps.sum())
-        table.limiter.on_insert(experience, size)
+        table.limiter.on_insert(experience)
         table.inserted += added
+        table.env_steps += experience
 
     @property
     def progress(self) -> ReplayProgress:
@@ -280,10 +274,9 @@ class ReplayService:
                                   f"{request.batch_size} exceeds the message size limit")
         table = self.tables[request.table]
         with table.lock:
-            reason = table.limiter.check(len(table.store), request.batch_size)
+            reason = table.limiter.try_sample(len(table.store), request.batch_size)
             if reason is None:
                 batch = table.store.sample(request.batch_size, table.rng)
-                table.limiter.on_sample(request.batch_size)
                 table.sampled += request.batch_size
         if reason is not None:
             return NotReady(self.sender, request.table, request.request_id, self.progress,
@@ -304,19 +297,22 @@ class ReplayService:
 
     def tick(self) -> None:
         totals = {f"{name}.{what}": getattr(table, what) for name, table in self.tables.items()
-                  for what in ("inserted", "sampled")}
+                  for what in ("inserted", "env_steps", "sampled")}
         self.rates.tick(time.monotonic(), totals)
 
     def status(self, ingest: IngestQueue | None = None) -> dict[str, Any]:
         """Sizes, rates, rejections, the attached actors, and the ingestion queue if given."""
         counters: dict[str, Any] = {"uptime_s": round(time.monotonic() - self.started, 3),
                                     "env_steps": self.env_steps,
-                                    HOLD_INSERTS: self.tables["d1"].limiter.inserts_ahead()}
+                                    "pacing": self.config.replay.pacing,
+                                    HOLD_INSERTS: self.holds_inserts()}
         for name, table in self.tables.items():
             with table.lock:
                 size, nbytes = len(table.store), table.store.nbytes
-            ready = table.limiter.check(size, self.config.learner.batch_size)
+            ready = table.limiter.why_waiting(size, self.config.learner.batch_size)
             limiter = table.limiter.state()
+            measured = table.limiter.samples_per_env_step()
+            steps_per_s = self.rates.per_second(f"{name}.env_steps")
             counters[name] = {
                 "size": size, "capacity": table.store.capacity, "nbytes": nbytes,
                 "sampler": table.store.sampler, "inserted": table.inserted,
@@ -324,8 +320,19 @@ class ReplayService:
                 "inserts_per_s": round(self.rates.per_second(f"{name}.inserted"), 1),
                 "samples_per_s": round(self.rates.per_second(f"{name}.sampled"), 1),
                 "limiter_env_steps": limiter["inserts"], "limiter_samples": limiter["samples"],
+                "configured_samples_per_env_step": configured_ratio(self.config, name),
+                "holds_inserts": table.limiter.inserts_ahead(),
                 "not_ready": (ready or "")[:self.limits.max_text],
             }
+            # The cadence, once the table was first asked for a batch: samples per env step
+            # inserted since, over the whole run and over the last few seconds.
+            if limiter["ready_at"] is not None:
+                counters[name]["limiter_ready_at"] = limiter["ready_at"]
+            if measured is not None:
+                counters[name]["samples_per_env_step"] = round(measured, 3)
+            if steps_per_s > 0:
+                counters[name]["samples_per_env_step_recent"] = round(
+                    self.rates.per_second(f"{name}.sampled") / steps_per_s, 3)
         with self._counts_lock:
             counters["rejected"] = dict(self.rejected)
             counters["rejected_total"] = sum(self.rejected.values())

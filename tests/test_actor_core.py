@@ -52,29 +52,30 @@ def test_a_full_outbox_blocks_acting_until_a_replay_server_returns():
     assert done.wait(5.0) and sent == [b"1", b"2", b"3"]
 
 
-def test_a_replay_server_asking_to_hold_pauses_acting_once_the_outbox_is_full():
+def test_a_replay_server_asking_to_hold_pauses_acting_at_once_and_counts_the_time():
     sent, stop = [], threading.Event()
-    outbox = Outbox(lambda table, payload: sent.append(payload), stop, 1)
+    outbox = Outbox(lambda table, payload: sent.append(payload), stop, 64)
     outbox.replay_changed("0", True)
-    outbox.hold(True)  # experience runs ahead of the learner
-    outbox.publish("d1", b"1")
-    assert sent == [] and outbox.held == 1
+    outbox.hold(True)  # experience runs ahead of the learner: Algorithm 1's cadence
     done = threading.Event()
-    threading.Thread(target=lambda: (outbox.publish("d1", b"2"), done.set()), daemon=True).start()
-    assert not done.wait(0.3)
+    threading.Thread(target=lambda: (outbox.publish("d1", b"1"), done.set()), daemon=True).start()
+    assert not done.wait(0.3)  # the first message waits: no queue of 64 runs ahead
+    assert sent == []
     outbox.hold(False)
-    assert done.wait(5.0) and sent == [b"1", b"2"]
+    assert done.wait(5.0) and sent == [b"1"]
+    assert outbox.held_s >= 0.25 and outbox.no_replay_s == 0
 
 
-def test_a_stop_unblocks_a_full_outbox_and_flush_reports_what_is_left():
+def test_a_stop_unblocks_a_full_outbox_and_keeps_the_message_for_flush():
     stop = threading.Event()
     outbox = Outbox(lambda table, payload: None, stop, 1)
     outbox.publish("d1", b"1")
     threading.Timer(0.2, stop.set).start()
     started = time.monotonic()
-    outbox.publish("d1", b"2")  # returns on stop, dropping nothing already held
+    outbox.publish("d1", b"2")  # returns on stop, dropping nothing
     assert time.monotonic() - started < 5.0
-    assert outbox.flush(timeout_s=0.2) == 1
+    assert outbox.flush(timeout_s=0.2) == 2  # no replay server came: both left, both counted
+    assert outbox.no_replay_s > 0.1
 
 
 def test_only_newer_versions_are_applied():

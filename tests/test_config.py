@@ -72,8 +72,9 @@ def test_cross_field_rules():
         load_config(overrides=["replay.d1_capacity=100", "replay.d1_min_size=200"])
     with pytest.raises(ConfigError, match=r"exploration\.epsilon_end"):
         load_config(overrides=["exploration.epsilon_end=1.0", "exploration.epsilon_start=0.5"])
-    with pytest.raises(ConfigError, match=r"replay\.insert_slack_env_steps.*rate_limit"):
-        load_config(overrides=["replay.insert_slack_env_steps=100", "replay.rate_limit=false"])
+    with pytest.raises(ConfigError, match=r"replay\.rate_limit is no longer a config key: use "
+                                          r"replay\.pacing"):
+        load_config(overrides=["replay.rate_limit=false"])
 
 
 def test_round_trip_through_dict():

@@ -1,5 +1,5 @@
-"""The learner's core without Zenoh: experience counting, update cadence, targets, broadcasts,
-checkpoints."""
+"""The learner's core without Zenoh: experience counting, the cadence it keeps with the replay
+server's limiters (replayed: bench/cadence.py), targets, broadcasts, checkpoints, seeding."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
+from bench.cadence import simulate
 from hdqn.common.config import load_config
 from hdqn.common.domains import make_domain
 from hdqn.common.transport.messages import ReplayProgress, Sender
 from hdqn.learner.trainer import EpisodeStats, Trainer
-from hdqn.replay_server.rate_limiter import RateLimiter
 from tests.conftest import d1_batch, d2_batch
 
 CPU = torch.device("cpu")
@@ -44,71 +44,65 @@ def test_experience_is_counted_once_per_replay_incarnation():
     assert core.env_steps == 920
 
 
-def test_both_networks_make_updates_per_env_step_from_their_first_batch_without_a_burst():
-    core = trainer("learner.updates_per_env_step=0.05")
-    rng = np.random.default_rng(0)
-    core.observe("0", ReplayProgress(1, 50_000))  # much experience before learning starts
-    steps = 50_000
-    for tick in range(25):
-        steps += 40
-        core.observe("0", ReplayProgress(1, steps))
-        for name in ("controller", "meta"):
-            while core.wants(name):
-                core.train(name, batch_for(name, rng))
-        if tick == 0:
-            assert core.learners["controller"].updates <= 3  # not 2,500 at once
-    updates = {name: learner.updates for name, learner in core.learners.items()}
-    assert updates["controller"] == updates["meta"]
-    assert 0.05 * 24 * 40 <= updates["controller"] <= 0.05 * 25 * 40  # from the first batch
+def replayed(*overrides: str, env_steps: int, actors: float, learner: float):
+    """The real limiters and Trainer over a simulated run (bench/cadence.py)."""
+    config = load_config(None, list(overrides), "test")
+    return simulate(config, env_steps, actor_steps_per_s=actors, learner_updates_per_s=learner,
+                    option_steps=40, dt=0.05)
 
 
-def test_the_meta_controller_may_update_at_a_fraction_of_the_controllers_cadence():
-    core = trainer("run.domain=minigrid", "replay.insert_slack_env_steps=0",
-                   "learner.updates_per_env_step=0.05",
-                   "learner.meta_update_ratio=0.5")
-    rng, steps = np.random.default_rng(0), 0
-    for _ in range(20):
-        steps += 100
-        core.observe("0", ReplayProgress(1, steps))
-        for name in ("controller", "meta"):
-            while core.wants(name):
-                batch = (d2_batch if name == "meta" else d1_batch)(rng, 4, core.domain.shapes)
-                core.train(name, batch)
-    updates = {name: learner.updates for name, learner in core.learners.items()}
-    assert abs(updates["meta"] - updates["controller"] / 2) <= 2
+@pytest.mark.parametrize(("actors", "learner"), [(4_000.0, 40.0), (100.0, 400.0)])
+def test_the_cadence_holds_whichever_side_is_slower(actors, learner):
+    """A learner 50 times slower than the actors, then 20 times faster: both tables are
+    sampled at 8 per env step, the run ends (no deadlock), and only the slow learner holds
+    the actors back."""
+    result = replayed(env_steps=30_000, actors=actors, learner=learner)
+    assert result.finished
+    for table, ratio in result.configured.items():
+        assert ratio == 8.0
+        assert 0.9 * ratio <= result.measured[table] <= 1.05 * ratio, table
+    held = result.held_s / result.seconds
+    assert held > 0.9 if learner < actors else held < 0.01
 
 
-def test_paced_actors_and_a_learner_that_starts_late_both_keep_moving():
-    """Actors held to the learner's pace, a learner that only starts once experience ran far
-    ahead: the limiters alone set the cadence, so neither side waits for the other forever."""
-    core = trainer("run.domain=minigrid", "replay.insert_slack_env_steps=200",
-                   "learner.updates_per_env_step=0.25")
-    shapes = core.domain.shapes
-    limiters = {name: RateLimiter(min_size=100, samples_per_insert=0.25 * 4, error_buffer=8,
-                                  insert_slack=200 if name == "controller" else 0)
-                for name in ("controller", "meta")}
-    rng, steps = np.random.default_rng(0), 0
+def test_throughput_pacing_lets_a_slow_learner_fall_behind_the_ratio():
+    result = replayed("replay.pacing=throughput", env_steps=30_000, actors=4_000.0,
+                      learner=40.0)
+    assert result.finished and result.held_s == 0
+    assert result.measured["d1"] < 0.2 * result.configured["d1"]
 
-    def act(env_steps: int) -> int:
-        for limiter in limiters.values():
-            limiter.on_insert(env_steps, size=steps + env_steps)
-        return steps + env_steps
 
-    while steps < 700:  # the learner is late: experience is 600 steps past ready
-        steps = act(50)
-    for _ in range(300):
-        if not limiters["controller"].inserts_ahead():
-            steps = act(10)
-        core.observe("0", ReplayProgress(1, steps))
-        for name, limiter in limiters.items():
-            for _ in range(4):  # a learner faster than the actor
-                if core.wants(name) and limiter.check(steps, 4) is None:
-                    limiter.on_sample(4)
-                    batch = (d2_batch if name == "meta" else d1_batch)(rng, 4, shapes)
-                    core.train(name, batch)
-    assert steps >= 700 + 2_500  # the actors were let go on again and again
-    for learner in core.learners.values():  # at Algorithm 1's cadence, within the buffer
-        assert abs(learner.updates - 0.25 * (steps - 100)) <= 8 / 4 + 0.25 * 200
+def test_the_meta_controller_may_learn_at_a_fraction_of_the_controllers_cadence():
+    result = replayed("run.domain=minigrid", "learner.meta_update_ratio=0.5",
+                      "learner.batch_size=64", env_steps=40_000, actors=3_000.0, learner=200.0)
+    assert result.configured == {"d1": 16.0, "d2": 8.0}
+    for table, ratio in result.configured.items():
+        assert 0.9 * ratio <= result.measured[table] <= 1.05 * ratio, table
+    assert 1.8 <= result.updates["controller"] / result.updates["meta"] <= 2.2
+
+
+def test_a_controller_pretrained_alone_never_stalls_and_the_meta_starts_without_a_backlog():
+    """Phase 1 trains Q1 alone, so nobody samples D2: it must not hold the actors, and once
+    phase 2 starts Q2 learns at the cadence from then on, not 8 samples for every phase-1 step."""
+    result = replayed("learner.pretrain_controller_only=true", "exploration.phase1_steps=15_000",
+                      env_steps=30_000, actors=4_000.0, learner=40.0)
+    assert result.finished
+    assert result.meta_started_at is not None and 15_000 <= result.meta_started_at <= 15_100
+    assert 0.9 * 8 <= result.measured["d1"] <= 1.05 * 8
+    assert 0.8 * 8 <= result.measured["d2"] <= 1.05 * 8  # since phase 2, the slack within
+    assert result.updates["meta"] * 32 <= 8 * 15_000 + 1_024 + 32
+
+
+def test_the_same_seed_starts_from_the_same_weights_and_another_does_not():
+    def weights(seed: int) -> list[torch.Tensor]:
+        config = load_config(None, [f"run.seed={seed}"], "test")
+        core = Trainer(config, make_domain(config), CPU)
+        return [p.detach().clone() for learner in core.learners.values()
+                for p in learner.online.parameters()]
+
+    first, again, other = weights(5), weights(5), weights(6)
+    assert all(torch.equal(a, b) for a, b in zip(first, again, strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(first, other, strict=True))
 
 
 def test_the_controller_may_pretrain_alone_in_phase_1():
@@ -117,7 +111,6 @@ def test_the_controller_may_pretrain_alone_in_phase_1():
     assert core.wants("controller") and not core.wants("meta")
     core.observe("0", ReplayProgress(1, 1000))
     assert core.wants("meta")
-    assert trainer("exploration.phase1_steps=1000").wants("meta") is False  # no experience
     both = trainer("exploration.phase1_steps=1000")
     both.observe("0", ReplayProgress(1, 500))
     assert both.wants("meta")  # Algorithm 1 as written
@@ -169,7 +162,7 @@ def test_a_resumed_trainer_goes_on_where_the_checkpoint_left_it():
     state = core.checkpoint_state()
     resumed = trainer()
     resumed.resume(state)
-    assert (resumed.env_steps, resumed.version, resumed.origins) == (2_000, 1, core.origins)
+    assert (resumed.env_steps, resumed.version) == (2_000, 1)
     resumed.observe("0", ReplayProgress(4, 2_000))  # the same server: nothing new
     assert resumed.env_steps == 2_000
     assert [learner.updates for learner in resumed.learners.values()] == [1, 1]

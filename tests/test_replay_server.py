@@ -322,7 +322,7 @@ def filled(router, session, tmp_path_factory) -> Iterator[Filled]:
     """A server with a small D1 (it wraps) and D2 (it evicts), fed by three actors."""
     server = start_server(router, tmp_path_factory.mktemp("filled"), session, [
         f"replay.d1_capacity={D1_CAPACITY}", f"replay.d2_capacity={D2_CAPACITY}",
-        "replay.d1_min_size=1", "replay.d2_min_size=1", "replay.rate_limit=false",
+        "replay.d1_min_size=1", "replay.d2_min_size=1", "replay.pacing=off",
         "replay.snapshot_interval_s=0"])
     d1 = plan_d1(server.run, 1, ["a0", "a1", "a2"], 12, D1_CAPACITY)
     d2 = plan_d2(server.run, 2, D2_SENT)
@@ -562,18 +562,29 @@ def test_not_ready_until_min_size_then_the_ratio_holds_and_a_flood_loses_nothing
         wait_until(lambda: server.status(session)["d1"]["inserts_per_s"] > 0, 5,
                    "the insert rate to show")
 
-        # Counted from the insert that made D1 ready, whose size is not known here: at most
-        # one segment (14 steps) of slack.
-        allowed = 2 * (steps - 200) + 64
-        sampled = 0
-        for _ in range(allowed // 32 + 2):
-            [answer] = request_samples(session, server.keys, "d1", [32])
-            assert answer.progress.env_steps == steps
-            if isinstance(answer, NotReady):
-                assert "sampling ahead of experience" in answer.reason
-                break
-            sampled += 32
-        assert allowed - 32 - 2 * 14 < sampled <= allowed
+        def sample_while_allowed(limit: int) -> int:
+            sampled = 0
+            for _ in range(limit):
+                [answer] = request_samples(session, server.keys, "d1", [32])
+                if isinstance(answer, NotReady):
+                    assert "sampling ahead of experience" in answer.reason
+                    return sampled
+                sampled += 32
+            raise AssertionError(f"still sampling after {limit} batches")
+
+        # The count starts at the first request that finds D1 ready: a learner late to the
+        # table gets the error buffer's worth, not a backlog of 2 per step of the flood.
+        assert sample_while_allowed(10) == 64
+        more = plan_d1(server.run, 4, ["b2", "b3"], 40, 20_000)
+        more_steps = sum(segment.n_steps for segment in more.segments)
+        publish(session, server.keys, more.segments, "d1")
+        wait_until(lambda: server.status(session)["d1"]["inserted"] == steps + more_steps, 30,
+                   "every segment of the second flood to be inserted")
+        allowed = 2 * more_steps  # the buffer was spent above
+        assert allowed - 32 < sample_while_allowed(allowed // 32 + 2) <= allowed
+        d1 = server.status(session)["d1"]
+        assert d1["configured_samples_per_env_step"] == 2.0
+        assert 2.0 - 32 / more_steps <= d1["samples_per_env_step"] <= 2.0 + 64 / more_steps
     finally:
         assert server.stop(signal.SIGINT) == 0, server.log.read_text()
 
@@ -582,7 +593,7 @@ def test_not_ready_until_min_size_then_the_ratio_holds_and_a_flood_loses_nothing
 def test_priority_updates_steer_prioritized_sampling(router, session, tmp_path):
     server = start_server(router, tmp_path, session, [
         "replay.sampler=prioritized", "replay.d2_capacity=16", "replay.d2_min_size=1",
-        "replay.rate_limit=false", "replay.snapshot_interval_s=0"])
+        "replay.pacing=off", "replay.snapshot_interval_s=0"])
     try:
         publish(session, server.keys, plan_d2(server.run, 4, 16), "d2")
         wait_until(lambda: server.status(session)["d2"]["size"] == 16, 20, "16 d2 transitions")

@@ -67,20 +67,22 @@ def test_a_segment_that_breaks_the_episode_is_rejected_counted_and_changes_nothi
     assert replay.env_steps == 20 and replay.status()["rejected_total"] == 1
 
 
-def test_d2_allows_the_same_samples_per_env_step_as_d1(tmp_path):
+def test_d2_allows_the_same_samples_per_env_step_as_d1_and_status_measures_it(tmp_path):
     rng = np.random.default_rng(2)
     replay = service(tmp_path, "learner.updates_per_env_step=0.25")  # 2 samples a step
+    counts = {"d1": 0, "d2": 0}
     for option in range(40):
         replay.insert(transitions(rng, 1, steps=np.array([50], np.int32)))
         replay.insert(episode(rng, 50, number=option, size=50)[0])
-    counts = {}
-    for table in ("d1", "d2"):
-        counts[table] = 0
-        while isinstance(replay.sample(SampleRequest(LEARNER, table, 8, 0)), SampleReply):
-            counts[table] += 8
-    # 2000 env steps in each, counted from the insert that made the table ready.
+        for table in ("d1", "d2"):
+            while isinstance(replay.sample(SampleRequest(LEARNER, table, 8, 0)), SampleReply):
+                counts[table] += 8
     assert abs(counts["d1"] - counts["d2"]) <= 2 * 50 + 8
-    assert counts["d2"] >= 2 * 1900
+    status = replay.status()
+    for table in ("d1", "d2"):
+        assert status[table]["configured_samples_per_env_step"] == 2.0
+        assert 1.9 <= status[table]["samples_per_env_step"] <= 2.0 + (64 + 8) / 1_900
+    assert status["pacing"] == "cadence"
 
 
 def test_priority_updates_of_a_uniform_table_are_rejected_and_counted(tmp_path):

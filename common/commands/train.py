@@ -88,6 +88,8 @@ def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, 
     learner = [*hdqn, "learner", *connect, *shared]
     if args.device:
         learner += ["--device", args.device]
+    if not config.learner.torch_threads:
+        learner += ["--set", f"learner.torch_threads={learner_threads(config, args.device)}"]
     commands.append(("learner", "0", learner))
     for index in range(args.actors):
         actor = [*hdqn, "actor", *connect, *shared, "--id", f"actor-{index}"]
@@ -95,6 +97,15 @@ def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, 
             actor += ["--envs", str(args.envs)]
         commands.append(("actor", f"actor-{index}", actor))
     return commands
+
+
+def learner_threads(config: Config, device: str | None) -> int:
+    """The learner's torch threads on one host, unless set: every core when it computes on the
+    CPU and actors are paced, since they wait while it works; otherwise one."""
+    on_cpu = (device or config.learner.device) == "cpu"
+    if on_cpu and config.replay.pacing == "cadence":
+        return len(os.sched_getaffinity(0))
+    return 1
 
 
 class Launcher:
