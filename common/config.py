@@ -70,6 +70,9 @@ class MontezumaConfig:
     goal_radius_px: float = _f(9.0, lo=0.0, hi=200.0, doc="critic: reached within this distance")
     goal_reward: float = _f(1.0)
     death_penalty: float = _f(-1.0, doc="intrinsic reward when a life is lost")
+    step_cost: float = _f(0.0, lo=0.0, hi=1.0, doc="intrinsic reward -step_cost for every step "
+                          "that neither reaches the goal nor loses a life (the paper: 0; the "
+                          "authors' code: -0.1 a step against +50 and -200)")
     include_rope: bool = _f(False, doc="the rope as a seventh goal")
     template_threshold: float = _f(0.8, lo=0.0, hi=1.0,
                                    doc="static entities: least normalised correlation accepted")

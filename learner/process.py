@@ -294,7 +294,8 @@ def run(args: argparse.Namespace) -> int:
         except CheckpointError as error:
             log.error("cannot resume: %s", error)
             return 4
-        log.info("%s learning on %s; goals %s", config.run.agent, device,
+        log.info("%s learning on %s with %d torch threads, pacing %s; goals %s",
+                 config.run.agent, device, torch.get_num_threads(), config.replay.pacing,
                  ", ".join(learner.domain.goal_names))
         try:
             learner.run(args.max_updates)

@@ -45,6 +45,7 @@ from hdqn.replay_server.snapshot import load_snapshot, save_snapshot
 
 SNAPSHOT_NAME = "snapshot.npz"
 RATE_WINDOW_S = 10.0
+PACE_WINDOW_S = 60.0  # the recent samples per env step
 
 
 def snapshot_path(config: Config) -> Path:
@@ -120,14 +121,15 @@ class Table:
 
 
 class _Rates:
-    """Items per second over the last few seconds, from totals sampled on each tick."""
+    """Items per second over the last `window_s` seconds, from totals sampled on each tick."""
 
-    def __init__(self) -> None:
+    def __init__(self, window_s: float = RATE_WINDOW_S) -> None:
+        self.window_s = window_s
         self._history: collections.deque[tuple[float, dict[str, int]]] = collections.deque()
 
     def tick(self, now: float, totals: dict[str, int]) -> None:
         self._history.append((now, totals))
-        while len(self._history) > 2 and now - self._history[1][0] >= RATE_WINDOW_S:
+        while len(self._history) > 2 and now - self._history[1][0] >= self.window_s:
             self._history.popleft()
 
     def per_second(self, name: str) -> float:
@@ -154,6 +156,7 @@ class ReplayService:
         self.actor_steps: collections.OrderedDict[str, int] = collections.OrderedDict()
         self.alive: dict[tuple[str, str], float] = {}
         self.rates = _Rates()
+        self.pace_rates = _Rates(PACE_WINDOW_S)  # D2's env steps come an option at a time
         self.snapshots = 0
         self.last_snapshot_s = 0.0
         self.last_snapshot_at = time.monotonic()
@@ -299,6 +302,7 @@ class ReplayService:
         totals = {f"{name}.{what}": getattr(table, what) for name, table in self.tables.items()
                   for what in ("inserted", "env_steps", "sampled")}
         self.rates.tick(time.monotonic(), totals)
+        self.pace_rates.tick(time.monotonic(), totals)
 
     def status(self, ingest: IngestQueue | None = None) -> dict[str, Any]:
         """Sizes, rates, rejections, the attached actors, and the ingestion queue if given."""
@@ -312,7 +316,7 @@ class ReplayService:
             ready = table.limiter.why_waiting(size, self.config.learner.batch_size)
             limiter = table.limiter.state()
             measured = table.limiter.samples_per_env_step()
-            steps_per_s = self.rates.per_second(f"{name}.env_steps")
+            steps_per_s = self.pace_rates.per_second(f"{name}.env_steps")
             counters[name] = {
                 "size": size, "capacity": table.store.capacity, "nbytes": nbytes,
                 "sampler": table.store.sampler, "inserted": table.inserted,
@@ -325,14 +329,14 @@ class ReplayService:
                 "not_ready": (ready or "")[:self.limits.max_text],
             }
             # The cadence, once the table was first asked for a batch: samples per env step
-            # inserted since, over the whole run and over the last few seconds.
+            # inserted since, over the whole run and over the last minute.
             if limiter["ready_at"] is not None:
                 counters[name]["limiter_ready_at"] = limiter["ready_at"]
             if measured is not None:
                 counters[name]["samples_per_env_step"] = round(measured, 3)
             if steps_per_s > 0:
                 counters[name]["samples_per_env_step_recent"] = round(
-                    self.rates.per_second(f"{name}.sampled") / steps_per_s, 3)
+                    self.pace_rates.per_second(f"{name}.sampled") / steps_per_s, 3)
         with self._counts_lock:
             counters["rejected"] = dict(self.rejected)
             counters["rejected_total"] = sum(self.rejected.values())

@@ -146,7 +146,7 @@ def test_goal_radius_is_configurable(goals: GoalSet) -> None:
 
 
 def test_losing_a_life_is_terminal(goals: GoalSet) -> None:
-    cfg = MontezumaConfig(death_penalty=-2.0)
+    cfg = MontezumaConfig(death_penalty=-2.0, step_cost=0.1)
     steps = _play(cfg, WALK_OFF_THE_LEDGE, goals)
     reward, terminated, truncated, info, verdicts = steps[-1]
     assert len(steps) == len(WALK_OFF_THE_LEDGE), "the life is lost on the last step"
@@ -155,6 +155,9 @@ def test_losing_a_life_is_terminal(goals: GoalSet) -> None:
     assert info["events"] == ("death",) and info["lives"] == 5
     assert all(v == Assessment(-2.0, False, ("death",)) for v in verdicts)
     assert not any(t for _, t, *_ in steps[:-1])
+    # a step cost (the authors' shaping) on every step that neither reaches nor dies
+    assert all(v.intrinsic == -0.1 for *_, verdicts in steps[:-1] for v in verdicts
+               if not v.reached)
 
 
 def test_a_finished_episode_needs_a_reset() -> None:

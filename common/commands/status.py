@@ -51,6 +51,10 @@ def summarise(status: dict[str, dict]) -> dict[str, Any]:
         "param_version": int(learner.get("param_version", 0)),
         "d1_size": int(replay.get("d1", {}).get("size", 0)),
         "d2_size": int(replay.get("d2", {}).get("size", 0)),
+        # Algorithm 1's cadence as kept: D1's samples per inserted env step, and what it asks
+        "d1_pace": replay.get("d1", {}).get("samples_per_env_step"),
+        "d1_ratio": replay.get("d1", {}).get("configured_samples_per_env_step"),
+        "held_s": sum(float(a.get("held_s", 0.0)) for a in actors),
     }
 
 

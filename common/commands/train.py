@@ -183,9 +183,12 @@ def _progress_text(status: dict[str, dict], started: float) -> str:
     from hdqn.common.commands.status import summarise
 
     summary = summarise(status)
+    pace = summary["d1_pace"]
+    pace_text = (f"{pace:.1f}/{summary['d1_ratio']:g} samples per step, actors held "
+                 f"{summary['held_s']:.0f} s | " if pace is not None else "")
     return (f"[{time.monotonic() - started:6.0f}s] env steps {summary['env_steps']:,} | "
             f"updates {summary['updates']:,} (v{summary['param_version']}) | "
-            f"D1 {summary['d1_size']:,} D2 {summary['d2_size']:,} | "
+            f"D1 {summary['d1_size']:,} D2 {summary['d2_size']:,} | {pace_text}"
             f"episodes {summary['episodes']:,} | mean return {summary['mean_return']:.1f} | "
             f"goal success {summary['goal_success']:.0%}")
 

@@ -33,6 +33,7 @@ class InternalCritic:
         self.radius = cfg.goal_radius_px
         self.goal_reward = cfg.goal_reward
         self.death_penalty = cfg.death_penalty
+        self.step_cost = cfg.step_cost
         self._centres = [tuple(map(float, centre)) for centre in goals.centres]
         self._all = np.ones(len(goals), bool)
         self._all.setflags(write=False)
@@ -68,4 +69,4 @@ class InternalCritic:
             return Assessment(self.death_penalty, False, events)
         if self._at(goal, info):
             return Assessment(self.goal_reward, True, (*events, self._reached_events[goal]))
-        return Assessment(0.0, False, events)
+        return Assessment(-self.step_cost, False, events)
