@@ -7,9 +7,11 @@
 #   2. the learner bench: both networks, batch 32 and 256, float32 and bfloat16, on CUDA;
 #   3. `hdqn train` for 5 minutes: 14 actors of 8 environments, the learner on CUDA with the
 #      authors' batch of 256 (8 samples per env step per network, as the paper profile's
-#      32 per 4 steps);
-#   4. its summary: env steps/s, updates/s per network, parameter lag, per-goal success,
-#      extrinsic return (bench/run_summary.py).
+#      32 per 4 steps), paced at that cadence (replay.pacing = cadence, the default: actors
+#      wait whenever the learner or its sample path falls behind);
+#   4. its summary: env steps/s, updates/s per network, per table the samples per inserted
+#      env step measured against the configured 8 and the share of time the actors were held,
+#      parameter lag, per-goal success, extrinsic return (bench/run_summary.py).
 #
 #   bash bench/gpu_box.sh [OUT]
 # HDQN_BOX_SECONDS, HDQN_BOX_ACTORS and HDQN_BOX_ENVS (300, 14, 8) shrink it for a trial on a

@@ -1,5 +1,7 @@
-"""What a run did, from its metrics: env steps/s, updates/s per network, the actors' parameter
-lag, per-goal success and extrinsic return, over the run and over its last `--tail` seconds.
+"""What a run did, from its metrics: env steps/s, updates/s per network, Algorithm 1's cadence
+(per table the samples per inserted env step against the configured ratio, and the share of
+time the actors were held), the actors' parameter lag, per-goal success and extrinsic return,
+over the run and over its last `--tail` seconds.
 
 Run: .venv/bin/python -m bench.run_summary RUN_DIR [--tail 60] [--json OUT.json]
 """
@@ -54,6 +56,16 @@ def summarise(run_dir: str | Path, tail_s: float) -> dict:
                      ("extrinsic_return", "actors/extrinsic_return")):
         value = weighted(scalars.get(tag), since)
         summary[key] = None if value is None else round(value, 3)
+    summary["pace"] = {}
+    for table in ("d1", "d2"):
+        figures = {key: scalars.get(f"pace/{table}_{key}") for key in (
+            "samples_per_env_step", "samples_per_env_step_recent",
+            "configured_samples_per_env_step")}
+        if all(series is not None and len(series) for series in figures.values()):
+            summary["pace"][table] = {key: float(series.value[-1])
+                                      for key, series in figures.items()}
+    held = weighted(scalars.get("pace/actors_held_share"), since)
+    summary["actors_held_share"] = None if held is None else round(held, 3)
     for name in scalars.goal_names():
         chosen, success = scalars.get(CHOSEN + name), scalars.get(SUCCESS + name)
         recent = chosen.wall_time >= since
@@ -81,6 +93,13 @@ def main() -> None:
     print(f"  env steps/s (last {args.tail:.0f} s): {summary.get('env_steps_per_s', 0):,.0f}")
     for name, value in summary.get("updates_per_s", {}).items():
         print(f"  {name} updates/s: {value:,.1f}")
+    for table, pace in summary.get("pace", {}).items():
+        print(f"  {table} samples per inserted env step: {pace['samples_per_env_step']:.2f} "
+              f"(last minute {pace['samples_per_env_step_recent']:.2f}), configured "
+              f"{pace['configured_samples_per_env_step']:g}")
+    held = summary.get("actors_held_share")
+    print(f"  actors held (waiting for the learner), last {args.tail:.0f} s: "
+          f"{'-' if held is None else f'{held:.0%}'}")
     print(f"  actors' parameter lag (versions): {summary.get('param_lag')}")
     print(f"  extrinsic return per episode: {summary.get('extrinsic_return')}")
     for name, goal in summary.get("goals", {}).items():

@@ -191,9 +191,8 @@ class LearnerConfig:
     precision: str = _f("float32", choices=("float32", "bfloat16"),
                         doc="bfloat16: forward passes under autocast (see bench_learner_cuda)")
     channels_last: bool = _f(False, doc="keep convolution weights channels-last")
-    torch_threads: int = _f(0, lo=0, hi=256, doc="0: one, except under hdqn train, which gives "
-                            "a CPU learner every core of the host when actors are paced (they "
-                            "wait while it computes)")
+    torch_threads: int = _f(0, lo=0, hi=256, doc="0: every core of the host for a CPU learner "
+                            "whose actors are paced (they wait while it computes), else one")
 
 
 @dataclass

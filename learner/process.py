@@ -11,6 +11,7 @@ alive and gathers their episode statistics. A second learner on a run is refused
 from __future__ import annotations
 
 import argparse
+import os
 import threading
 import time
 from typing import Any
@@ -270,16 +271,26 @@ class Learner:
             fetcher.join(timeout_s=12.0)
 
 
+def learner_threads(config: Config, device: torch.device) -> int:
+    """`learner.torch_threads`, where 0 means: every core this process may use when it
+    computes on the CPU and actors are paced (they wait while it works), otherwise one."""
+    if config.learner.torch_threads:
+        return config.learner.torch_threads
+    if device.type == "cpu" and config.replay.pacing == "cadence":
+        return len(os.sched_getaffinity(0))
+    return 1
+
+
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args, {"device": "learner.device"})
     settings = zenoh_settings(args, config)
     log = process_logger(ROLE, args.id)
-    prepare_torch(config.learner.torch_threads or 1)
     try:
         device = pick_device(config.learner.device)
     except ValueError as error:
         log.error("%s", error)
         return 2
+    prepare_torch(learner_threads(config, device))
     keys = Keys(config.run.name)
     with stop_on_signals() as stop, open_session(settings) as session:
         rivals = [ident for _, ident in alive_members(session, keys, ROLE)]

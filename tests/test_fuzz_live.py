@@ -79,7 +79,10 @@ KIND_CLASS = {"d1": D1Segment, "d2": D2Transitions, "stats": Stats, "params": Pa
 
 @pytest.fixture(scope="module")
 def fuzz_run(tmp_path_factory) -> Iterator[LiveRun]:
-    with started_run(tmp_path_factory.mktemp("fuzz"), RUN) as run:
+    # Unpaced: the point here is a stream of every kind of message to mutate, soon (at the
+    # test profile's cadence a CPU learner lets through a D2 message a minute or so).
+    with started_run(tmp_path_factory.mktemp("fuzz"), RUN,
+                     overrides=("replay.pacing=throughput",)) as run:
         yield run
 
 

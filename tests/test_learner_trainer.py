@@ -4,6 +4,7 @@ server's limiters (replayed: bench/cadence.py), targets, broadcasts, checkpoints
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from bench.cadence import simulate
 from hdqn.common.config import load_config
 from hdqn.common.domains import make_domain
 from hdqn.common.transport.messages import ReplayProgress, Sender
+from hdqn.learner.process import learner_threads
 from hdqn.learner.trainer import EpisodeStats, Trainer
 from tests.conftest import d1_batch, d2_batch
 
@@ -204,3 +206,11 @@ def test_episode_statistics_are_summarised_per_goal_and_bounded():
     for _ in range(20_000):
         stats.add({"extrinsic_return": 0.0})
     assert stats.summarise(version=0)["actors/episodes"] == 10_000
+
+
+def test_a_paced_cpu_learner_takes_every_core_and_an_unpaced_one_takes_one():
+    cores = len(os.sched_getaffinity(0))
+    assert learner_threads(load_config(), CPU) == cores
+    assert learner_threads(load_config(overrides=["replay.pacing=throughput"]), CPU) == 1
+    assert learner_threads(load_config(), torch.device("cuda")) == 1
+    assert learner_threads(load_config(overrides=["learner.torch_threads=3"]), CPU) == 3

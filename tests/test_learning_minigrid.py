@@ -10,6 +10,8 @@ and Q1 without the done mask still ranks actions well enough while its values ru
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -21,6 +23,7 @@ pytestmark = pytest.mark.slow
 
 ENV_ID = "MiniGrid-DoorKey-5x5-v0"
 STEPS = 40_000  # env steps of training: solved by about 30,000 on every seed tried
+TIME_CAP_S = 420  # about 100 s alone on 2 cores at the cadence; a run this slow is broken
 EPISODES = 100
 BAR = 0.8
 
@@ -50,9 +53,15 @@ def test_hdqn_solves_doorkey_5x5_through_the_real_processes(tmp_path, processes)
     run_dir = tmp_path / "run"
     launcher = processes.start(hdqn_command(
         "train", "--profile", "test", "--domain", "minigrid", "--run", "learns", "--run-dir",
-        str(run_dir), "--port", str(free_port()), "--steps", str(STEPS), "--duration", "150",
-        "--set", f"minigrid.env_id={ENV_ID}"), log_path=tmp_path / "train.log")
-    assert launcher.wait(timeout=200) == 0, (tmp_path / "train.log").read_text()[-3000:]
+        str(run_dir), "--port", str(free_port()), "--steps", str(STEPS), "--duration",
+        str(TIME_CAP_S), "--set", f"minigrid.env_id={ENV_ID}"), log_path=tmp_path / "train.log")
+    assert launcher.wait(timeout=TIME_CAP_S + 60) == 0, (
+        (tmp_path / "train.log").read_text()[-3000:])
+    # Trained to a step count, never to a clock: the cap is a failure, not a shorter training.
+    result = json.loads((run_dir / "train-result.json").read_text())
+    assert result["stopped_by"] == "steps", (
+        f"the time cap of {TIME_CAP_S} s stopped training at {result['env_steps']:,} of "
+        f"{STEPS:,} env steps")
     agent = load_agent(run_dir)
     assert agent.domain.goal_names == ("key", "door", "goal")
     success = greedy_success(agent)

@@ -88,8 +88,6 @@ def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, 
     learner = [*hdqn, "learner", *connect, *shared]
     if args.device:
         learner += ["--device", args.device]
-    if not config.learner.torch_threads:
-        learner += ["--set", f"learner.torch_threads={learner_threads(config, args.device)}"]
     commands.append(("learner", "0", learner))
     for index in range(args.actors):
         actor = [*hdqn, "actor", *connect, *shared, "--id", f"actor-{index}"]
@@ -97,15 +95,6 @@ def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, 
             actor += ["--envs", str(args.envs)]
         commands.append(("actor", f"actor-{index}", actor))
     return commands
-
-
-def learner_threads(config: Config, device: str | None) -> int:
-    """The learner's torch threads on one host, unless set: every core when it computes on the
-    CPU and actors are paced, since they wait while it works; otherwise one."""
-    on_cpu = (device or config.learner.device) == "cpu"
-    if on_cpu and config.replay.pacing == "cadence":
-        return len(os.sched_getaffinity(0))
-    return 1
 
 
 class Launcher:
@@ -116,12 +105,22 @@ class Launcher:
         self.children: list[Child] = []
         self.stop = threading.Event()
         self.stop_reason = ""
+        self.stop_cause = ""
         self.log = process_logger("train", config.run.name)
 
-    def request_stop(self, reason: str) -> None:
+    def request_stop(self, reason: str, cause: str = "") -> None:
+        """Stop the run; `cause` (steps, duration, signal, child, actors) goes into
+        <run_dir>/train-result.json for whoever needs to know why it ended."""
         if not self.stop.is_set():
             self.stop_reason = reason
+            self.stop_cause = cause or "signal"
             self.stop.set()
+
+    def write_result(self, env_steps: int, seconds: float, code: int) -> None:
+        with atomic_write(self.run_dir / "train-result.json") as handle:
+            handle.write(json.dumps({"stopped_by": self.stop_cause, "reason": self.stop_reason,
+                                     "env_steps": env_steps, "seconds": round(seconds, 1),
+                                     "exit_code": code}, indent=1).encode())
 
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -150,9 +149,9 @@ class Launcher:
             self.log.warning("%s exited with code %s; last lines of %s:\n  %s", child.name,
                              code, child.log_path, "\n  ".join(tail))
             if child.role != "actor":
-                self.request_stop(f"{child.name} exited with code {code}")
+                self.request_stop(f"{child.name} exited with code {code}", "child")
         if all(c.process.poll() is not None for c in self.children if c.role == "actor"):
-            self.request_stop("every actor has exited")
+            self.request_stop("every actor has exited", "actors")
 
     def shutdown(self) -> int:
         """SIGTERM by role in STOP_ORDER, each role given its grace period; 0 if all exit 0."""
@@ -236,6 +235,7 @@ def run(args: argparse.Namespace) -> int:
     keys = Keys(config.run.name)
     started = time.monotonic()
     interactive = sys.stderr.isatty()
+    env_steps = 0
     # SIGINT/SIGTERM during the shutdown below must not cut it short: still ours.
     with stop_on_signals(launcher.request_stop):
         try:
@@ -254,9 +254,9 @@ def run(args: argparse.Namespace) -> int:
                     env_steps = sum(int(s.get("env_steps", 0)) for k, s in status.items()
                                     if k.startswith("actor/"))
                     if args.steps is not None and env_steps >= args.steps:
-                        launcher.request_stop(f"reached {env_steps:,} env steps")
+                        launcher.request_stop(f"reached {env_steps:,} env steps", "steps")
                     if args.duration is not None and time.monotonic() - started >= args.duration:
-                        launcher.request_stop(f"ran {args.duration:.0f} s")
+                        launcher.request_stop(f"ran {args.duration:.0f} s", "duration")
                 if interactive:
                     print(file=sys.stderr)
                 final = _progress_text(collect_status(session, keys, timeout_s=1.0), started)
@@ -267,6 +267,7 @@ def run(args: argparse.Namespace) -> int:
             launcher.check_children()
         finally:
             code = launcher.shutdown()
+            launcher.write_result(env_steps, time.monotonic() - started, code)
     print(f"run directory: {launcher.run_dir} (metrics: {launcher.run_dir / 'metrics'}, "
           f"checkpoints: {launcher.run_dir / 'checkpoints'}, logs: {launcher.log_dir}); "
           f"watch with: tensorboard --logdir {launcher.run_dir / 'metrics'}")
