@@ -261,9 +261,14 @@ class Actor:
         """Hold data while a replay server says experience runs ahead of the learner
         (`replay.pacing = cadence`), asking it many times a second."""
         while not self.stop.wait(PACE_EVERY_S):
-            replies = status_replies(self.session, self.keys, "replay", 1.0)
-            self.outbox.hold(any(counters.get(HOLD_INSERTS) is True for (_, ident), counters
-                                 in replies if ident in self.outbox.replays))
+            try:
+                self.outbox.hold(any(
+                    counters.get(HOLD_INSERTS) is True for (_, ident), counters
+                    in status_replies(self.session, self.keys, "replay", 1.0)
+                    if ident in self.outbox.replays))
+            except zenoh.ZError as error:  # the router is away: no server can ask to hold
+                self.log.debug("pace check failed: %s", error)
+                self.outbox.hold(False)
 
     def run(self, max_steps: int | None) -> None:
         if self.config.replay.pacing == "cadence":

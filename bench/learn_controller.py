@@ -158,7 +158,7 @@ def evaluate(checkpoints: list[Path], attempts: int, max_steps: int, seed: int,
     results: dict = {"attempts": attempts, "max_steps": max_steps, "epsilon1": LEARNED_EPSILON,
                      "seed": seed, "random": {}, "checkpoints": []}
     try:
-        with torch.inference_mode():
+        with torch.no_grad():
             for goal, name in enumerate(domain.goal_names):
                 results["random"][name] = attempts_towards(domain, None, goal, attempts,
                                                            max_steps, envs, seed + goal)

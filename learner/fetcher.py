@@ -33,7 +33,8 @@ from hdqn.common.transport.messages import (
     Sender,
 )
 
-NOT_READY_BACKOFF_S = 0.2
+NOT_READY_BACKOFF_S = 0.2  # before a table first answers a batch: it is filling up
+PACED_BACKOFF_S = 0.02  # after: it waits for experience the paced actors are making now
 QUERY_TIMEOUT_S = 10.0
 
 
@@ -81,7 +82,7 @@ class Fetcher:
             self.on_progress(got.sender.id, got.progress)
             if isinstance(got, NotReady) or got.table != self.table:
                 self.not_ready = got.reason if isinstance(got, NotReady) else "wrong table"
-                self.stop.wait(NOT_READY_BACKOFF_S)
+                self.stop.wait(PACED_BACKOFF_S if self.received else NOT_READY_BACKOFF_S)
                 continue
             self.not_ready = ""
             self.received += 1
