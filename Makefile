@@ -18,8 +18,8 @@ $(STAMP): pyproject.toml
 
 run: setup
 	# A short local training (two-core test profile): h-DQN solves MiniGrid's DoorKey-5x5 in
-	# about a minute, then plays it greedily. Montezuma: drop --domain minigrid.
-	$(BIN)/hdqn train --profile test --domain minigrid --run doorkey --steps 50000 --duration 120
+	# under two minutes at the cadence, then plays it greedily. Montezuma: drop --domain minigrid.
+	$(BIN)/hdqn train --profile test --domain minigrid --run doorkey --steps 40000 --duration 300
 	$(BIN)/hdqn eval runs/doorkey --episodes 20 --epsilon 0
 
 test: setup

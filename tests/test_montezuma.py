@@ -372,5 +372,8 @@ def test_entities_command_reports_an_unwritable_path(tmp_path) -> None:
     result = subprocess.run([sys.executable, "-m", "hdqn.common.cli", "entities", "--out",
                              str(blocker / "x.png")], capture_output=True, text=True,
                             timeout=120)
-    assert result.returncode != 0
-    assert "x.png" in result.stderr or "file" in result.stderr
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr, result.stderr
+    [line] = [line for line in result.stderr.splitlines() if line.startswith("hdqn")]
+    assert line == (f"hdqn entities: cannot write {blocker / 'x.png'}: cannot make the folder "
+                    f"{blocker} (File exists)"), line

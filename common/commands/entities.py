@@ -99,10 +99,18 @@ def run(args: argparse.Namespace) -> int:
     if not cfg.montezuma.include_rope:
         print(f"({ROPE} is a goal only with --set montezuma.include_rope=true)")
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(out), image):
-        print(f"hdqn entities: cannot write {out} (a .png path in a writable folder?)",
-              file=sys.stderr)
-        return 1
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        print(f"hdqn entities: cannot write {out}: cannot make the folder {out.parent} "
+              f"({error.strerror})", file=sys.stderr)
+        return 2
+    try:
+        written, why = cv2.imwrite(str(out), image), "an image path (.png) in a writable folder?"
+    except cv2.error as error:  # e.g. a suffix OpenCV has no writer for
+        written, why = False, str(error).strip().splitlines()[-1]
+    if not written:
+        print(f"hdqn entities: cannot write {out}: {why}", file=sys.stderr)
+        return 2
     print(f"wrote {out} ({image.shape[1]}x{image.shape[0]})")
     return 0
