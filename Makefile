@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 run: setup
 	# A short local training (two-core test profile): h-DQN solves MiniGrid's DoorKey-5x5 in
 	# under two minutes at the cadence, then plays it greedily. Montezuma: drop --domain minigrid.
-	$(BIN)/hdqn train --profile test --domain minigrid --run doorkey --steps 40000 --duration 300
+	$(BIN)/hdqn train --profile test --domain minigrid --run doorkey --steps 30000 --duration 300
 	$(BIN)/hdqn eval runs/doorkey --episodes 20 --epsilon 0
 
 test: setup

@@ -22,8 +22,10 @@ from tests.conftest import free_port, hdqn_command
 pytestmark = pytest.mark.slow
 
 ENV_ID = "MiniGrid-DoorKey-5x5-v0"
-STEPS = 40_000  # env steps of training: solved by about 30,000 on every seed tried
-TIME_CAP_S = 420  # about 100 s alone on 2 cores at the cadence; a run this slow is broken
+# Env steps of training. At the cadence (16 samples per env step) three runs of seed 0 reached
+# a mean training return of 0.95 by 17,900-19,400 steps.
+STEPS = 25_000
+TIME_CAP_S = 400  # about 60 s alone on 2 cores; a run this slow is broken
 EPISODES = 100
 BAR = 0.8
 
@@ -49,6 +51,7 @@ def start_values(agent: Agent, layouts: int = 100) -> np.ndarray:
     return np.array(values)
 
 
+@pytest.mark.timeout(TIME_CAP_S + 180)  # the cap is reported as such, not as a pytest timeout
 def test_hdqn_solves_doorkey_5x5_through_the_real_processes(tmp_path, processes):
     run_dir = tmp_path / "run"
     launcher = processes.start(hdqn_command(
