@@ -277,6 +277,26 @@ def test_router_killed_and_restarted_the_run_reconnects(live_run):
         assert live_run.running[(role, ident)].poll() is None, f"{role}/{ident} exited"
 
 
+def test_after_every_fault_the_run_keeps_its_cadence_into_phase_2(live_run):
+    """Paced (the default) through the kills and restarts above: the run crosses from phase 1
+    (2,000 env steps in the test profile) into phase 2 and both tables are sampled near
+    Algorithm 1's 8 per env step, so no fault left the actors and the learner waiting on each
+    other."""
+    live_run.wait_status("phase 2 on the learner and the actor", lambda s: (
+        s.get("learner/0", {}).get("phase") == 2
+        and s.get("actor/actor-0", {}).get("phase") == 2), timeout_s=240)
+    before = live_run.wait_status("the replay server's status", lambda s: "replay/0" in s)
+    status = live_run.wait_status("both networks learning and the actor acting again", lambda s: (
+        learner_updates(s) > learner_updates(before) + 10
+        and s.get("actor/actor-0", {}).get("env_steps", 0)
+        > before.get("actor/actor-0", {}).get("env_steps", 0)), timeout_s=120)
+    replay = status["replay/0"]
+    assert replay["pacing"] == "cadence"
+    for table in ("d1", "d2"):
+        measured = replay[table]["samples_per_env_step"]
+        assert 0.5 * 8 <= measured <= 8 * 1.05, (table, measured)  # restarts cost some slack
+
+
 def test_process_uses_the_zenoh_config_file_it_is_given(live_run, tmp_path):
     config = tmp_path / "zenoh.json5"
     config.write_text(f'{{ mode: "client", connect: {{ endpoints: ["{live_run.endpoint}"] }} }}')
