@@ -431,7 +431,8 @@ def test_a_palette_converts_what_it_learnt_and_refuses_two_colours_for_one_index
     assert np.array_equal(palette.gray[indices], gray)
     members = palette.members((80, 40, 7))
     assert np.flatnonzero(members).tolist() == [14] and members[14] == 255
-    assert not palette.members((0, 0, 0)).any() or palette.members((0, 0, 7))[0] == 255
+    assert not palette.members((0, 0, 0)).any()  # index 0 is (0, 0, 7) here, not black
+    assert palette.members((0, 0, 7))[0] == 255
     with pytest.raises(DetectionError, match="two colours"):
         palette.learn(np.array([[16, 16]], np.uint8), np.array([[1, 2]], np.uint8),
                       np.zeros((1, 2, 3), np.uint8))

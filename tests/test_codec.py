@@ -243,9 +243,11 @@ def test_batch_nbytes_bounds_the_reply(table):
 @given(st.binary(max_size=2048))
 def test_garbage_is_refused_with_a_wire_error_only(payload):
     try:
-        codec.decode(payload, LIMITS)
+        message = codec.decode(payload, LIMITS)
     except WireError as error:
         assert error.reason in codec.REASONS
+    else:  # bytes that happen to decode are a valid message: it survives a round trip
+        assert same(codec.decode(codec.encode(message), LIMITS), message)
 
 
 _VALID = [codec.encode(m) for m in every_kind()]
@@ -285,6 +287,8 @@ def test_well_formed_maps_with_wrong_contents_are_refused(kind, fields):
     except (OverflowError, ValueError):
         return
     try:
-        codec.decode(payload, LIMITS)
+        message = codec.decode(payload, LIMITS)
     except WireError as error:
         assert error.reason in codec.REASONS
+    else:  # a map that decodes must be a valid message, which survives a round trip
+        assert same(codec.decode(codec.encode(message), LIMITS), message)

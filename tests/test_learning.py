@@ -88,7 +88,10 @@ def test_the_loss_falls_on_a_fixed_batch_with_the_default_optimiser(make_learner
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # read-only wire arrays must not upset torch
         losses = [learner.update(batch)["loss"] for _ in range(40)]
-    assert losses[-1] < 0.7 * losses[0] and losses == sorted(losses, reverse=True), losses
+    # It falls, and steadily: RMSprop's first steps may overshoot a little, never for long.
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
+    rises = [later - earlier for earlier, later in zip(losses, losses[1:]) if later > earlier]
+    assert len(rises) <= 4 and all(rise < 0.05 * losses[0] for rise in rises), losses
     assert learner.updates == 40
 
 
