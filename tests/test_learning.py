@@ -4,6 +4,7 @@ that learns a path."""
 
 from __future__ import annotations
 
+import itertools
 import warnings
 
 import numpy as np
@@ -90,7 +91,7 @@ def test_the_loss_falls_on_a_fixed_batch_with_the_default_optimiser(make_learner
         losses = [learner.update(batch)["loss"] for _ in range(40)]
     # It falls, and steadily: RMSprop's first steps may overshoot a little, never for long.
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
-    rises = [later - earlier for earlier, later in zip(losses, losses[1:]) if later > earlier]
+    rises = [later - earlier for earlier, later in itertools.pairwise(losses) if later > earlier]
     assert len(rises) <= 4 and all(rise < 0.05 * losses[0] for rise in rises), losses
     assert learner.updates == 40
 
