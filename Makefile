@@ -25,7 +25,7 @@ run: setup
 test: setup
 	$(BIN)/ruff check .
 	# Two workers: most tests wait on processes and sockets, so two share the two cores well.
-	$(BIN)/python -m pytest -q -n 2
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 test-compose: setup
 	# docker-compose.yml built and run for real (docs/compose.md): as root it installs and

@@ -99,6 +99,18 @@ def one_torch_thread() -> Iterator[None]:
 
 # --- messages of the Montezuma shapes, for codec, storage and learner tests ----------------
 
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    """On a CI machine (CI set) every test runs: a skip, for a missing tool or anything else, is
+    a failure, because .ci/run installs what the tests need first."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and os.environ.get("CI") and not hasattr(report, "wasxfail"):
+        report.outcome = "failed"
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr
+        report.longrepr = f"skipped on a CI machine, which must run every test: {reason}"
+
+
 MONTEZUMA = Shapes(frame=(84, 84), stack=4, n_actions=18, n_goals=6)
 LIMITS = WireLimits(MONTEZUMA)
 ACTOR = Sender("default", "actor", "a0")

@@ -18,6 +18,9 @@ from hdqn.common.model.checkpoint import save_checkpoint
 from hdqn.learner.dqn import make_learners
 from tests.conftest import hdqn_command
 
+# One live run per module, on one xdist worker (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("eval")
+
 SCALE = 3  # the default: Montezuma's 160-pixel screen about 480 pixels wide
 STRIP = 14  # screen pixels of text below the play
 SHORT = ("--set", "montezuma.max_episode_steps=200")

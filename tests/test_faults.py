@@ -29,7 +29,8 @@ from hdqn.common.transport.keys import Keys, host_actor_prefix
 from hdqn.common.transport.session import ZenohSettings, collect_status, open_session
 from tests.conftest import Processes, free_port, hdqn_command, wait_until
 
-pytestmark = pytest.mark.slow
+# One live run per module, on one xdist worker (make test runs --dist loadgroup).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("faults")]
 
 RUN = "faults"
 CHECKPOINT_EVERY_S = 5  # so that a SIGKILLed learner has a recent checkpoint to resume from

@@ -61,7 +61,8 @@ from hdqn.common.transport.session import (
 from tests.conftest import LIMITS, wait_until
 from tests.test_faults import LiveRun, learner_updates, started_run
 
-pytestmark = pytest.mark.slow
+# One live run per module, on one xdist worker (make test runs --dist loadgroup).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("fuzz-live")]
 
 RUN = "fuzzed"
 KEYS = Keys(RUN)

@@ -47,6 +47,9 @@ from hdqn.common.transport.session import (
 )
 from tests.conftest import LIMITS, free_port, wait_until
 
+# One live run per module, on one xdist worker (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("replay-server")
+
 HDQN = str(Path(sys.executable).with_name("hdqn"))
 FRAME = (84, 84)
 START_TIMEOUT_S = 30.0

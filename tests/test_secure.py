@@ -46,6 +46,9 @@ from hdqn.common.transport.session import (
 from tests.conftest import Processes, free_port, hdqn_command, wait_until
 from tests.test_faults import launcher_commands
 
+# One live run per module, on one xdist worker (make test runs --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("secure")
+
 RUN = "guarded"
 KEYS = Keys(RUN)
 GRACE_S = 0.5  # after the genuine message arrived, for a forgery sent before it
