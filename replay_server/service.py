@@ -118,6 +118,7 @@ class Table:
     inserted: int = 0  # items inserted by this process
     env_steps: int = 0  # the env steps they hold (a D2 item: its option's)
     sampled: int = 0  # items sampled by this process
+    priorities_updated: int = 0  # items whose priority a learner sent
 
 
 class _Rates:
@@ -240,6 +241,7 @@ class ReplayService:
             try:
                 with table.lock:
                     table.store.update_priorities(message.indices, message.priorities)
+                    table.priorities_updated += len(message.indices)
             except ValueError as error:
                 self.reject("priorities", "inconsistent", str(error), message.sender.id)
             return
@@ -320,7 +322,7 @@ class ReplayService:
             counters[name] = {
                 "size": size, "capacity": table.store.capacity, "nbytes": nbytes,
                 "sampler": table.store.sampler, "inserted": table.inserted,
-                "sampled": table.sampled,
+                "sampled": table.sampled, "priorities_updated": table.priorities_updated,
                 "inserts_per_s": round(self.rates.per_second(f"{name}.inserted"), 1),
                 "samples_per_s": round(self.rates.per_second(f"{name}.sampled"), 1),
                 "limiter_env_steps": limiter["inserts"], "limiter_samples": limiter["samples"],

@@ -4,6 +4,7 @@ that learns a path."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import warnings
 
@@ -327,3 +328,25 @@ def test_importance_weights_scale_each_items_loss_and_td_errors_come_back():
     assert td_loss(q, y, 1.0).item() == pytest.approx(per_item.mean().item())
     figures = _meta().update(_d2(4))
     assert figures["td_errors"].shape == (4,) and (figures["td_errors"] >= 0).all()
+
+
+@pytest.mark.parametrize("make_learner, make_batch", [(_controller, _d1), (_meta, _d2),
+                                                      (_flat, _d1)],
+                         ids=["controller", "meta", "flat"])
+def test_importance_weights_reach_the_loss(make_learner, make_batch):
+    """Prioritized replay's weights scale each item's share of the loss: doubled, the loss
+    doubles; zero, nothing moves. A learner that ignored them would pass unit-weight tests."""
+    batch = make_batch(8)
+
+    def with_weights(weights: np.ndarray):
+        return dataclasses.replace(batch, weights=weights.astype(np.float32))
+
+    unit = make_learner().update(with_weights(np.ones(8)))["loss"]
+    doubled = make_learner().update(with_weights(np.full(8, 2.0)))["loss"]
+    assert doubled == pytest.approx(2 * unit, rel=1e-5)
+    learner = make_learner()
+    before = _params(learner.online)
+    learner.update(with_weights(np.zeros(8)))
+    assert _same(before, _params(learner.online))
+    learner.update(with_weights(np.ones(8)))
+    assert not _same(before, _params(learner.online))

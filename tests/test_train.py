@@ -81,3 +81,27 @@ def test_local_training_run_end_to_end(tmp_path, processes):
                              timeout=120)
     assert plotted.returncode == 0, plotted.stderr
     assert len(list((run_dir / "plots").glob("*.png"))) == 4
+
+
+def test_prioritized_replay_goes_through_the_learner_and_back(tmp_path, processes):
+    """Under replay.sampler=prioritized the learner sends each batch's |TD errors| back and the
+    replay server applies them to both tables."""
+    port, run = free_port(), "prioritized"
+    launcher = processes.start(hdqn_command(
+        "train", "--profile", "test", "--domain", "minigrid", "--run", run, "--run-dir",
+        str(tmp_path / "run"), "--port", str(port), "--duration", "300",
+        "--set", "replay.sampler=prioritized"), log_path=tmp_path / "train.log")
+    settings = ZenohSettings(run=run, connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=60)
+    with open_session(settings) as session:
+        def updated() -> dict | None:
+            replay = collect_status(session, Keys(run), "replay", timeout_s=1.0).get(
+                "replay/0", {})
+            tables = [replay.get(table, {}) for table in ("d1", "d2")]
+            done = all(t.get("sampler") == "prioritized" and t.get("priorities_updated", 0)
+                       >= 10 * t.get("configured_samples_per_env_step", 1) for t in tables)
+            return replay if done else None
+
+        replay = wait_until(updated, 150, "priorities sent back for both tables", every_s=1.0)
+    assert replay["rejected_total"] == 0, replay["rejected"]
+    launcher.send_signal(signal.SIGINT)
+    assert launcher.wait(timeout=180) == 0
