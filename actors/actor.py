@@ -59,6 +59,11 @@ LIVE_CHECK_GAP_S = 1.0  # at most one check a second, however many broadcasts lo
 QUERY_TIMEOUT_S = 2.0
 
 
+class ActorMismatch(Exception):
+    """The run's learner trains networks this actor cannot load: another profile, domain,
+    agent or frame stack. Acting on would only fill the replay server's rejection counts."""
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_config_arguments(parser)
     add_zenoh_arguments(parser, ROLE)
@@ -160,7 +165,7 @@ class Actor:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline and not self.stop.is_set():
             self._ask_latest()
-            if self.apply_params():
+            if self.apply_params(strict=True):
                 return
             self.stop.wait(0.5)
         self.log.info("no learner answered in %.0f s; acting with initial networks (v0) until "
@@ -200,7 +205,11 @@ class Actor:
                 self.log.debug("live learner check failed: %s", error)
             self._closing.wait(LIVE_CHECK_GAP_S)
 
-    def apply_params(self) -> bool:
+    def apply_params(self, strict: bool = False) -> bool:
+        """Load the parameters the follower offers, if any. `strict` (the learner's answer at
+        start): parameters that do not fit raise ActorMismatch; later broadcasts that do not
+        fit (anyone may put on `params` in a run without access control) are counted and
+        passed over."""
         message = self.follower.take()
         if message is None:
             return False
@@ -208,6 +217,11 @@ class Actor:
             unpack_networks(message.arrays, self.networks)
         except ValueError as error:
             self.params_rejected += 1
+            if strict:
+                raise ActorMismatch(
+                    f"the learner's parameters v{message.version} do not fit this actor "
+                    f"({error}); start it with the run's --profile, --domain, --agent and "
+                    f"--set options") from None
             self.log.warning("parameters v%d do not fit this actor: %s", message.version, error)
             return False
         previous = self.follower.version
@@ -331,6 +345,9 @@ def run(args: argparse.Namespace) -> int:
                  else "in this process", ", ".join(actor.domain.goal_names))
         try:
             actor.run(args.max_steps)
+        except ActorMismatch as error:
+            log.error("%s", error)
+            return 2
         finally:
             actor.close()
             token.undeclare()

@@ -157,6 +157,20 @@ def test_actor_attached_from_another_shell_gets_latest_parameters_and_feeds_d1(l
     live_run.wait_log("replay", "0", rf"left: actor/{ident}")
 
 
+def test_an_actor_that_does_not_fit_the_run_exits_2_instead_of_acting(live_run):
+    """Another frame stack (or profile, domain, agent): the learner's parameters do not load,
+    and the actor says so and exits, rather than act with its own weights while the replay
+    server rejects all it sends."""
+    before = live_run.wait_status("the replay server's status", lambda s: "replay/0" in s)
+    actor = live_run.start("actor", "misfit", hdqn_command(
+        "actor", "--connect", live_run.endpoint, "--run", RUN, "--profile", "test",
+        "--id", "misfit", "--set", "montezuma.frame_stack=2"))
+    assert actor.wait(timeout=60) == 2
+    after = live_run.wait_status("the replay server's status", lambda s: "replay/0" in s)
+    # it sent nothing for the replay server to reject
+    assert after["replay/0"]["rejected_total"] == before["replay/0"]["rejected_total"]
+
+
 def test_actor_killed_costs_only_its_log_line(live_run):
     live_run.start("actor", "actor-1")
     live_run.wait_status("actor-1's steps in D1", lambda s: (
