@@ -154,7 +154,8 @@ class ReplayConfig:
 class LearnerConfig:
     controller_lr: float = _f(2.5e-4, lo=0.0, hi=1.0)
     meta_lr: float = _f(2.5e-4, lo=0.0, hi=1.0)
-    gamma: float = _f(0.99, lo=0.0, hi=1.0, doc="the meta-controller's and flat DQN's")
+    meta_gamma: float = _f(0.99, lo=0.0, hi=1.0, doc="the meta-controller's discount (and flat "
+                           "DQN's: both learn the extrinsic reward)")
     controller_gamma: float = _f(0.99, lo=0.0, hi=1.0, doc="the controller's: in a small "
                                  "deterministic world 0.99 makes a step's worth a 1% "
                                  "difference between actions")
@@ -297,9 +298,13 @@ DOMAIN_PROFILES: dict[tuple[str, str], dict[str, Any]] = {
 
 
 # Keys that were renamed or folded into others: naming one is an error that says what to use.
-RENAMED: dict[str, str] = {
-    "replay.rate_limit": "replay.pacing (off: MinSize only; throughput: sampling capped at the "
-                         "ratio; cadence, the default: both sides held to it)",
+# A run's saved config (a checkpoint's) is read with the new name where there is one.
+RENAMED: dict[str, tuple[str | None, str]] = {
+    "replay.rate_limit": (None, "replay.pacing (off: MinSize only; throughput: sampling capped "
+                                "at the ratio; cadence, the default: both sides held to it)"),
+    "learner.gamma": ("learner.meta_gamma", "learner.meta_gamma (the meta-controller's and "
+                                            "flat DQN's discount; the controller's is "
+                                            "learner.controller_gamma)"),
 }
 
 
@@ -371,7 +376,7 @@ def _annotation(section: Any, name: str) -> Any:
 def set_value(config: Config, key: str, value: Any, *, from_text: bool = False) -> None:
     """Set `section.name` on config, validating type, bounds and choices."""
     if key in RENAMED:
-        raise ConfigError(f"{key} is no longer a config key: use {RENAMED[key]}")
+        raise ConfigError(f"{key} is no longer a config key: use {RENAMED[key][1]}")
     section_name, _, name = key.partition(".")
     sections = _field_map(config)
     if not name or section_name not in sections:
@@ -484,9 +489,14 @@ def to_dict(config: Config) -> dict[str, dict[str, Any]]:
 
 
 def from_dict(table: Mapping[str, Any]) -> Config:
-    """Inverse of `to_dict`, validated like a TOML file."""
+    """Inverse of `to_dict`, validated like a TOML file; a key saved under an old name (an
+    older checkpoint's) is read under its new one, or dropped where none took its place."""
     config = Config()
     for key, value in _flatten(table):
+        if key in RENAMED:
+            key = RENAMED[key][0]
+            if key is None:
+                continue
         set_value(config, key, value)
     check_consistency(config)
     return config

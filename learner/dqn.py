@@ -133,7 +133,7 @@ class DQNLearner(abc.ABC):
         self.target = copy.deepcopy(self.online).requires_grad_(False)
         self.optimizer_name = config.optimizer
         self.optimizer = make_optimizer(self.online.parameters(), config, lr)
-        self.gamma = config.gamma
+        self.gamma = config.meta_gamma
         self.double_dqn = config.double_dqn
         self.huber_delta = config.huber_delta
         self.grad_clip = config.grad_clip

@@ -12,7 +12,7 @@ def test_defaults_are_the_papers_values():
     cfg = Config()
     assert cfg.replay.d1_capacity == 1_000_000 and cfg.replay.d2_capacity == 50_000
     assert cfg.learner.controller_lr == cfg.learner.meta_lr == 2.5e-4
-    assert cfg.learner.gamma == 0.99 and cfg.learner.batch_size == 32
+    assert cfg.learner.meta_gamma == 0.99 and cfg.learner.batch_size == 32
     assert cfg.montezuma.frameskip == 4 and cfg.montezuma.goal_radius_px == 9.0
     assert cfg.exploration.epsilon_start == 1.0 and cfg.exploration.epsilon_end == 0.1
     assert cfg.learner.target_update == "soft" and cfg.learner.target_tau == 0.001
@@ -40,7 +40,8 @@ def test_profile_applies_before_overrides():
     ("nosuch.x=1", ["nosuch.x", "unknown", "learner"]),
     ("learner.batch_size=abc", ["learner.batch_size", "an integer"]),
     ("learner.batch_size=2.5", ["learner.batch_size", "an integer"]),
-    ("learner.gamma=1.5", ["learner.gamma", "[0.0, 1.0]"]),
+    ("learner.meta_gamma=1.5", ["learner.meta_gamma", "[0.0, 1.0]"]),
+    ("learner.gamma=0.9", ["learner.gamma is no longer a config key", "learner.meta_gamma"]),
     ("learner.optimizer=sgd", ["learner.optimizer", "rmsprop", "adam"]),
     ("learner.double_dqn=maybe", ["learner.double_dqn", "boolean"]),
     ("learner.gamma", ["SECTION.NAME=VALUE"]),
@@ -80,6 +81,10 @@ def test_cross_field_rules():
 def test_round_trip_through_dict():
     cfg = load_config(profile="test", overrides=["learner.double_dqn=true"])
     assert from_dict(to_dict(cfg)) == cfg
+    old = to_dict(cfg)  # an older checkpoint's config, under the keys it had then
+    old["learner"]["gamma"] = old["learner"].pop("meta_gamma")
+    old["replay"]["rate_limit"] = True
+    assert from_dict(old) == cfg
 
 
 def test_cli_reports_config_errors_without_traceback():

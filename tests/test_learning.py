@@ -99,7 +99,7 @@ def test_the_loss_falls_on_a_fixed_batch_with_the_default_optimiser(make_learner
 
 def test_the_controller_target_is_intrinsic_plus_gamma_max_q_target_unless_done():
     # The controller discounts by its own gamma; the meta-controller's must not leak in.
-    learner = _controller(LearnerConfig(gamma=0.5, controller_gamma=0.9))
+    learner = _controller(LearnerConfig(meta_gamma=0.5, controller_gamma=0.9))
     batch = _d1(8)
     with torch.no_grad():
         next_q = learner.target(torch.from_numpy(stacks(batch.frames, batch.next_state)),
@@ -113,7 +113,7 @@ def test_the_controller_target_is_intrinsic_plus_gamma_max_q_target_unless_done(
 @pytest.mark.parametrize("by_steps", [False, True])
 def test_the_meta_target_scales_f_discounts_by_gamma_or_gamma_to_n_and_maxes_over_allowed_goals(
         by_steps):
-    learner = _meta(LearnerConfig(gamma=0.9, meta_discount_by_steps=by_steps))
+    learner = _meta(LearnerConfig(meta_gamma=0.9, meta_discount_by_steps=by_steps))
     batch = _d2(8)
     with torch.no_grad():
         next_q = learner.target(torch.from_numpy(stacks(batch.frames, batch.end_state)))
@@ -130,7 +130,7 @@ def test_the_meta_target_scales_f_discounts_by_gamma_or_gamma_to_n_and_maxes_ove
 
 
 def test_flat_dqn_learns_the_scaled_extrinsic_reward_until_the_episode_ends():
-    learner = _flat(LearnerConfig(gamma=0.9))
+    learner = _flat(LearnerConfig(meta_gamma=0.9))
     batch = _d1(8)
     with torch.no_grad():
         next_q = learner.target(torch.from_numpy(stacks(batch.frames, batch.next_state)))
