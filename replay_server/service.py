@@ -154,11 +154,15 @@ class ReplayService:
         self.started = time.monotonic()
         self._counts_lock = threading.Lock()
         self.rejected: collections.Counter[str] = collections.Counter()
-        self.actor_steps: collections.OrderedDict[str, int] = collections.OrderedDict()
+        # D1 steps stored per actor, carried over restarts by the snapshot (bounded)
+        self.actor_steps: collections.OrderedDict[str, int] = collections.OrderedDict(
+            (str(k), int(v)) for k, v in list(self._saved_actor_steps.items())[
+                -self.config.replay.max_actors:])
         self.alive: dict[tuple[str, str], float] = {}
         self.rates = _Rates()
         self.pace_rates = _Rates(PACE_WINDOW_S)  # D2's env steps come an option at a time
         self.snapshots = 0
+        self.snapshot_sizes = {"d1": 0, "d2": 0}  # what the last snapshot written holds
         self.last_snapshot_s = 0.0
         self.last_snapshot_at = time.monotonic()
 
@@ -174,9 +178,16 @@ class ReplayService:
     def _restore_or_create(self) -> dict[str, Table]:
         replay = self.config.replay
         counts: dict[str, dict[str, Any]] = {}
+        self.restored = {"d1": 0, "d2": 0}  # what this incarnation started from
+        self._saved_actor_steps: dict[str, int] = {}
         try:
             stores, extra = load_snapshot(self.snapshot_path)
+            self.restored = {name: len(store) for name, store in stores.items()}
             counts = extra.get("limiters", {})
+            saved = extra.get("actor_steps", {})
+            if isinstance(saved, dict):
+                self._saved_actor_steps = {k: v for k, v in saved.items()
+                                           if isinstance(v, int) and v >= 0}
             self.log.info("restored %s: d1 %d transitions, d2 %d", self.snapshot_path,
                           len(stores["d1"]), len(stores["d2"]))
             for name, capacity in (("d1", replay.d1_capacity), ("d2", replay.d2_capacity)):
@@ -206,11 +217,15 @@ class ReplayService:
         """Write both tables atomically; inserts and samples wait while it is written."""
         started = time.monotonic()
         with self._all_locked():
-            extra = {"limiters": {name: t.limiter.state() for name, t in self.tables.items()}}
+            with self._counts_lock:
+                actor_steps = dict(self.actor_steps)
+            extra = {"limiters": {name: t.limiter.state() for name, t in self.tables.items()},
+                     "actor_steps": actor_steps}
             save_snapshot(self.snapshot_path, {n: t.store for n, t in self.tables.items()},
                           extra)
             sizes = {name: len(t.store) for name, t in self.tables.items()}
         self.snapshots += 1
+        self.snapshot_sizes = sizes
         self.last_snapshot_at = time.monotonic()
         self.last_snapshot_s = self.last_snapshot_at - started
         self.log.info("snapshot %s: d1 %d, d2 %d in %.2f s", self.snapshot_path, sizes["d1"],
@@ -350,8 +365,9 @@ class ReplayService:
             counters["ingest"] = {"queued": len(ingest), "queued_bytes": ingest.nbytes,
                                   "max_items": ingest.max_items, "max_bytes": ingest.max_bytes,
                                   "waits": ingest.waits, "wait_s": round(ingest.wait_s, 3)}
+        counters["restored"] = dict(self.restored)
         counters["snapshot"] = {"path": str(self.snapshot_path)[-self.limits.max_text:],
-                                "count": self.snapshots,
+                                "count": self.snapshots, **self.snapshot_sizes,
                                 "seconds": round(self.last_snapshot_s, 3),
                                 "age_s": round(time.monotonic() - self.last_snapshot_at, 1)}
         return counters

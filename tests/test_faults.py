@@ -237,31 +237,63 @@ def test_learner_stopped_resumes_from_the_saved_update_count_and_version(live_ru
         and s["learner/0"]["meta_updates"] >= saved["meta_updates"]))
 
 
+def replay_counters(status: dict) -> dict:
+    return status.get("replay/0", {})
+
+
 def test_replay_server_restarted_restores_its_snapshot_while_actors_hold_data(live_run):
-    before = live_run.wait_status("D1 filling", lambda s: d1(s).get("size", 0) >= D1_MIN_SIZE)
+    live_run.wait_status("D1 filling", lambda s: d1(s).get("size", 0) >= D1_MIN_SIZE)
     assert live_run.stop("replay", "0", signal.SIGTERM, timeout_s=120) == 0
-    snapshot = re.findall(r"snapshot \S+: d1 (\d+), d2 (\d+)", live_run.log("replay", "0"))[-1]
-    live_run.wait_log("actor", "actor-0", r"replay server 0 left; holding data")
+    live_run.wait_status("actor-0 holding data for the absent replay server", lambda s: (
+        s.get("actor/actor-0", {}).get("held", 0) > 0))
 
     # The actor holds what it makes, up to its bound, and then stops acting.
     held = live_run.wait_status("actor-0's outbox full", lambda s: (
         s.get("actor/actor-0", {}).get("held", 0) >= OUTBOX_LIMIT), timeout_s=60)
     steps = held["actor/actor-0"]["env_steps"]
-    time.sleep(2.0)
+    # Paused: two status answers a second apart show no step beyond its next message.
+    live_run.wait_status("actor-0 waiting a while", lambda s: (
+        s["actor/actor-0"]["no_replay_s"] >= held["actor/actor-0"]["no_replay_s"] + 1.0))
     paused = live_run.status()["actor/actor-0"]
     assert paused["held"] == OUTBOX_LIMIT
-    assert paused["env_steps"] - steps <= SEGMENT_STEPS  # no further than its next message
+    assert paused["env_steps"] - steps <= SEGMENT_STEPS
 
     live_run.start("replay", "0")
-    live_run.wait_log("replay", "0", rf"restored \S+: d1 {snapshot[0]} transitions, "
-                      rf"d2 {snapshot[1]}\b", timeout_s=60)
     status = live_run.wait_status("held data delivered and new data arriving", lambda s: (
         s.get("actor/actor-0", {}).get("held", -1) == 0
         and d1(s).get("inserted", 0) > 0
         and s["actor/actor-0"]["env_steps"] > paused["env_steps"]), timeout_s=60)
-    # The rate limiter goes on from the snapshot's counts (a full D1 stays about full).
-    assert d1(status)["limiter_env_steps"] >= d1(before)["limiter_env_steps"] \
-        + d1(status)["inserted"]
+    replay = replay_counters(status)
+    # Nothing held was lost or refused: D1 is the snapshot written on SIGTERM plus what came
+    # since.
+    assert replay["restored"]["d1"] > 0 and replay["rejected_total"] == 0, replay["rejected"]
+    capacity = TEST_PROFILE.replay.d1_capacity
+    assert d1(status)["size"] == min(capacity, replay["restored"]["d1"] + d1(status)["inserted"])
+    # Per actor, the server's count (carried by the snapshot) is what the actor sent, but for
+    # what is in flight: a held segment dropped or refused would show here.
+    sent, stored = status["actor/actor-0"]["d1_steps_sent"], replay["actors"]["actor-0"]
+    assert 0 <= sent - stored <= 3 * SEGMENT_STEPS, (sent, stored)
+    updates = learner_updates(status)
+    live_run.wait_status("the learner sampling the restarted server", lambda s: (
+        learner_updates(s) > updates + 5), timeout_s=60)
+
+
+def test_replay_server_killed_restores_its_last_periodic_snapshot(live_run):
+    """kill -9 leaves no snapshot on the way out: the restart restores the last periodic one
+    (replay.snapshot_interval_s), and what arrived after it is the documented loss."""
+    first = live_run.wait_status("the replay server's status", lambda s: "replay/0" in s)
+    count = replay_counters(first)["snapshot"]["count"]
+    written = live_run.wait_status("a periodic snapshot", lambda s: (
+        replay_counters(s).get("snapshot", {}).get("count", 0) > count),
+        timeout_s=TEST_PROFILE.replay.snapshot_interval_s + 30)
+    snapshot = replay_counters(written)["snapshot"]
+    assert live_run.stop("replay", "0", signal.SIGKILL) == -signal.SIGKILL
+    live_run.start("replay", "0")
+    status = live_run.wait_status("the killed server back, with data arriving", lambda s: (
+        d1(s).get("inserted", 0) > 0 and "restored" in replay_counters(s)), timeout_s=90)
+    replay = replay_counters(status)
+    assert replay["restored"] == {"d1": snapshot["d1"], "d2": snapshot["d2"]}
+    assert replay["rejected_total"] == 0, replay["rejected"]
     updates = learner_updates(status)
     live_run.wait_status("the learner sampling the restarted server", lambda s: (
         learner_updates(s) > updates + 5), timeout_s=60)
