@@ -42,6 +42,7 @@ from hdqn.common.transport.messages import HOLD_INSERTS, Params, Sender, Stats
 from hdqn.common.transport.session import (
     AliveWatcher,
     StatusResponder,
+    ZenohSetupError,
     add_zenoh_arguments,
     declare_data_publisher,
     declare_liveliness,
@@ -335,22 +336,26 @@ def run(args: argparse.Namespace) -> int:
     prepare_torch(config.actor.torch_threads)
     log = process_logger(ROLE, ident)
     keys = Keys(config.run.name)
-    with stop_on_signals() as stop, open_session(settings) as session:
-        token = declare_liveliness(session, keys, ROLE, ident)
-        actor = Actor(config, ident, session, keys, stop)
-        envs = actor.loop.envs
-        log.info("joined run %s (%s on %s) with %d env(s) %s, goals %s", config.run.name,
-                 config.run.agent, actor.domain.name, config.actor.envs,
-                 f"in worker processes {envs.pids}" if isinstance(envs, EnvPool)
-                 else "in this process", ", ".join(actor.domain.goal_names))
-        try:
-            actor.run(args.max_steps)
-        except ActorMismatch as error:
-            log.error("%s", error)
-            return 2
-        finally:
-            actor.close()
-            token.undeclare()
-        log.info("stopping after %d env steps, %d episodes", actor.loop.total_steps,
-                 actor.writer.episodes)
-    return 0
+    try:
+        with stop_on_signals() as stop, open_session(settings) as session:
+            token = declare_liveliness(session, keys, ROLE, ident)
+            actor = Actor(config, ident, session, keys, stop)
+            envs = actor.loop.envs
+            log.info("joined run %s (%s on %s) with %d env(s) %s, goals %s", config.run.name,
+                     config.run.agent, actor.domain.name, config.actor.envs,
+                     f"in worker processes {envs.pids}" if isinstance(envs, EnvPool)
+                     else "in this process", ", ".join(actor.domain.goal_names))
+            try:
+                actor.run(args.max_steps)
+            except ActorMismatch as error:
+                log.error("%s", error)
+                return 2
+            finally:
+                actor.close()
+                token.undeclare()
+            log.info("stopping after %d env steps, %d episodes", actor.loop.total_steps,
+                     actor.writer.episodes)
+        return 0
+    except ZenohSetupError as error:  # e.g. an unreachable router: one line, no traceback
+        log.error("%s", error)
+        return 1

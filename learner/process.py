@@ -37,6 +37,7 @@ from hdqn.common.transport.messages import PriorityUpdate, ReplayProgress, Sende
 from hdqn.common.transport.session import (
     AliveWatcher,
     StatusResponder,
+    ZenohSetupError,
     add_zenoh_arguments,
     alive_members,
     collect_status,
@@ -292,25 +293,29 @@ def run(args: argparse.Namespace) -> int:
         return 2
     prepare_torch(learner_threads(config, device))
     keys = Keys(config.run.name)
-    with stop_on_signals() as stop, open_session(settings) as session:
-        rivals = [ident for _, ident in alive_members(session, keys, ROLE)]
-        if rivals:
-            log.error("run %s already has a learner (%s); refusing to start a second one "
-                      "that would fight it over the parameters", config.run.name,
-                      ", ".join(rivals))
-            return 3
-        token = declare_liveliness(session, keys, ROLE, args.id)
-        try:
-            learner = Learner(config, args.id, session, keys, stop, device)
-        except CheckpointError as error:
-            log.error("cannot resume: %s", error)
-            return 4
-        log.info("%s learning on %s with %d torch threads, pacing %s; goals %s",
-                 config.run.agent, device, torch.get_num_threads(), config.replay.pacing,
-                 ", ".join(learner.domain.goal_names))
-        try:
-            learner.run(args.max_updates)
-        finally:
-            learner.close()
-            token.undeclare()
-    return 0
+    try:
+        with stop_on_signals() as stop, open_session(settings) as session:
+            rivals = [ident for _, ident in alive_members(session, keys, ROLE)]
+            if rivals:
+                log.error("run %s already has a learner (%s); refusing to start a second one "
+                          "that would fight it over the parameters", config.run.name,
+                          ", ".join(rivals))
+                return 3
+            token = declare_liveliness(session, keys, ROLE, args.id)
+            try:
+                learner = Learner(config, args.id, session, keys, stop, device)
+            except CheckpointError as error:
+                log.error("cannot resume: %s", error)
+                return 4
+            log.info("%s learning on %s with %d torch threads, pacing %s; goals %s",
+                     config.run.agent, device, torch.get_num_threads(), config.replay.pacing,
+                     ", ".join(learner.domain.goal_names))
+            try:
+                learner.run(args.max_updates)
+            finally:
+                learner.close()
+                token.undeclare()
+        return 0
+    except ZenohSetupError as error:  # e.g. an unreachable router: one line, no traceback
+        log.error("%s", error)
+        return 1
