@@ -29,6 +29,7 @@ from hdqn.actors.experience import ExperienceWriter
 from hdqn.actors.follower import ParameterFollower
 from hdqn.actors.outbox import OUTBOX_LIMIT, Outbox
 from hdqn.actors.policy import make_loop, make_networks
+from hdqn.common.agents import agent_named
 from hdqn.common.algo.loop import EpisodeSummary
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config
@@ -90,8 +91,8 @@ class Actor:
         self.limits = codec.WireLimits.of_run(self.domain.shapes, config.zenoh.max_message_mib)
         seed = config.run.seed * 10_000 + zlib.crc32(ident.encode()) % 10_000
         torch.manual_seed(seed)  # its first steps, before the learner's parameters arrive
-        self.networks = make_networks(config.run.agent, self.domain,
-                                      pick_device(config.actor.device))
+        self.agent = agent_named(config.run.agent)
+        self.networks = make_networks(self.agent, self.domain, pick_device(config.actor.device))
         self.follower = ParameterFollower()
         self.epsilon = 1.0
         self.phase = 1
@@ -102,7 +103,7 @@ class Actor:
         self.stats_publisher = session.declare_publisher(keys.stats(ROLE, ident))
         self.writer = ExperienceWriter(self.sender, config.actor.envs,
                                        config.actor.segment_steps, self.outbox.publish,
-                                       self._on_episode, meta=config.run.agent == "hdqn")
+                                       self._on_episode, meta=self.agent.hierarchical)
         self.loop = make_loop(config, self.domain, self.networks, self.writer,
                               lambda _step: self.epsilon, seed, config.actor.envs,
                               env_workers=config.actor.env_workers)
@@ -247,7 +248,7 @@ class Actor:
                   "env_steps": self.loop.total_steps}
         values.update({event: float(summary.events.get(event, 0) > 0)
                        for event in self.domain.events})
-        if self.config.run.agent == "hdqn":  # flat DQN's one goal is the task, not an entity
+        if self.agent.hierarchical:  # flat DQN's one goal is the task, not an entity
             for goal in range(self.domain.n_goals):
                 values[f"chosen_{goal}"] = summary.goals_chosen.count(goal)
                 values[f"reached_{goal}"] = summary.goals_reached.count(goal)

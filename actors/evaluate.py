@@ -25,6 +25,7 @@ import numpy as np
 from torch import nn
 
 from hdqn.actors.policy import make_loop, make_networks
+from hdqn.common.agents import agent_named
 from hdqn.common.algo.exploration import AnnealedGoalEpsilon
 from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary, MetaTransition
 from hdqn.common.config import Config, ConfigError, apply_overrides, from_dict
@@ -107,7 +108,7 @@ def load_agent(path: str | Path, overrides: Sequence[str] = ()) -> Agent:
     if list(domain.goal_names) != state["goal_names"]:
         raise CheckpointError(f"{path}: written for goals {state['goal_names']}, but its config "
                               f"gives goals {list(domain.goal_names)} here")
-    networks = make_networks(config.run.agent, domain)
+    networks = make_networks(agent_named(config.run.agent), domain)
     if set(state["networks"]) != set(networks):
         raise CheckpointError(f"{path}: holds networks {sorted(state['networks'])}, a "
                               f"{config.run.agent} agent needs {sorted(networks)}")
@@ -235,7 +236,7 @@ def play(agent: Agent, episodes: int, epsilon: float, seed: int,
          video: VideoWriter | None = None, scale: int | None = None,
          max_steps: int | None = None) -> list[EpisodeSummary]:
     """Play `episodes` episodes through the hierarchical loop; returns their summaries."""
-    flat = agent.config.run.agent == "dqn"
+    flat = not agent_named(agent.config.run.agent).hierarchical
     recorder = EvalRecorder(agent.domain, flat, video, scale)
     loop = make_loop(agent.config, agent.domain, agent.networks, recorder,
                      epsilon=lambda _step: epsilon, seed=seed, n_envs=1,
@@ -335,7 +336,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if video is not None:
             video.close()
-    print(format_table(summaries, agent.domain, flat=agent.config.run.agent == "dqn"))
+    print(format_table(summaries, agent.domain,
+                       flat=not agent_named(agent.config.run.agent).hierarchical))
     if video is not None:
         size = video.path.stat().st_size if video.path.exists() else 0
         print(f"video: {video.path} ({video.written} frames at "

@@ -41,6 +41,7 @@ import torch
 
 from hdqn.actors.experience import ExperienceWriter
 from hdqn.actors.policy import make_loop, make_networks
+from hdqn.common.agents import agent_named
 from hdqn.common.algo.exploration import AnnealedGoalEpsilon
 from hdqn.common.algo.loop import HierarchicalLoop
 from hdqn.common.config import Config
@@ -83,9 +84,9 @@ class GreedyActorLoop:
         writer = ExperienceWriter(Sender("bench", "actor", "bench"), n_envs,
                                   config.actor.segment_steps, self._publish)
         self.loop: HierarchicalLoop = make_loop(
-            config, domain, make_networks("hdqn", domain), writer, lambda _step: 0.0, seed=0,
-            n_envs=n_envs, epsilon1=AnnealedGoalEpsilon(lambda _step: 0.0),
-            env_workers=env_workers)
+            config, domain, make_networks(agent_named("hdqn"), domain), writer,
+            lambda _step: 0.0, seed=0, n_envs=n_envs,
+            epsilon1=AnnealedGoalEpsilon(lambda _step: 0.0), env_workers=env_workers)
         self.loop.run(max_steps=8 * n_envs)  # warm-up
 
     def _publish(self, table: str, payload: bytes) -> None:

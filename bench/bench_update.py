@@ -16,6 +16,7 @@ import time
 import numpy as np
 import torch
 
+from hdqn.common.agents import agent_named
 from hdqn.common.config import LearnerConfig, load_config
 from hdqn.common.domains import make_domain
 from hdqn.common.model.networks import prepare_torch
@@ -36,7 +37,7 @@ def make_learner(network: str, device: torch.device,
                  config: LearnerConfig | None = None) -> DQNLearner:
     """One of h-DQN's learners on Montezuma's networks."""
     settings = load_config()
-    return make_learners("hdqn", config or settings.learner, make_domain(settings),
+    return make_learners(agent_named("hdqn"), config or settings.learner, make_domain(settings),
                          device)[network]
 
 

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from hdqn.actors.evaluate import load_agent
-from hdqn.actors.policy import NetworkQ
+from hdqn.common.agents.hdqn import HierarchicalQ
 from hdqn.common.model.checkpoint import latest_checkpoint
 from hdqn.common.model.networks import prepare_torch
 
@@ -99,7 +99,7 @@ def train(run_dir: Path, minutes: float, keep_at: list[float], extra: list[str])
     return kept
 
 
-def attempts_towards(domain, q: NetworkQ | None, goal: int, attempts: int, max_steps: int,
+def attempts_towards(domain, q: HierarchicalQ | None, goal: int, attempts: int, max_steps: int,
                      envs: list, seed: int) -> int:
     """Successes of `attempts` options towards `goal` from the start state, `len(envs)` at a
     time; `q` None plays uniformly at random."""
@@ -136,7 +136,7 @@ def attempts_towards(domain, q: NetworkQ | None, goal: int, attempts: int, max_s
     return successes
 
 
-def start_state_values(domain, q: NetworkQ, env) -> list[dict]:
+def start_state_values(domain, q: HierarchicalQ, env) -> list[dict]:
     """Per goal: the greedy action at the start state and its Q's lead over the next best."""
     state, _ = env.reset()
     values = q.action_values([state] * domain.n_goals, np.arange(domain.n_goals))
@@ -164,7 +164,7 @@ def evaluate(checkpoints: list[Path], attempts: int, max_steps: int, seed: int,
                                                            max_steps, envs, seed + goal)
             for path in checkpoints:
                 agent = load_agent(path)
-                q = NetworkQ(domain, agent.networks)
+                q = HierarchicalQ(domain, agent.networks)
                 start = start_state_values(domain, q, envs[0])
                 rows = []
                 for goal, name in enumerate(domain.goal_names):

@@ -12,9 +12,10 @@ import logging
 import sys
 from collections.abc import Mapping
 
+from hdqn.common import agents
 from hdqn.common.config import Config, ConfigError, load_config, run_choices
 
-DOMAIN_NAMES, AGENT_NAMES = run_choices("domain"), run_choices("agent")
+DOMAIN_NAMES, AGENT_NAMES = run_choices("domain"), agents.names()
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {

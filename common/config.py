@@ -38,8 +38,8 @@ class RunConfig:
     seed: int = _f(0, lo=0)
     domain: str = _f("montezuma", choices=("montezuma", "minigrid"),
                      doc="the game: montezuma (the paper's) or minigrid (DoorKey and friends)")
-    agent: str = _f("hdqn", choices=("hdqn", "dqn"),
-                    doc="hdqn: meta-controller and controller; dqn: the flat baseline (Fig. 6a)")
+    agent: str = _f("hdqn", doc="a module of common/agents/: hdqn (meta-controller and "
+                    "controller) or dqn (the flat baseline of Fig. 6a)")
 
     def directory(self) -> Path:
         return Path(self.run_dir) if self.run_dir else Path("runs") / self.name
@@ -420,7 +420,12 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> Iterable[tuple[str, 
 
 
 def check_consistency(config: Config) -> None:
-    """Rules that span fields."""
+    """Rules that span fields, and the agent, which is one of common/agents/'s modules."""
+    from hdqn.common import agents
+
+    if config.run.agent not in agents.names():
+        raise ConfigError(f"run.agent: expected one of {', '.join(agents.names())}, got "
+                          f"{config.run.agent!r}")
     ex = config.exploration
     if ex.epsilon_end > ex.epsilon_start:
         raise ConfigError("exploration.epsilon_end: expected at most exploration.epsilon_start "

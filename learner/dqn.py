@@ -34,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from hdqn.common.agents import Agent
 from hdqn.common.config import LearnerConfig
 from hdqn.common.domains import Domain
 from hdqn.common.transport.messages import D1Batch, D2Batch
@@ -319,10 +320,12 @@ def to_device(array: np.ndarray, device: torch.device,
     return tensor if dtype is None else tensor.to(dtype)
 
 
-def make_learners(agent: str, config: LearnerConfig, domain: Domain,
+UPDATES: dict[str, type[DQNLearner]] = {"controller": ControllerLearner, "meta": MetaLearner,
+                                         "flat": FlatLearner}
+
+
+def make_learners(agent: Agent, config: LearnerConfig, domain: Domain,
                   device: torch.device) -> dict[str, DQNLearner]:
-    """The networks an agent trains, by name: h-DQN's controller and meta, or flat DQN's q."""
-    if agent == "dqn":
-        return {"q": FlatLearner(config, domain, device)}
-    return {"controller": ControllerLearner(config, domain, device),
-            "meta": MetaLearner(config, domain, device)}
+    """The update step of each network `agent` trains, by the network's name."""
+    return {name: UPDATES[network.update](config, domain, device)
+            for name, network in agent.networks.items()}

@@ -78,7 +78,7 @@ class Learner:
         self.checkpoint_dir = config.run.directory() / "checkpoints"
         self._resume()
         self.metrics = Metrics(config.run.directory() / "metrics")
-        goal_names = self.domain.goal_names if config.run.agent == "hdqn" else ()
+        goal_names = self.domain.goal_names if self.trainer.agent.hierarchical else ()
         self.episodes = EpisodeStats(goal_names, self.domain.events)
         self.stats_rejected = 0
         self.updates_per_s = 0.0

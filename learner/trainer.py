@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from hdqn.common.algo.exploration import LinearSchedule
+from hdqn.common.agents import agent_named
 from hdqn.common.config import Config, to_dict, updates_per_env_step
 from hdqn.common.domains import Domain
 from hdqn.common.model.params import pack_networks
@@ -52,18 +52,12 @@ class Trainer:
     def __init__(self, config: Config, domain: Domain, device: torch.device,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.config, self.domain, self.clock = config, domain, clock
-        self.agent = config.run.agent
+        self.agent = agent_named(config.run.agent)
         torch.manual_seed(config.run.seed)  # the same run.seed starts from the same weights
         self.learners: dict[str, DQNLearner] = make_learners(self.agent, config.learner, domain,
                                                              device)
-        ex = config.exploration
-        if self.agent == "dqn":
-            self.schedule = LinearSchedule(ex.epsilon_start, ex.epsilon_end, ex.dqn_anneal_steps)
-            self.phase1_steps = 0
-        else:
-            self.schedule = LinearSchedule(ex.epsilon_start, ex.epsilon_end, ex.anneal_steps,
-                                           hold=ex.phase1_steps)
-            self.phase1_steps = ex.phase1_steps
+        self.schedule = self.agent.schedule(config)
+        self.phase1_steps = self.agent.phase1_steps(config)
         self.env_steps = 0
         self.version = 0
         self._seen: dict[str, int] = {}  # "<server>.<incarnation>" -> env steps counted
@@ -86,11 +80,10 @@ class Trainer:
                 self._seen.pop(next(iter(self._seen)))
 
     def wants(self, name: str) -> bool:
-        """Whether network `name` learns now: its table has a ratio, and it is not the
-        meta-controller while the controller is pre-trained alone."""
-        if name == "meta" and self.phase == 1 and self.config.learner.pretrain_controller_only:
-            return False
-        return updates_per_env_step(self.config.learner, self.learners[name].table) > 0
+        """Whether network `name` learns now: its agent trains it in this phase, and its
+        table has a ratio."""
+        return (self.agent.learns_now(name, self.phase, self.config)
+                and updates_per_env_step(self.config.learner, self.learners[name].table) > 0)
 
     def train(self, name: str, batch: Batch) -> Figures:
         """One update of network `name`; FloatingPointError (counted in `skipped`) when the batch
@@ -164,7 +157,7 @@ class Trainer:
         networks = state["networks"]
         if set(networks) != set(self.learners):
             raise ValueError(f"the checkpoint holds networks {sorted(networks)}, this "
-                             f"{self.agent} learner has {sorted(self.learners)}")
+                             f"{self.agent.name} learner has {sorted(self.learners)}")
         for name, learner in self.learners.items():
             learner.load_state_dict(networks[name])
         counters = state["counters"]
@@ -178,7 +171,7 @@ class Trainer:
     # --- observability -------------------------------------------------------------------
     def counters(self) -> dict[str, Any]:
         counters: dict[str, Any] = {
-            "agent": self.agent, "updates": self.updates, "param_version": self.version,
+            "agent": self.agent.name, "updates": self.updates, "param_version": self.version,
             "env_steps": self.env_steps, "phase": self.phase,
             "epsilon": round(self.epsilon, 4), "skipped_batches": self.skipped}
         for name, learner in self.learners.items():

@@ -17,7 +17,8 @@ import pytest
 import torch
 
 from hdqn.actors.experience import ExperienceWriter
-from hdqn.actors.policy import NetworkQ, make_loop
+from hdqn.actors.policy import make_loop
+from hdqn.common.agents.hdqn import HierarchicalQ
 from hdqn.common.algo.exploration import AnnealedGoalEpsilon
 from hdqn.common.algo.loop import (
     ControllerTransition,
@@ -198,7 +199,7 @@ def test_it_answers_inside_and_outside_inference_mode_and_for_growing_batches(
                                    atol=ATOL)
 
 
-class _PlainNetworkQ:
+class _PlainHierarchicalQ:
     """The loop's Q-functions through the networks' own forward, as a reference."""
 
     def __init__(self, controller, meta, masks: Masks) -> None:
@@ -236,8 +237,8 @@ def test_the_actor_plays_the_same_game_with_the_fast_path(goals: Masks) -> None:
     with torch.no_grad():  # a controller whose greedy action depends on the goal
         controller.torso[0].weight[:, -1] *= 100
     records = []
-    for q in (_PlainNetworkQ(controller, meta, goals),
-              NetworkQ(DOMAIN, {"controller": controller, "meta": meta})):
+    for q in (_PlainHierarchicalQ(controller, meta, goals),
+              HierarchicalQ(DOMAIN, {"controller": controller, "meta": meta})):
         envs = [DOMAIN.make_env() for _ in range(2)]
         recorder = _Recorder()
         loop = HierarchicalLoop(envs, [DOMAIN.make_critic() for _ in envs],

@@ -23,6 +23,7 @@ import torch
 
 from hdqn.actors.env_pool import EnvPool, EnvWorkerError
 from hdqn.actors.policy import make_loop, make_networks
+from hdqn.common.agents import agent_named
 from hdqn.common.algo.exploration import AnnealedGoalEpsilon
 from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary, MetaTransition
 from hdqn.common.config import Config
@@ -70,7 +71,7 @@ def _greedy_play(env_workers: int, steps: int) -> tuple[list[tuple], list[int], 
     domain = make_domain(config)
     torch.manual_seed(NETWORK_SEED)
     recorder = _Recorder()
-    loop = make_loop(config, domain, make_networks("hdqn", domain), recorder,
+    loop = make_loop(config, domain, make_networks(agent_named("hdqn"), domain), recorder,
                      lambda _step: 0.0, seed=7, n_envs=4,
                      epsilon1=AnnealedGoalEpsilon(lambda _step: 0.0), env_workers=env_workers)
     try:

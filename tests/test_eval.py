@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from hdqn.actors.evaluate import GIF_MAX_FRAMES
+from hdqn.common.agents import agent_named
 from hdqn.common.cli import main
 from hdqn.common.config import load_config, to_dict
 from hdqn.common.domains import make_domain
@@ -34,7 +35,7 @@ def _checkpoint(directory, goal_names=None, agent="hdqn", **config_changes):
         section, name = key.split("__")
         config[section][name] = value
     torch.manual_seed(0)
-    learners = make_learners(agent, load_config(profile="test").learner, DOMAIN,
+    learners = make_learners(agent_named(agent), load_config(profile="test").learner, DOMAIN,
                              torch.device("cpu"))
     return save_checkpoint(directory, networks={name: learner.state_dict()
                                                 for name, learner in learners.items()},

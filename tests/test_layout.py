@@ -10,8 +10,9 @@ PACKAGES = {"common": "hdqn.common", "actors": "hdqn.actors", "learner": "hdqn.l
             "replay_server": "hdqn.replay_server"}
 SHELLS = {"hdqn.actors.actor", "hdqn.learner.process", "hdqn.learner.fetcher",
           "hdqn.replay_server.server"}
-ZENOH_FREE = ("hdqn.common.algo", "hdqn.common.model", "hdqn.common.domains", "hdqn.learner.dqn",
-              "hdqn.learner.trainer", "hdqn.replay_server.d1", "hdqn.replay_server.d2",
+ZENOH_FREE = ("hdqn.common.agents", "hdqn.common.algo", "hdqn.common.model",
+              "hdqn.common.domains", "hdqn.learner.dqn", "hdqn.learner.trainer",
+              "hdqn.replay_server.d1", "hdqn.replay_server.d2",
               "hdqn.replay_server.service", "hdqn.actors.outbox", "hdqn.actors.follower")
 
 
