@@ -1,7 +1,7 @@
 """Learner updates/s fed over Zenoh against the bare torch update, in one run.
 
 Over Zenoh: a router and a replay server run as processes, D1 is filled by a publisher, and the
-learner's own `Fetcher` (several sample queries in flight) feeds its `ControllerLearner`, exactly
+learner's own `Fetcher` (several sample queries in flight) feeds its `ControllerUpdate`, exactly
 as `hdqn learner` does. Bare: the same update on batches already in memory (bench_update.py).
 The two are measured alternately (bare, Zenoh, bare) since the machine is shared.
 

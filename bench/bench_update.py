@@ -21,7 +21,7 @@ from hdqn.common.config import LearnerConfig, load_config
 from hdqn.common.domains import make_domain
 from hdqn.common.model.networks import prepare_torch
 from hdqn.common.transport.messages import D1Batch, D2Batch
-from hdqn.learner.dqn import DQNLearner, make_learners
+from hdqn.learner.dqn import UpdateStep, make_learners
 from tests.conftest import d1_batch, d2_batch
 
 NETWORKS = ("controller", "meta")
@@ -34,7 +34,7 @@ def random_batch(network: str, batch_size: int, seed: int = 0) -> D1Batch | D2Ba
 
 
 def make_learner(network: str, device: torch.device,
-                 config: LearnerConfig | None = None) -> DQNLearner:
+                 config: LearnerConfig | None = None) -> UpdateStep:
     """One of h-DQN's learners on Montezuma's networks."""
     settings = load_config()
     return make_learners(agent_named("hdqn"), config or settings.learner, make_domain(settings),

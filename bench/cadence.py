@@ -1,5 +1,5 @@
 """Does Algorithm 1's cadence hold when the learner is slower than the actors? The real rate
-limiters (built as the replay server builds them) and the real `Trainer` (which networks learn
+limiters (built as the replay server builds them) and the real `Learner` (which networks learn
 in which phase), replayed over a paper-length run without networks or processes.
 
 Actors make `--actor-steps-per-s` env steps a second unless a replay server asks them to hold,
@@ -23,7 +23,7 @@ import torch
 from hdqn.common.config import Config, load_config
 from hdqn.common.domains import make_domain
 from hdqn.common.transport.messages import ReplayProgress
-from hdqn.learner.trainer import Trainer
+from hdqn.learner.core import Learner
 from hdqn.replay_server.rate_limiter import RateLimiter, configured_ratio, limiter_for
 
 
@@ -47,9 +47,9 @@ def simulate(config: Config, env_steps: int, actor_steps_per_s: float,
              learner_updates_per_s: float, option_steps: int = 67, poll_s: float = 0.05,
              dt: float = 0.01, max_seconds: float = 1e7) -> Replayed:
     """One run of `env_steps` under `config`'s pacing, in ticks of `dt` simulated seconds."""
-    trainer = Trainer(config, make_domain(config), torch.device("cpu"))
+    core = Learner(config, make_domain(config), torch.device("cpu"))
     limiters: dict[str, RateLimiter] = {t: limiter_for(config, t) for t in ("d1", "d2")}
-    tables = {name: learner.table for name, learner in trainer.learners.items()}
+    tables = {name: step.table for name, step in core.update_steps.items()}
     capacity = {"d1": config.replay.d1_capacity, "d2": config.replay.d2_capacity}
     batch = config.learner.batch_size
     result = Replayed(config.replay.pacing, updates=dict.fromkeys(tables, 0),
@@ -74,13 +74,13 @@ def simulate(config: Config, env_steps: int, actor_steps_per_s: float,
             if ended:
                 options += ended
                 limiters["d2"].on_insert(ended * option_steps)
-        trainer.observe("replay", ReplayProgress(1, steps))
+        core.observe("replay", ReplayProgress(1, steps))
         sizes = {"d1": min(steps, capacity["d1"]), "d2": min(options, capacity["d2"])}
         budget += learner_updates_per_s * dt
         while budget >= 1:
             trained = False
             for name, table in tables.items():
-                if budget >= 1 and trainer.wants(name) and \
+                if budget >= 1 and core.wants(name) and \
                         limiters[table].try_sample(sizes[table], batch) is None:
                     result.updates[name] += 1
                     budget -= 1

@@ -9,13 +9,13 @@
     Double DQN:  max_x Q_target(s', x)  becomes  Q_target(s', argmax_x Q_online(s', x))
     loss:        mean Huber_delta(Q_online(s, chosen) - y)  (delta 0: mean squared error)
     target net:  Polyak averaging with tau after every update (the authors'), or a hard copy
-                 every `target_every_env_steps` env steps, called by the trainer
+                 every `target_every_env_steps` env steps, called by the learner core
     optimiser:   DQN's RMSprop: g = a g + (1-a) grad, g2 = a g2 + (1-a) grad^2,
                  w -= lr * grad / sqrt(g2 - g^2 + eps), eps inside the root; or Adam
     precision:   float32, or the forward passes under bfloat16 autocast (the loss, the
                  gradients' accumulation into float32 weights and the optimiser stay float32)
 
-A `DQNLearner` holds one online network, its target network and its optimiser. Its subclasses
+A `UpdateStep` holds one online network, its target network and its optimiser. Its subclasses
 only differ in how a batch (as the codec decoded it, trusted) becomes network inputs, chosen
 indices, rewards and discounts; stacks are rebuilt from the batch's frames on the device.
 """
@@ -122,7 +122,7 @@ def make_optimizer(parameters: Iterable[nn.Parameter], config: LearnerConfig,
     return torch.optim.Adam(parameters, lr=lr, eps=config.adam_eps, fused=True)
 
 
-class DQNLearner(abc.ABC):
+class UpdateStep(abc.ABC):
     """One Q-function's online network, target network, optimiser and update counter."""
 
     table: str  # the replay table it learns from
@@ -219,7 +219,7 @@ class DQNLearner(abc.ABC):
 
 
 
-class ControllerLearner(DQNLearner):
+class ControllerUpdate(UpdateStep):
     """Q1 from D1 batches: intrinsic reward; the goal's mask from the domain, for s and s'."""
 
     table = "d1"
@@ -242,7 +242,7 @@ class ControllerLearner(DQNLearner):
                        weights=self._tensor(batch.weights))
 
 
-class MetaLearner(DQNLearner):
+class MetaUpdate(UpdateStep):
     """Q2 from D2 batches: the option's scaled extrinsic return; the max at s_N runs over the
     goals choosable there."""
 
@@ -266,7 +266,7 @@ class MetaLearner(DQNLearner):
                        next_allowed=self._tensor(batch.next_goals))
 
 
-class FlatLearner(DQNLearner):
+class FlatUpdate(UpdateStep):
     """Flat DQN (the paper's Figure 6a baseline) from D1 batches: the scaled extrinsic reward,
     bootstrapping until the episode's end."""
 
@@ -320,12 +320,12 @@ def to_device(array: np.ndarray, device: torch.device,
     return tensor if dtype is None else tensor.to(dtype)
 
 
-UPDATES: dict[str, type[DQNLearner]] = {"controller": ControllerLearner, "meta": MetaLearner,
-                                         "flat": FlatLearner}
+UPDATES: dict[str, type[UpdateStep]] = {"controller": ControllerUpdate, "meta": MetaUpdate,
+                                         "flat": FlatUpdate}
 
 
 def make_learners(agent: Agent, config: LearnerConfig, domain: Domain,
-                  device: torch.device) -> dict[str, DQNLearner]:
+                  device: torch.device) -> dict[str, UpdateStep]:
     """The update step of each network `agent` trains, by the network's name."""
     return {name: UPDATES[network.update](config, domain, device)
             for name, network in agent.networks.items()}

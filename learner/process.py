@@ -1,4 +1,4 @@
-"""`hdqn learner`: the Zenoh shell around the `Trainer`.
+"""`hdqn learner`: the Zenoh shell (`LearnerProcess`) around the `Learner` core.
 
 Fetcher threads keep sample queries in flight per table (the replay server's rate limiter
 answers only as Algorithm 1's cadence allows); the main loop counts experience from their
@@ -46,9 +46,9 @@ from hdqn.common.transport.session import (
     open_session,
     zenoh_settings,
 )
+from hdqn.learner.core import EpisodeStats, Figures, Learner
 from hdqn.learner.fetcher import Fetcher
 from hdqn.learner.metrics import Metrics, PaceWatch
-from hdqn.learner.trainer import EpisodeStats, Figures, Trainer
 
 ROLE = "learner"
 LOG_EVERY_S = 30.0
@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-updates", type=int, help="stop after this many updates in all")
 
 
-class Learner:
+class LearnerProcess:
     def __init__(self, config: Config, ident: str, session: zenoh.Session, keys: Keys,
                  stop: threading.Event, device: torch.device) -> None:
         self.config, self.ident, self.session, self.keys, self.stop = (
@@ -74,11 +74,11 @@ class Learner:
         self.sender = Sender(config.run.name, ROLE, ident)
         self.domain = make_domain(config)
         self.limits = codec.WireLimits.of_run(self.domain.shapes, config.zenoh.max_message_mib)
-        self.trainer = Trainer(config, self.domain, device)
+        self.core = Learner(config, self.domain, device)
         self.checkpoint_dir = config.run.directory() / "checkpoints"
         self._resume()
         self.metrics = Metrics(config.run.directory() / "metrics")
-        goal_names = self.domain.goal_names if self.trainer.agent.hierarchical else ()
+        goal_names = self.domain.goal_names if self.core.agent.hierarchical else ()
         self.episodes = EpisodeStats(goal_names, self.domain.events)
         self.stats_rejected = 0
         self.updates_per_s = 0.0
@@ -92,8 +92,8 @@ class Learner:
         lc = config.learner
         self.fetchers = {learner.table: Fetcher(
             session, keys, self.sender, learner.table, lc.batch_size, lc.prefetch, self.limits,
-            stop, self.log, self._on_progress, wanted=lambda name=name: self.trainer.wants(name))
-            for name, learner in self.trainer.learners.items()}
+            stop, self.log, self._on_progress, wanted=lambda name=name: self.core.wants(name))
+            for name, learner in self.core.update_steps.items()}
         self.pace = PaceWatch()
         self._pace_thread = threading.Thread(target=self._watch_pace, name="pace-watch",
                                              daemon=True)
@@ -112,20 +112,20 @@ class Learner:
             return
         state = load_checkpoint(path, goal_names=self.domain.goal_names)
         try:
-            self.trainer.resume(state)
+            self.core.resume(state)
         except ValueError as error:
             raise CheckpointError(f"{path}: {error}") from None
         self.log.info("resumed from %s: %s, parameter v%d, %d env steps", path,
-                      self._updates_text(), self.trainer.version, self.trainer.env_steps)
+                      self._updates_text(), self.core.version, self.core.env_steps)
 
     def _updates_text(self) -> str:
         """e.g. '272 controller / 271 meta updates'."""
         return " / ".join(f"{learner.updates} {name}"
-                          for name, learner in self.trainer.learners.items()) + " updates"
+                          for name, learner in self.core.update_steps.items()) + " updates"
 
     def checkpoint(self) -> None:
-        path = save_checkpoint(self.checkpoint_dir, **self.trainer.checkpoint_state())
-        self.log.info("checkpoint %s (v%d, %s)", path, self.trainer.version,
+        path = save_checkpoint(self.checkpoint_dir, **self.core.checkpoint_state())
+        self.log.info("checkpoint %s (v%d, %s)", path, self.core.version,
                       self._updates_text())
 
     # --- Zenoh callbacks -----------------------------------------------------------------
@@ -153,7 +153,7 @@ class Learner:
             self.episodes.add(message.values)
 
     def counters(self) -> dict[str, Any]:
-        counters = self.trainer.counters()
+        counters = self.core.counters()
         counters.update({"actors": len(self.actors.members),
                          "updates_per_s": round(self.updates_per_s, 2),
                          "stats_rejected": self.stats_rejected})
@@ -163,9 +163,9 @@ class Learner:
             counters[f"{table}_replies_rejected"] = fetcher.replies_rejected
         return counters
 
-    # --- what the trainer decides ---------------------------------------------------------
+    # --- what the core decides ------------------------------------------------------------
     def broadcast(self) -> None:
-        payload = codec.encode(self.trainer.params(self.sender), self.limits)
+        payload = codec.encode(self.core.params(self.sender), self.limits)
         with self._lock:
             self._latest = payload
         self.publisher.put(payload)
@@ -185,11 +185,11 @@ class Learner:
     def _summarise(self) -> None:
         with self._lock:
             progress, self._progress = self._progress, {}
-            episodes = self.episodes.summarise(self.trainer.version)
+            episodes = self.episodes.summarise(self.core.version)
         for server, seen in progress.items():
-            self.trainer.observe(server, seen)
+            self.core.observe(server, seen)
         if episodes:
-            self.metrics.scalars(self.trainer.env_steps, episodes)
+            self.metrics.scalars(self.core.env_steps, episodes)
             self.metrics.flush()  # `hdqn plot` of a run in progress sees the last second
 
     def _watch_pace(self) -> None:
@@ -203,37 +203,37 @@ class Learner:
                 continue
             values = self.pace.scalars(status, time.monotonic())
             if values:
-                self.metrics.scalars(self.trainer.env_steps, values)
+                self.metrics.scalars(self.core.env_steps, values)
 
     def _write_progress(self) -> None:
-        self.metrics.scalars(self.trainer.env_steps, {
-            **self.trainer.progress_scalars(), "learner/updates_per_s": self.updates_per_s})
+        self.metrics.scalars(self.core.env_steps, {
+            **self.core.progress_scalars(), "learner/updates_per_s": self.updates_per_s})
 
     # --- the loop ------------------------------------------------------------------------
     def run(self, max_updates: int | None) -> None:
-        trainer = self.trainer
+        core = self.core
         self._pace_thread.start()
         self.broadcast()
-        self.log.info("broadcast parameters v%d; waiting for experience", trainer.version)
+        self.log.info("broadcast parameters v%d; waiting for experience", core.version)
         last_summary = last_log = last_rate = time.monotonic()
-        rate_from = trainer.updates
+        rate_from = core.updates
         started_learning = False
         while not self.stop.is_set():
             now = time.monotonic()
             if now - last_summary >= SUMMARY_EVERY_S:
                 self._summarise()
                 last_summary = now
-            if max_updates is not None and trainer.updates >= max_updates:
+            if max_updates is not None and core.updates >= max_updates:
                 break
             did = 0
-            for name, learner in trainer.learners.items():
-                if not trainer.wants(name):
+            for name, learner in core.update_steps.items():
+                if not core.wants(name):
                     continue
                 batch = self.fetchers[learner.table].take()
                 if batch is None:
                     continue
                 try:
-                    figures = trainer.train(name, batch)
+                    figures = core.train(name, batch)
                 except FloatingPointError as error:
                     self.log.warning("skipped a %s batch: %s", name, error)
                     continue
@@ -243,19 +243,19 @@ class Learner:
                 self._record(figures)
             if did and not started_learning:
                 started_learning = True
-                self.log.info("learning started at %d env steps", trainer.env_steps)
-            if trainer.broadcast_due():
+                self.log.info("learning started at %d env steps", core.env_steps)
+            if core.broadcast_due():
                 self.broadcast()
             if now - last_rate >= RATE_EVERY_S:
-                self.updates_per_s = (trainer.updates - rate_from) / (now - last_rate)
-                rate_from, last_rate = trainer.updates, now
+                self.updates_per_s = (core.updates - rate_from) / (now - last_rate)
+                rate_from, last_rate = core.updates, now
                 self._write_progress()
-            if trainer.checkpoint_due():
+            if core.checkpoint_due():
                 self.checkpoint()
                 self.metrics.flush()
             if now - last_log >= LOG_EVERY_S:
                 self.log.info("%s, v%d, %d env steps, %.1f updates/s", self._updates_text(),
-                              trainer.version, trainer.env_steps, self.updates_per_s)
+                              core.version, core.env_steps, self.updates_per_s)
                 last_log = now
             if not did:
                 self.stop.wait(0.005)
@@ -303,7 +303,7 @@ def run(args: argparse.Namespace) -> int:
                 return 3
             token = declare_liveliness(session, keys, ROLE, args.id)
             try:
-                learner = Learner(config, args.id, session, keys, stop, device)
+                learner = LearnerProcess(config, args.id, session, keys, stop, device)
             except CheckpointError as error:
                 log.error("cannot resume: %s", error)
                 return 4

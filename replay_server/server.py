@@ -167,7 +167,7 @@ class ReplayServer:
             AliveWatcher(session, keys, "*", self._on_member),
             declare_liveliness(session, keys, ROLE, self.ident),
         ]
-        stores = {name: table.store for name, table in service.tables.items()}
+        stores = {name: table.storage for name, table in service.tables.items()}
         self.log.info("serving run %r: d1 %d/%d, d2 %d/%d, sampler %s, %d reply workers",
                       keys.run, len(stores["d1"]), stores["d1"].capacity, len(stores["d2"]),
                       stores["d2"].capacity, self.config.replay.sampler, len(self._repliers))

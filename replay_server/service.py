@@ -107,11 +107,11 @@ class IngestQueue:
 
 
 @dataclass
-class Table:
+class GuardedTable:
     """One table with what guards it: its lock, its rate limiter and its random stream."""
 
     name: str
-    store: D1Table | D2Table
+    storage: D1Table | D2Table
     limiter: RateLimiter
     rng: np.random.Generator
     lock: threading.Lock
@@ -175,7 +175,7 @@ class ReplayService:
         return {"d1": D1Table(replay.d1_capacity, shapes.frame, shapes.stack, **sampling),
                 "d2": D2Table(replay.d2_capacity, shapes.state, shapes.n_goals, **sampling)}
 
-    def _restore_or_create(self) -> dict[str, Table]:
+    def _restore_or_create(self) -> dict[str, GuardedTable]:
         replay = self.config.replay
         counts: dict[str, dict[str, Any]] = {}
         self.restored = {"d1": 0, "d2": 0}  # what this incarnation started from
@@ -199,8 +199,9 @@ class ReplayService:
         tables = {}
         seeds = np.random.SeedSequence(self.config.run.seed).spawn(2)
         for (name, store), seed in zip(stores.items(), seeds, strict=True):
-            tables[name] = Table(name, store, limiter_for(self.config, name, counts.get(name)),
-                                 np.random.default_rng(seed), threading.Lock())
+            tables[name] = GuardedTable(name, store,
+                                        limiter_for(self.config, name, counts.get(name)),
+                                        np.random.default_rng(seed), threading.Lock())
         return tables
 
     def holds_inserts(self) -> bool:
@@ -221,9 +222,9 @@ class ReplayService:
                 actor_steps = dict(self.actor_steps)
             extra = {"limiters": {name: t.limiter.state() for name, t in self.tables.items()},
                      "actor_steps": actor_steps}
-            save_snapshot(self.snapshot_path, {n: t.store for n, t in self.tables.items()},
+            save_snapshot(self.snapshot_path, {n: t.storage for n, t in self.tables.items()},
                           extra)
-            sizes = {name: len(t.store) for name, t in self.tables.items()}
+            sizes = {name: len(t.storage) for name, t in self.tables.items()}
         self.snapshots += 1
         self.snapshot_sizes = sizes
         self.last_snapshot_at = time.monotonic()
@@ -255,7 +256,7 @@ class ReplayService:
             table = self.tables[message.table]
             try:
                 with table.lock:
-                    table.store.update_priorities(message.indices, message.priorities)
+                    table.storage.update_priorities(message.indices, message.priorities)
                     table.priorities_updated += len(message.indices)
             except ValueError as error:
                 self.reject("priorities", "inconsistent", str(error), message.sender.id)
@@ -264,7 +265,7 @@ class ReplayService:
         table = self.tables[name]
         try:
             with table.lock:
-                added = table.store.add(message)
+                added = table.storage.add(message)
         except ValueError as error:
             self.reject(name, "inconsistent", str(error), message.sender.id)
             return
@@ -294,9 +295,9 @@ class ReplayService:
                                   f"{request.batch_size} exceeds the message size limit")
         table = self.tables[request.table]
         with table.lock:
-            reason = table.limiter.try_sample(len(table.store), request.batch_size)
+            reason = table.limiter.try_sample(len(table.storage), request.batch_size)
             if reason is None:
-                batch = table.store.sample(request.batch_size, table.rng)
+                batch = table.storage.sample(request.batch_size, table.rng)
                 table.sampled += request.batch_size
         if reason is not None:
             return NotReady(self.sender, request.table, request.request_id, self.progress,
@@ -329,14 +330,14 @@ class ReplayService:
                                     HOLD_INSERTS: self.holds_inserts()}
         for name, table in self.tables.items():
             with table.lock:
-                size, nbytes = len(table.store), table.store.nbytes
+                size, nbytes = len(table.storage), table.storage.nbytes
             ready = table.limiter.why_waiting(size, self.config.learner.batch_size)
             limiter = table.limiter.state()
             measured = table.limiter.samples_per_env_step()
             steps_per_s = self.pace_rates.per_second(f"{name}.env_steps")
             counters[name] = {
-                "size": size, "capacity": table.store.capacity, "nbytes": nbytes,
-                "sampler": table.store.sampler, "inserted": table.inserted,
+                "size": size, "capacity": table.storage.capacity, "nbytes": nbytes,
+                "sampler": table.storage.sampler, "inserted": table.inserted,
                 "sampled": table.sampled, "priorities_updated": table.priorities_updated,
                 "inserts_per_s": round(self.rates.per_second(f"{name}.inserted"), 1),
                 "samples_per_s": round(self.rates.per_second(f"{name}.sampled"), 1),

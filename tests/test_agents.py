@@ -14,7 +14,7 @@ from hdqn.actors.policy import make_loop, make_networks
 from hdqn.common import agents
 from hdqn.common.config import ConfigError, load_config
 from hdqn.common.domains import make_domain
-from hdqn.learner.trainer import Trainer
+from hdqn.learner.core import Learner
 
 ROOT = Path(__file__).resolve().parents[1]
 NEW_AGENT = '''
@@ -61,12 +61,12 @@ def one_more_agent(tmp_path, monkeypatch):
 def test_a_new_agent_is_one_new_file_and_every_part_takes_it(one_more_agent):
     config = load_config(None, [f"run.agent={one_more_agent}", "run.domain=minigrid"], "test")
     domain = make_domain(config)
-    trainer = Trainer(config, domain, torch.device("cpu"))
-    assert set(trainer.learners) == {"q"} and trainer.epsilon == pytest.approx(0.05)
+    learner = Learner(config, domain, torch.device("cpu"))
+    assert set(learner.update_steps) == {"q"} and learner.epsilon == pytest.approx(0.05)
     agent = agents.agent_named(one_more_agent)
     sink = Collected()
     loop = make_loop(config, domain, make_networks(agent, domain), sink,
-                     lambda _step: trainer.epsilon, seed=0, n_envs=2)
+                     lambda _step: learner.epsilon, seed=0, n_envs=2)
     try:
         loop.run(max_steps=60)
     finally:

@@ -20,7 +20,7 @@ from hdqn.common.model.checkpoint import (
     save_checkpoint,
 )
 from hdqn.common.transport.messages import stacks
-from hdqn.learner.dqn import ControllerLearner, MetaLearner
+from hdqn.learner.dqn import ControllerUpdate, MetaUpdate
 from tests.conftest import d1_batch, d2_batch
 
 CPU = torch.device("cpu")
@@ -39,12 +39,12 @@ def _batches(seed: int = 0):
     return d1_batch(rng, 4), d2_batch(rng, 4)
 
 
-def _learners(seed: int, domain=DOMAIN) -> tuple[ControllerLearner, MetaLearner]:
+def _learners(seed: int, domain=DOMAIN) -> tuple[ControllerUpdate, MetaUpdate]:
     torch.manual_seed(seed)
-    return ControllerLearner(CONFIG, domain, CPU), MetaLearner(CONFIG, domain, CPU)
+    return ControllerUpdate(CONFIG, domain, CPU), MetaUpdate(CONFIG, domain, CPU)
 
 
-def _trained() -> tuple[ControllerLearner, MetaLearner]:
+def _trained() -> tuple[ControllerUpdate, MetaUpdate]:
     controller, meta = _learners(seed=0)
     controller_batch, meta_batch = _batches()
     for _ in range(3):  # the soft targets lag behind the online networks
@@ -177,7 +177,7 @@ def test_a_learner_of_another_shape_refuses_the_state_and_stays_as_it_was(tmp_pa
     assert seven_goals.updates == 0
     assert all(torch.equal(a, b) for a, b in zip(before, _params(seven_goals.online),
                                                  strict=True))
-    adam = MetaLearner(LearnerConfig(optimizer="adam"), DOMAIN, CPU)
+    adam = MetaUpdate(LearnerConfig(optimizer="adam"), DOMAIN, CPU)
     with pytest.raises(ValueError, match="optimiser 'rmsprop'"):
         adam.load_state_dict(state["networks"]["meta"])
 

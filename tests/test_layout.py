@@ -11,7 +11,7 @@ PACKAGES = {"common": "hdqn.common", "actors": "hdqn.actors", "learner": "hdqn.l
 SHELLS = {"hdqn.actors.actor", "hdqn.learner.process", "hdqn.learner.fetcher",
           "hdqn.replay_server.server"}
 ZENOH_FREE = ("hdqn.common.agents", "hdqn.common.algo", "hdqn.common.model",
-              "hdqn.common.domains", "hdqn.learner.dqn", "hdqn.learner.trainer",
+              "hdqn.common.domains", "hdqn.learner.dqn", "hdqn.learner.core",
               "hdqn.replay_server.d1", "hdqn.replay_server.d2",
               "hdqn.replay_server.service", "hdqn.actors.outbox", "hdqn.actors.follower")
 

@@ -17,10 +17,10 @@ from hdqn.common.domains import Domain, StaticGoalMasks, make_domain
 from hdqn.common.model.networks import atari_torso
 from hdqn.common.transport.messages import D1Batch, D2Batch, stacks
 from hdqn.learner.dqn import (
-    ControllerLearner,
+    ControllerUpdate,
     DQNRMSprop,
-    FlatLearner,
-    MetaLearner,
+    FlatUpdate,
+    MetaUpdate,
     td_loss,
     td_targets,
 )
@@ -40,19 +40,19 @@ def _read_only(batch):
 
 
 def _controller(config: LearnerConfig | None = None, seed: int = 0,
-                domain: Domain = MONTEZUMA_DOMAIN) -> ControllerLearner:
+                domain: Domain = MONTEZUMA_DOMAIN) -> ControllerUpdate:
     torch.manual_seed(seed)
-    return ControllerLearner(config or LearnerConfig(), domain, CPU)
+    return ControllerUpdate(config or LearnerConfig(), domain, CPU)
 
 
-def _meta(config: LearnerConfig | None = None, seed: int = 0) -> MetaLearner:
+def _meta(config: LearnerConfig | None = None, seed: int = 0) -> MetaUpdate:
     torch.manual_seed(seed)
-    return MetaLearner(config or LearnerConfig(), MONTEZUMA_DOMAIN, CPU)
+    return MetaUpdate(config or LearnerConfig(), MONTEZUMA_DOMAIN, CPU)
 
 
-def _flat(config: LearnerConfig | None = None, seed: int = 0) -> FlatLearner:
+def _flat(config: LearnerConfig | None = None, seed: int = 0) -> FlatUpdate:
     torch.manual_seed(seed)
-    return FlatLearner(config or LearnerConfig(), MONTEZUMA_DOMAIN, CPU)
+    return FlatUpdate(config or LearnerConfig(), MONTEZUMA_DOMAIN, CPU)
 
 
 def _d1(size: int, seed: int = 0) -> D1Batch:

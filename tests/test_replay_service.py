@@ -113,7 +113,7 @@ def test_a_snapshot_restores_tables_and_limiters_under_a_new_incarnation(tmp_pat
     replay.snapshot()
     restored = service(tmp_path)
     for name in ("d1", "d2"):
-        assert len(restored.tables[name].store) == len(replay.tables[name].store)
+        assert len(restored.tables[name].storage) == len(replay.tables[name].storage)
         assert restored.tables[name].limiter.state() == replay.tables[name].limiter.state()
     assert restored.incarnation != replay.incarnation and restored.env_steps == 0
     assert isinstance(restored.sample(SampleRequest(LEARNER, "d1", 8, 0)), NotReady)

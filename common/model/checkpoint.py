@@ -40,7 +40,7 @@ def save_checkpoint(directory: str | Path, *, networks: Mapping[str, Mapping[str
                     keep: int = 3) -> Path:
     """Write a new checkpoint into directory and return its path; older ones beyond keep go.
 
-    networks maps each network's name to its `DQNLearner.state_dict()`; counters are
+    networks maps each network's name to its `UpdateStep.state_dict()`; counters are
     non-negative integers; schedule and config hold plain values (numbers, strings, booleans,
     lists, dicts).
     """
@@ -131,7 +131,7 @@ def _numbered(folder: Path) -> list[tuple[int, Path]]:
 
 def _check_learner_state(state: Any, name: str, where: str) -> None:
     if not isinstance(state, Mapping) or any(key not in state for key in _LEARNER_KEYS):
-        raise ValueError(f"{where}: {name!r} must be a DQNLearner.state_dict() with "
+        raise ValueError(f"{where}: {name!r} must be a UpdateStep.state_dict() with "
                          f"{', '.join(_LEARNER_KEYS)}")
 
 

@@ -1,11 +1,12 @@
-"""The learner's core, without Zenoh: when each network updates, what it trains on, what goes out.
+"""The learner's core (`Learner`, as Acme names it), without Zenoh: which networks update, on
+what, and what goes out. Each network's update step is an `UpdateStep` (`dqn.py`).
 
 - **Experience** is counted in env steps from the `ReplayProgress` every sample answer carries
   (per replay server and incarnation, so a restarted server is not counted twice).
 - **Cadence** is the replay server's rate limiter's alone: it answers a batch only when Algorithm
-  1's ratio allows one, and holds the actors when the learner is behind. The trainer says which
+  1's ratio allows one, and holds the actors when the learner is behind. The core says which
   networks learn now (`wants`) and trains on whatever batch comes, as fast as it computes.
-- **Targets**: soft after every update (in the learner), or a hard copy every
+- **Targets**: soft after every update (in the update step), or a hard copy every
   `target_every_env_steps` env steps, here.
 - **Parameters** go out every `broadcast_every` updates, with a version and the exploration
   schedule (h-DQN's epsilon2, flat DQN's epsilon); checkpoints every `checkpoint_every_s`.
@@ -29,7 +30,7 @@ from hdqn.common.config import Config, to_dict, updates_per_env_step
 from hdqn.common.domains import Domain
 from hdqn.common.model.params import pack_networks
 from hdqn.common.transport.messages import Batch, Params, ReplayProgress, Sender
-from hdqn.learner.dqn import DQNLearner, make_learners
+from hdqn.learner.dqn import UpdateStep, make_learners
 
 MAX_EPISODE_STATS = 10_000  # actor episodes waiting to be summarised, at most
 _SEEN = "replay_seen."  # checkpoint counters: env steps of each replay incarnation counted
@@ -48,13 +49,15 @@ class Figures:
     td_errors: np.ndarray
 
 
-class Trainer:
+class Learner:
+    """The run's networks, their update steps, the schedule, versions and checkpoints."""
+
     def __init__(self, config: Config, domain: Domain, device: torch.device,
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.config, self.domain, self.clock = config, domain, clock
         self.agent = agent_named(config.run.agent)
         torch.manual_seed(config.run.seed)  # the same run.seed starts from the same weights
-        self.learners: dict[str, DQNLearner] = make_learners(self.agent, config.learner, domain,
+        self.update_steps: dict[str, UpdateStep] = make_learners(self.agent, config.learner, domain,
                                                              device)
         self.schedule = self.agent.schedule(config)
         self.phase1_steps = self.agent.phase1_steps(config)
@@ -62,7 +65,7 @@ class Trainer:
         self.version = 0
         self._seen: dict[str, int] = {}  # "<server>.<incarnation>" -> env steps counted
         lc = config.learner
-        self._next_copy = {name: lc.target_every_env_steps for name in self.learners}
+        self._next_copy = {name: lc.target_every_env_steps for name in self.update_steps}
         self._since_broadcast = 0
         self._last_checkpoint = clock()
         self.skipped = 0
@@ -83,12 +86,12 @@ class Trainer:
         """Whether network `name` learns now: its agent trains it in this phase, and its
         table has a ratio."""
         return (self.agent.learns_now(name, self.phase, self.config)
-                and updates_per_env_step(self.config.learner, self.learners[name].table) > 0)
+                and updates_per_env_step(self.config.learner, self.update_steps[name].table) > 0)
 
     def train(self, name: str, batch: Batch) -> Figures:
         """One update of network `name`; FloatingPointError (counted in `skipped`) when the batch
         diverged, and the step was not taken."""
-        learner = self.learners[name]
+        learner = self.update_steps[name]
         try:
             figures = learner.update(batch)
         except FloatingPointError:
@@ -102,7 +105,7 @@ class Trainer:
         if self.config.learner.target_update != "hard":
             return
         every = self.config.learner.target_every_env_steps
-        for name, learner in self.learners.items():
+        for name, learner in self.update_steps.items():
             if self.env_steps >= self._next_copy[name]:
                 learner.copy_target()
                 self._next_copy[name] = (self.env_steps // every + 1) * every
@@ -119,7 +122,7 @@ class Trainer:
 
     @property
     def updates(self) -> int:
-        return sum(learner.updates for learner in self.learners.values())
+        return sum(learner.updates for learner in self.update_steps.values())
 
     def broadcast_due(self) -> bool:
         return self._since_broadcast >= self.config.learner.broadcast_every
@@ -128,7 +131,7 @@ class Trainer:
         """The next parameter message (a new version)."""
         self.version += 1
         self._since_broadcast = 0
-        networks = {name: learner.online for name, learner in self.learners.items()}
+        networks = {name: learner.online for name, learner in self.update_steps.items()}
         return Params(sender, self.version,
                       pack_networks(networks, self.config.learner.broadcast_dtype),
                       epsilon=self.epsilon, phase=self.phase, env_steps=self.env_steps,
@@ -144,10 +147,10 @@ class Trainer:
         self._last_checkpoint = self.clock()
         counters = {"env_steps": self.env_steps, "param_version": self.version,
                     **{f"{name}_updates": learner.updates
-                       for name, learner in self.learners.items()},
+                       for name, learner in self.update_steps.items()},
                     **{f"{_SEEN}{key}": seen for key, seen in self._seen.items()}}
         return {"networks": {name: learner.state_dict()
-                             for name, learner in self.learners.items()},
+                             for name, learner in self.update_steps.items()},
                 "counters": counters,
                 "schedule": {"phase": self.phase, "epsilon": self.epsilon},
                 "config": to_dict(self.config), "goal_names": self.domain.goal_names}
@@ -155,10 +158,10 @@ class Trainer:
     def resume(self, state: Mapping[str, Any]) -> None:
         """Carry on from a checkpoint of this run (ValueError when its networks differ)."""
         networks = state["networks"]
-        if set(networks) != set(self.learners):
+        if set(networks) != set(self.update_steps):
             raise ValueError(f"the checkpoint holds networks {sorted(networks)}, this "
-                             f"{self.agent.name} learner has {sorted(self.learners)}")
-        for name, learner in self.learners.items():
+                             f"{self.agent.name} learner has {sorted(self.update_steps)}")
+        for name, learner in self.update_steps.items():
             learner.load_state_dict(networks[name])
         counters = state["counters"]
         self.env_steps = int(counters["env_steps"])
@@ -166,7 +169,8 @@ class Trainer:
         self._seen = {key[len(_SEEN):]: int(value) for key, value in counters.items()
                       if key.startswith(_SEEN)}
         every = self.config.learner.target_every_env_steps
-        self._next_copy = {name: (self.env_steps // every + 1) * every for name in self.learners}
+        self._next_copy = {name: (self.env_steps // every + 1) * every
+                           for name in self.update_steps}
 
     # --- observability -------------------------------------------------------------------
     def counters(self) -> dict[str, Any]:
@@ -174,7 +178,7 @@ class Trainer:
             "agent": self.agent.name, "updates": self.updates, "param_version": self.version,
             "env_steps": self.env_steps, "phase": self.phase,
             "epsilon": round(self.epsilon, 4), "skipped_batches": self.skipped}
-        for name, learner in self.learners.items():
+        for name, learner in self.update_steps.items():
             counters[f"{name}_updates"] = learner.updates
             counters[f"{name}_target_copies"] = learner.target_copies
         return counters
@@ -182,7 +186,7 @@ class Trainer:
     def progress_scalars(self) -> dict[str, float]:
         """learner/* scalars: cumulative updates per network, version, schedule, experience."""
         values = {f"learner/{name}_updates": float(learner.updates)
-                  for name, learner in self.learners.items()}
+                  for name, learner in self.update_steps.items()}
         values.update({"learner/param_version": float(self.version),
                        "learner/epsilon": self.epsilon,
                        "learner/env_steps": float(self.env_steps)})

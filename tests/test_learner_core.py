@@ -14,8 +14,8 @@ from bench.cadence import simulate
 from hdqn.common.config import load_config
 from hdqn.common.domains import make_domain
 from hdqn.common.transport.messages import ReplayProgress, Sender
+from hdqn.learner.core import EpisodeStats, Learner
 from hdqn.learner.process import learner_threads
-from hdqn.learner.trainer import EpisodeStats, Trainer
 from tests.conftest import d1_batch, d2_batch
 
 CPU = torch.device("cpu")
@@ -23,11 +23,11 @@ LEARNER = Sender("default", "learner", "0")
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def trainer(*overrides: str, clock=None) -> Trainer:
+def learner_core(*overrides: str, clock=None) -> Learner:
     config = load_config(None, ["learner.batch_size=4", *overrides], "test")
     torch.manual_seed(0)
     kwargs = {} if clock is None else {"clock": clock}
-    return Trainer(config, make_domain(config), CPU, **kwargs)
+    return Learner(config, make_domain(config), CPU, **kwargs)
 
 
 def batch_for(name: str, rng: np.random.Generator):
@@ -35,7 +35,7 @@ def batch_for(name: str, rng: np.random.Generator):
 
 
 def test_experience_is_counted_once_per_replay_incarnation():
-    core = trainer()
+    core = learner_core()
     core.observe("0", ReplayProgress(incarnation=7, env_steps=500))
     core.observe("0", ReplayProgress(incarnation=7, env_steps=500))  # the same answer again
     core.observe("0", ReplayProgress(incarnation=7, env_steps=800))
@@ -47,7 +47,7 @@ def test_experience_is_counted_once_per_replay_incarnation():
 
 
 def replayed(*overrides: str, env_steps: int, actors: float, learner: float):
-    """The real limiters and Trainer over a simulated run (bench/cadence.py)."""
+    """The real limiters and Learner over a simulated run (bench/cadence.py)."""
     config = load_config(None, list(overrides), "test")
     return simulate(config, env_steps, actor_steps_per_s=actors, learner_updates_per_s=learner,
                     option_steps=40, dt=0.05)
@@ -98,8 +98,8 @@ def test_a_controller_pretrained_alone_never_stalls_and_the_meta_starts_without_
 def test_the_same_seed_starts_from_the_same_weights_and_another_does_not():
     def weights(seed: int) -> list[torch.Tensor]:
         config = load_config(None, [f"run.seed={seed}"], "test")
-        core = Trainer(config, make_domain(config), CPU)
-        return [p.detach().clone() for learner in core.learners.values()
+        core = Learner(config, make_domain(config), CPU)
+        return [p.detach().clone() for learner in core.update_steps.values()
                 for p in learner.online.parameters()]
 
     first, again, other = weights(5), weights(5), weights(6)
@@ -108,26 +108,26 @@ def test_the_same_seed_starts_from_the_same_weights_and_another_does_not():
 
 
 def test_the_controller_may_pretrain_alone_in_phase_1():
-    core = trainer("learner.pretrain_controller_only=true", "exploration.phase1_steps=1000")
+    core = learner_core("learner.pretrain_controller_only=true", "exploration.phase1_steps=1000")
     core.observe("0", ReplayProgress(1, 500))
     assert core.wants("controller") and not core.wants("meta")
     core.observe("0", ReplayProgress(1, 1000))
     assert core.wants("meta")
-    both = trainer("exploration.phase1_steps=1000")
+    both = learner_core("exploration.phase1_steps=1000")
     both.observe("0", ReplayProgress(1, 500))
     assert both.wants("meta")  # Algorithm 1 as written
 
 
 def test_a_hard_target_is_copied_every_so_many_env_steps():
-    core = trainer("learner.target_update=hard", "learner.target_every_env_steps=1000")
+    core = learner_core("learner.target_update=hard", "learner.target_every_env_steps=1000")
     for steps in range(0, 10_001, 250):
         core.observe("0", ReplayProgress(1, steps))
-    assert all(learner.target_copies == 10 for learner in core.learners.values())
+    assert all(learner.target_copies == 10 for learner in core.update_steps.values())
     assert core.counters()["meta_target_copies"] == 10
 
 
 def test_parameters_go_out_every_k_updates_with_the_schedule():
-    core = trainer("learner.broadcast_every=3", "exploration.phase1_steps=1000",
+    core = learner_core("learner.broadcast_every=3", "exploration.phase1_steps=1000",
                    "exploration.anneal_steps=1000")
     rng = np.random.default_rng(1)
     core.observe("0", ReplayProgress(1, 500))
@@ -146,45 +146,45 @@ def test_parameters_go_out_every_k_updates_with_the_schedule():
 
 
 def test_flat_dqn_has_one_network_and_anneals_its_epsilon_from_the_start():
-    core = trainer("run.agent=dqn", "exploration.dqn_anneal_steps=1000")
-    assert set(core.learners) == {"q"}
+    core = learner_core("run.agent=dqn", "exploration.dqn_anneal_steps=1000")
+    assert set(core.update_steps) == {"q"}
     core.observe("0", ReplayProgress(1, 500))
     assert core.epsilon == pytest.approx(0.55) and core.phase == 2
     core.train("q", batch_for("q", np.random.default_rng(2)))
     assert set(name.split(".")[0] for name in core.params(LEARNER).arrays) == {"q"}
 
 
-def test_a_resumed_trainer_goes_on_where_the_checkpoint_left_it():
-    core = trainer()
+def test_a_resumed_learner_goes_on_where_the_checkpoint_left_it():
+    core = learner_core()
     rng = np.random.default_rng(3)
     core.observe("0", ReplayProgress(4, 2_000))
     for name in ("controller", "meta"):
         core.train(name, batch_for(name, rng))
     core.params(LEARNER)
     state = core.checkpoint_state()
-    resumed = trainer()
+    resumed = learner_core()
     resumed.resume(state)
     assert (resumed.env_steps, resumed.version) == (2_000, 1)
     resumed.observe("0", ReplayProgress(4, 2_000))  # the same server: nothing new
     assert resumed.env_steps == 2_000
-    assert [learner.updates for learner in resumed.learners.values()] == [1, 1]
+    assert [learner.updates for learner in resumed.update_steps.values()] == [1, 1]
     with pytest.raises(ValueError, match="networks"):
-        trainer("run.agent=dqn").resume(state)
+        learner_core("run.agent=dqn").resume(state)
 
 
 def test_a_diverging_batch_is_skipped_and_counted():
-    core = trainer("learner.huber_delta=0")
+    core = learner_core("learner.huber_delta=0")
     core.observe("0", ReplayProgress(1, 100))
     bad = dataclasses.replace(batch_for("meta", np.random.default_rng(4)),
                               extrinsic_return=np.full(4, 3e38, np.float32))
     with pytest.raises(FloatingPointError):
         core.train("meta", bad)
-    assert core.skipped == 1 and core.learners["meta"].updates == 0
+    assert core.skipped == 1 and core.update_steps["meta"].updates == 0
 
 
 def test_checkpoints_are_due_on_their_clock():
     now = [0.0]
-    core = trainer("learner.checkpoint_every_s=30", clock=lambda: now[0])
+    core = learner_core("learner.checkpoint_every_s=30", clock=lambda: now[0])
     assert not core.checkpoint_due()
     now[0] = 31.0
     assert core.checkpoint_due()
