@@ -15,7 +15,7 @@
     precision:   float32, or the forward passes under bfloat16 autocast (the loss, the
                  gradients' accumulation into float32 weights and the optimiser stay float32)
 
-A `UpdateStep` holds one online network, its target network and its optimiser. Its subclasses
+An `UpdateStep` holds one online network, its target network and its optimiser. Its subclasses
 only differ in how a batch (as the codec decoded it, trusted) becomes network inputs, chosen
 indices, rewards and discounts; stacks are rebuilt from the batch's frames on the device.
 """

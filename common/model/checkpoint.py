@@ -131,7 +131,7 @@ def _numbered(folder: Path) -> list[tuple[int, Path]]:
 
 def _check_learner_state(state: Any, name: str, where: str) -> None:
     if not isinstance(state, Mapping) or any(key not in state for key in _LEARNER_KEYS):
-        raise ValueError(f"{where}: {name!r} must be a UpdateStep.state_dict() with "
+        raise ValueError(f"{where}: {name!r} must be an UpdateStep.state_dict() with "
                          f"{', '.join(_LEARNER_KEYS)}")
 
 
