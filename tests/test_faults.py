@@ -34,6 +34,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("faults")]
 
 RUN = "faults"
 CHECKPOINT_EVERY_S = 5  # so that a SIGKILLed learner has a recent checkpoint to resume from
+SNAPSHOT_EVERY_S = 10  # and a SIGKILLed replay server a recent snapshot
 TEST_PROFILE = load_config(None, [], "test")
 SEGMENT_STEPS = TEST_PROFILE.actor.segment_steps
 D1_MIN_SIZE = TEST_PROFILE.replay.d1_min_size
@@ -133,7 +134,8 @@ def started_run(root: Path, run: str, overrides: tuple[str, ...] = ()) -> Iterat
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory) -> Iterator[LiveRun]:
     with started_run(tmp_path_factory.mktemp("faults"), RUN, overrides=(
-            f"learner.checkpoint_every_s={CHECKPOINT_EVERY_S}",)) as run:
+            f"learner.checkpoint_every_s={CHECKPOINT_EVERY_S}",
+            f"replay.snapshot_interval_s={SNAPSHOT_EVERY_S}")) as run:
         yield run
 
 
@@ -285,7 +287,7 @@ def test_replay_server_killed_restores_its_last_periodic_snapshot(live_run):
     count = replay_counters(first)["snapshot"]["count"]
     written = live_run.wait_status("a periodic snapshot", lambda s: (
         replay_counters(s).get("snapshot", {}).get("count", 0) > count),
-        timeout_s=TEST_PROFILE.replay.snapshot_interval_s + 30)
+        timeout_s=SNAPSHOT_EVERY_S + 30)
     snapshot = replay_counters(written)["snapshot"]
     assert live_run.stop("replay", "0", signal.SIGKILL) == -signal.SIGKILL
     live_run.start("replay", "0")
