@@ -8,7 +8,9 @@
 #   3. `hdqn train` for 5 minutes: 14 actors of 8 environments, the learner on CUDA with the
 #      authors' batch of 256 (8 samples per env step per network, as the paper profile's
 #      32 per 4 steps), paced at that cadence (replay.pacing = cadence, the default: actors
-#      wait whenever the learner or its sample path falls behind);
+#      wait whenever the learner or its sample path falls behind; a slack of 15,000 env steps,
+#      about a second of what 14 actors make, so the learner is not starved while a hold
+#      clears);
 #   4. its summary: env steps/s, updates/s per network, per table the samples per inserted
 #      env step measured against the configured 8 and the share of time the actors were held,
 #      parameter lag, per-goal success, extrinsic return (bench/run_summary.py).
@@ -60,6 +62,7 @@ timeout $(( SECONDS_ + 120 )) "$VENV/bin/hdqn" train --actors "$ACTORS" --envs "
     --run gpu-box --run-dir "$OUT/run" \
     --set learner.batch_size=256 --set learner.updates_per_env_step=0.03125 \
     --set replay.d1_capacity=200000 --set replay.snapshot_interval_s=0 \
+    --set replay.insert_slack_env_steps=15000 \
     --set actor.torch_threads=1 --set actor.device="$DEVICE" 2>&1 | tail -n 20 \
     | tee "$OUT/train.txt"
 
