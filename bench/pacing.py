@@ -30,7 +30,8 @@ def one_run(pacing: str, seconds: float, domain: str, root: Path) -> dict:
     run_dir = root / pacing
     command = [sys.executable, "-m", "hdqn.common.cli", "train", "--profile", "test",
                "--domain", domain, "--run", f"pacing-{pacing}", "--run-dir", str(run_dir),
-               "--duration", str(seconds), "--set", f"replay.pacing={pacing}"]
+               "--duration", str(seconds), "--set", f"replay.pacing={pacing}",
+               "--set", "learner.torch_threads=0"]  # the default outside the test profile
     with open(root / f"{pacing}.log", "w") as log:
         code = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT,
                               timeout=seconds + 300).returncode

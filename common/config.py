@@ -275,6 +275,9 @@ PROFILES: dict[str, dict[str, Any]] = {
         "replay.d2_min_size": 20,
         "replay.snapshot_interval_s": 30.0,
         "replay.insert_slack_env_steps": 250,  # a few minutes' run measures near the ratio
+        # One thread: where several runs share two cores (the test suite), learners with a
+        # thread per core slowed each other ten times over.
+        "learner.torch_threads": 1,
         "learner.broadcast_every": 10,
         "learner.checkpoint_every_s": 30.0,
         "learner.prefetch": 2,

@@ -177,7 +177,7 @@ class LearnerProcess:
         self.priority_publisher.put(codec.encode(message, self.limits))
 
     def _record(self, figures: Figures) -> None:
-        if figures.updates % 10 == 0:
+        if figures.updates % 10 == 1:  # the first update's figures, then every tenth
             self.metrics.scalars(figures.updates, {
                 f"{figures.name}/loss": figures.loss, f"{figures.name}/mean_q": figures.mean_q,
                 f"{figures.name}/grad_norm": figures.grad_norm})

@@ -295,7 +295,10 @@ def test_replay_server_killed_restores_its_last_periodic_snapshot(live_run):
         d1(s).get("inserted", 0) > 0 and "restored" in replay_counters(s)), timeout_s=90)
     replay = replay_counters(status)
     assert replay["restored"] == {"d1": snapshot["d1"], "d2": snapshot["d2"]}
-    assert replay["rejected_total"] == 0, replay["rejected"]
+    # What arrived after the snapshot is lost, and with it the start of each episode then
+    # open: the next segment of such an episode is refused as inconsistent, once per env.
+    assert set(replay["rejected"]) <= {"d1.inconsistent"}, replay["rejected"]
+    assert replay["rejected_total"] <= 2, replay["rejected"]
     updates = learner_updates(status)
     live_run.wait_status("the learner sampling the restarted server", lambda s: (
         learner_updates(s) > updates + 5), timeout_s=60)
