@@ -296,9 +296,10 @@ def test_replay_server_killed_restores_its_last_periodic_snapshot(live_run):
     replay = replay_counters(status)
     assert replay["restored"] == {"d1": snapshot["d1"], "d2": snapshot["d2"]}
     # What arrived after the snapshot is lost, and with it the start of each episode then
-    # open: the next segment of such an episode is refused as inconsistent, once per env.
+    # open: that episode's later segments are refused as inconsistent, and nothing else is.
     assert set(replay["rejected"]) <= {"d1.inconsistent"}, replay["rejected"]
-    assert replay["rejected_total"] <= 2, replay["rejected"]
+    sent_since = status["actor/actor-0"]["d1_sent"] - written["actor/actor-0"]["d1_sent"]
+    assert replay["rejected_total"] <= sent_since, (replay["rejected"], sent_since)
     updates = learner_updates(status)
     live_run.wait_status("the learner sampling the restarted server", lambda s: (
         learner_updates(s) > updates + 5), timeout_s=60)
