@@ -97,10 +97,15 @@ class LiveRun:
 
     def wait_status(self, what: str, predicate: Callable[[dict], bool],
                     timeout_s: float = 60) -> dict:
+        last: dict = {}
+
         def check() -> dict | None:
-            status = self.status()
+            last["status"] = status = self.status()
             return status if predicate(status) else None
-        return wait_until(check, timeout_s, what, every_s=1.0)
+        try:
+            return wait_until(check, timeout_s, what, every_s=1.0)
+        except AssertionError as error:  # say what the run looked like when time ran out
+            raise AssertionError(f"{error}; last status: {last.get('status')}") from None
 
 
 def d1(status: dict) -> dict:
