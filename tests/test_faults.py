@@ -344,10 +344,13 @@ def test_after_every_fault_the_run_keeps_its_cadence_into_phase_2(live_run):
         s.get("learner/0", {}).get("phase") == 2
         and s.get("actor/actor-0", {}).get("phase") == 2), timeout_s=240)
     before = live_run.wait_status("the replay server's status", lambda s: "replay/0" in s)
+    # A replay server's return lets through up to 64 held messages at once, which a CPU
+    # learner then takes minutes to sample 8 times over while the actor waits (seen under the
+    # suite's load: 175 s held, the learner at 5 updates/s): a long wait, not a deadlock.
     status = live_run.wait_status("both networks learning and the actor acting again", lambda s: (
         learner_updates(s) > learner_updates(before) + 10
         and s.get("actor/actor-0", {}).get("env_steps", 0)
-        > before.get("actor/actor-0", {}).get("env_steps", 0)), timeout_s=120)
+        > before.get("actor/actor-0", {}).get("env_steps", 0)), timeout_s=300)
     replay = status["replay/0"]
     assert replay["pacing"] == "cadence"
     for table in ("d1", "d2"):
