@@ -335,6 +335,7 @@ def test_router_killed_and_restarted_the_run_reconnects(live_run):
         assert live_run.running[(role, ident)].poll() is None, f"{role}/{ident} exited"
 
 
+@pytest.mark.timeout(600)  # its two waits (240 s, 300 s) are the bound
 def test_after_every_fault_the_run_keeps_its_cadence_into_phase_2(live_run):
     """Paced (the default) through the kills and restarts above: the run crosses from phase 1
     (2,000 env steps in the test profile) into phase 2 and both tables are sampled near
