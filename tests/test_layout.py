@@ -87,3 +87,16 @@ def test_no_import_cycles_and_no_process_package_imports_another():
     for name in graph:
         if name not in state:
             visit(name, [])
+
+
+def test_every_sub_package_is_in_the_distribution():
+    """A package missing from pyproject's list imports in an editable install and not in the
+    image (hdqn.common.agents was, once)."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "packages"])
+    found = {".".join((package, *init.parent.relative_to(ROOT / folder).parts))
+             for folder, package in PACKAGES.items() for init in (ROOT / folder).rglob(
+                 "__init__.py")}
+    assert found <= listed, sorted(found - listed)
