@@ -57,8 +57,8 @@ class Learner:
         self.config, self.domain, self.clock = config, domain, clock
         self.agent = agent_named(config.run.agent)
         torch.manual_seed(config.run.seed)  # the same run.seed starts from the same weights
-        self.update_steps: dict[str, UpdateStep] = make_learners(self.agent, config.learner, domain,
-                                                             device)
+        self.update_steps: dict[str, UpdateStep] = make_learners(self.agent, config.learner,
+                                                                 domain, device)
         self.schedule = self.agent.schedule(config)
         self.phase1_steps = self.agent.phase1_steps(config)
         self.env_steps = 0

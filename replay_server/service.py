@@ -150,14 +150,12 @@ class ReplayService:
         self.snapshot_path = snapshot_file or snapshot_path(config)
         self.incarnation = random.SystemRandom().getrandbits(63)
         self.env_steps = 0  # controller steps this incarnation inserted into D1
+        # D1 steps stored per actor, carried over restarts by the snapshot (bounded)
+        self.actor_steps: collections.OrderedDict[str, int] = collections.OrderedDict()
         self.tables = self._restore_or_create()
         self.started = time.monotonic()
         self._counts_lock = threading.Lock()
         self.rejected: collections.Counter[str] = collections.Counter()
-        # D1 steps stored per actor, carried over restarts by the snapshot (bounded)
-        self.actor_steps: collections.OrderedDict[str, int] = collections.OrderedDict(
-            (str(k), int(v)) for k, v in list(self._saved_actor_steps.items())[
-                -self.config.replay.max_actors:])
         self.alive: dict[tuple[str, str], float] = {}
         self.rates = _Rates()
         self.pace_rates = _Rates(PACE_WINDOW_S)  # D2's env steps come an option at a time
@@ -179,15 +177,15 @@ class ReplayService:
         replay = self.config.replay
         counts: dict[str, dict[str, Any]] = {}
         self.restored = {"d1": 0, "d2": 0}  # what this incarnation started from
-        self._saved_actor_steps: dict[str, int] = {}
         try:
             stores, extra = load_snapshot(self.snapshot_path)
             self.restored = {name: len(store) for name, store in stores.items()}
             counts = extra.get("limiters", {})
             saved = extra.get("actor_steps", {})
             if isinstance(saved, dict):
-                self._saved_actor_steps = {k: v for k, v in saved.items()
-                                           if isinstance(v, int) and v >= 0}
+                self.actor_steps.update(list(
+                    (str(k), v) for k, v in saved.items() if isinstance(v, int) and v >= 0
+                )[-replay.max_actors:])
             self.log.info("restored %s: d1 %d transitions, d2 %d", self.snapshot_path,
                           len(stores["d1"]), len(stores["d2"]))
             for name, capacity in (("d1", replay.d1_capacity), ("d2", replay.d2_capacity)):
