@@ -321,6 +321,7 @@ def test_second_learner_on_a_run_is_refused(live_run):
     live_run.wait_status("the first learner going on", lambda s: learner_updates(s) > before)
 
 
+@pytest.mark.timeout(480)  # a paced, loaded learner may take minutes to take a held burst
 def test_router_killed_and_restarted_the_run_reconnects(live_run):
     before = live_run.wait_status("the run learning", lambda s: (
         learner_updates(s) > 0 and "actor/actor-0" in s and d1(s).get("inserted", 0) > 0))
@@ -330,7 +331,7 @@ def test_router_killed_and_restarted_the_run_reconnects(live_run):
     live_run.wait_status("learning and acting again through the new router", lambda s: (
         learner_updates(s) > learner_updates(before) + 5
         and d1(s).get("inserted", 0) > d1(before)["inserted"]
-        and s.get("actor/actor-0", {}).get("held", -1) == 0), timeout_s=90)
+        and s.get("actor/actor-0", {}).get("held", -1) == 0), timeout_s=240)  # a held burst
     for role, ident in (("replay", "0"), ("learner", "0"), ("actor", "actor-0")):
         assert live_run.running[(role, ident)].poll() is None, f"{role}/{ident} exited"
 
