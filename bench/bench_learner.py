@@ -23,8 +23,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench.bench_replay import HDQN, free_port, stop_all
+from bench.bench_replay import HDQN, stop_all
 from bench.bench_update import bare_update_rate, make_learner
+from hdqn.common.harness.local_processes import free_port
+from hdqn.common.harness.synthetic_messages import LIMITS
 from hdqn.common.model.networks import prepare_torch
 from hdqn.common.runtime import process_logger
 from hdqn.common.transport import codec
@@ -32,7 +34,6 @@ from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.messages import D1Segment, Sender, Status
 from hdqn.common.transport.session import ZenohSettings, declare_data_publisher, open_session
 from hdqn.learner.fetcher import Fetcher
-from tests.conftest import LIMITS
 
 TARGET_RATIO = 0.8
 RUN = "bench-learner"

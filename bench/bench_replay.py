@@ -28,7 +28,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -41,6 +40,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from hdqn.common.harness.local_processes import free_port
+from hdqn.common.harness.synthetic_messages import LIMITS
 from hdqn.common.runtime import process_logger
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
@@ -61,7 +62,6 @@ from hdqn.common.transport.session import (
     wait_for_subscribers,
 )
 from hdqn.replay_server.d1 import D1Table
-from tests.conftest import LIMITS
 
 FRAME = (84, 84)
 SEGMENT = 100
@@ -204,12 +204,6 @@ def stop_all(processes: list[subprocess.Popen]) -> None:
 
 
 # -- over Zenoh ------------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def status(session: zenoh.Session) -> dict | None:

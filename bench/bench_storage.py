@@ -26,10 +26,10 @@ import time
 
 import numpy as np
 
+from hdqn.common.harness.synthetic_messages import transitions
 from hdqn.common.transport.messages import D1Segment, Sender
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
-from tests.conftest import transitions
 
 FRAME = (84, 84)
 SEGMENT = 100

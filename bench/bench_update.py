@@ -19,10 +19,10 @@ import torch
 from hdqn.common.agents import agent_named
 from hdqn.common.config import LearnerConfig, load_config
 from hdqn.common.domains import make_domain
+from hdqn.common.harness.synthetic_messages import d1_batch, d2_batch
 from hdqn.common.model.networks import prepare_torch
 from hdqn.common.transport.messages import D1Batch, D2Batch
 from hdqn.learner.dqn import UpdateStep, make_learners
-from tests.conftest import d1_batch, d2_batch
 
 NETWORKS = ("controller", "meta")
 

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from hdqn.actors.evaluate import load_agent, play
+from hdqn.common.harness.local_processes import free_port, hdqn_command
 from hdqn.common.model.networks import prepare_torch
-from tests.conftest import free_port, hdqn_command
 
 METHODS = ("hdqn", "dqn")
 BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000,
