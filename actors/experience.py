@@ -17,7 +17,17 @@ import numpy as np
 
 from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary, MetaTransition
 from hdqn.common.transport import codec
-from hdqn.common.transport.messages import D1Segment, D2Transitions, Sender
+from hdqn.common.transport.messages import (
+    D1Segment,
+    D1Step,
+    D2Transitions,
+    Sender,
+    column_arrays,
+    columns,
+)
+
+_STEP_NAMES = tuple(spec.name for spec in columns(D1Step))  # what a segment keeps of a step
+_OPTION_NAMES = tuple(spec.name for spec in columns(D2Transitions))
 
 RECENT = 100  # episodes and options behind the running means
 D2_BATCH = 16  # meta transitions per D2 message at most
@@ -73,8 +83,7 @@ class ExperienceWriter:
             segment.begin_episode(self.episode_base + t.episode)
             segment.add_frame(t.state[-1])
         segment.add_frame(t.next_state[-1])
-        segment.steps.append((t.action, t.goal, t.intrinsic, t.extrinsic, t.goal_reached,
-                              t.terminal))
+        segment.steps.append(tuple(getattr(t, name) for name in _STEP_NAMES))
         episode_end = t.terminal or t.truncated
         if t.goal_reached or episode_end:
             self.options.append(t.goal_reached)
@@ -82,13 +91,10 @@ class ExperienceWriter:
             self._send_segment(segment, episode_end)
 
     def _send_segment(self, segment: _Segment, episode_end: bool) -> None:
-        action, goal, intrinsic, extrinsic, reached, terminal = zip(*segment.steps, strict=True)
         message = D1Segment(
             sender=self.sender, episode=segment.episode, first_step=segment.first_step,
-            frames=segment.frames[:segment.n_frames], action=np.array(action, np.uint8),
-            goal=np.array(goal, np.uint8), intrinsic=np.array(intrinsic, np.float32),
-            extrinsic=np.array(extrinsic, np.float32), goal_reached=np.array(reached, bool),
-            terminal=np.array(terminal, bool), episode_end=episode_end)
+            frames=segment.frames[:segment.n_frames], episode_end=episode_end,
+            **column_arrays(D1Segment, segment.steps))
         self.publish("d1", codec.encode(message))
         self.steps_sent += len(segment.steps)
         segment.first_step += len(segment.steps)
@@ -106,14 +112,8 @@ class ExperienceWriter:
         if not self.d2_buffer:
             return
         batch, self.d2_buffer = self.d2_buffer, []
-        message = D2Transitions(
-            sender=self.sender, start_state=np.stack([t.start_state for t in batch]),
-            goal=np.array([t.goal for t in batch], np.uint8),
-            extrinsic_return=np.array([t.extrinsic_return for t in batch], np.float32),
-            end_state=np.stack([t.end_state for t in batch]),
-            terminal=np.array([t.terminal for t in batch], bool),
-            steps=np.array([t.steps for t in batch], np.int32),
-            next_goals=np.stack([t.next_goals for t in batch]))
+        rows = [tuple(getattr(t, name) for name in _OPTION_NAMES) for t in batch]
+        message = D2Transitions(sender=self.sender, **column_arrays(D2Transitions, rows))
         self.publish("d2", codec.encode(message))
         self.transitions_sent += len(batch)
 

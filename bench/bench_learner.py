@@ -57,9 +57,10 @@ def fill_d1(session, keys: Keys, transitions: int) -> None:
     for episode in range(transitions // STEPS):
         frames = rng.integers(0, 256, (STEPS + 1, 84, 84), dtype=np.uint8)
         publisher.put(codec.encode(D1Segment(
-            sender, episode, 0, frames, zeros, rng.integers(0, 6, STEPS, np.uint8),
-            np.zeros(STEPS, np.float32), np.zeros(STEPS, np.float32), np.zeros(STEPS, bool),
-            np.zeros(STEPS, bool), True)))
+            sender=sender, episode=episode, first_step=0, frames=frames, action=zeros,
+            goal=rng.integers(0, 6, STEPS, np.uint8), intrinsic=np.zeros(STEPS, np.float32),
+            extrinsic=np.zeros(STEPS, np.float32), goal_reached=np.zeros(STEPS, bool),
+            terminal=np.zeros(STEPS, bool), episode_end=True)))
     deadline = time.monotonic() + 60
     while replay_d1_size(session, keys) < transitions * 0.9:
         if time.monotonic() > deadline:

@@ -100,9 +100,11 @@ class Segments:
         zeros = np.zeros(SEGMENT, np.uint8)
         actor = self.actors[index]
         return D1Segment(
-            Sender(RUN, "actor", actor), episode, step, self.pool[take], zeros, zeros,
-            np.zeros(SEGMENT, np.float32), np.zeros(SEGMENT, np.float32),
-            np.zeros(SEGMENT, bool), np.zeros(SEGMENT, bool), end)
+            sender=Sender(RUN, "actor", actor), episode=episode, first_step=step,
+            frames=self.pool[take], action=zeros, goal=zeros,
+            intrinsic=np.zeros(SEGMENT, np.float32), extrinsic=np.zeros(SEGMENT, np.float32),
+            goal_reached=np.zeros(SEGMENT, bool), terminal=np.zeros(SEGMENT, bool),
+            episode_end=end)
 
 
 # -- in process ------------------------------------------------------------------------------

@@ -56,10 +56,12 @@ class Actors:
         end = step + SEGMENT >= 400
         self.state[actor] = [episode + 1, 0] if end else [episode, step + SEGMENT]
         zeros = np.zeros(SEGMENT, np.uint8)
-        return D1Segment(Sender("bench", "actor", f"actor{actor}"), episode, step,
-                         self.pool[take], zeros, zeros, np.zeros(SEGMENT, np.float32),
-                         np.zeros(SEGMENT, np.float32), np.zeros(SEGMENT, bool),
-                         np.zeros(SEGMENT, bool), end)
+        return D1Segment(sender=Sender("bench", "actor", f"actor{actor}"), episode=episode,
+                         first_step=step, frames=self.pool[take], action=zeros, goal=zeros,
+                         intrinsic=np.zeros(SEGMENT, np.float32),
+                         extrinsic=np.zeros(SEGMENT, np.float32),
+                         goal_reached=np.zeros(SEGMENT, bool), terminal=np.zeros(SEGMENT, bool),
+                         episode_end=end)
 
 
 def insert_rate(table: D1Table, actors: Actors, segments: int) -> float:

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hdqn.common.transport.messages import D1Batch, D1Segment
+from hdqn.common.transport.messages import D1Batch, D1Segment, D1Step, columns
 from hdqn.replay_server.sampling import (
     SlotSampler,
     check_state_kind,
@@ -39,10 +39,14 @@ from hdqn.replay_server.sampling import (
     state_value,
 )
 
-_HAS_STEP = 1  # the frame ends a step, so a transition is stored in this slot
-_GOAL_REACHED = 2
-_TERMINAL = 4
 _STATE_VERSION = 2
+# A step's columns as stored: its numbers one array each, its booleans bits of `flags` beside a
+# first bit saying the slot holds a step at all (its frame ends one).
+_HAS_STEP = 1
+_VALUES = tuple(spec for spec in columns(D1Step) if spec.dtype != "bool")
+_BITS = {spec.name: 2 << i for i, spec in enumerate(s for s in columns(D1Step)
+                                                    if s.dtype == "bool")}
+_ALL_FLAGS = _HAS_STEP | sum(_BITS.values())
 
 EpisodeKey = tuple[str, int]
 
@@ -82,10 +86,7 @@ class D1Table:
         self._prev = np.zeros(capacity, np.int32)
         self._oldest = np.zeros(capacity, np.int64)
         self._dependents = np.zeros(capacity, np.uint8)
-        self._action = np.zeros(capacity, np.uint8)
-        self._goal = np.zeros(capacity, np.uint8)
-        self._intrinsic = np.zeros(capacity, np.float32)
-        self._extrinsic = np.zeros(capacity, np.float32)
+        self._values = {spec.name: np.zeros(capacity, spec.dtype) for spec in _VALUES}
         self._flags = np.zeros(capacity, np.uint8)
         self._written = 0  # frames ever written: the next frame's write count
         self._valid = 0  # sampleable transitions
@@ -101,8 +102,8 @@ class D1Table:
 
     @property
     def nbytes(self) -> int:
-        arrays = (self._frames, self._prev, self._oldest, self._dependents, self._action,
-                  self._goal, self._intrinsic, self._extrinsic, self._flags)
+        arrays = (self._frames, self._prev, self._oldest, self._dependents, self._flags,
+                  *self._values.values())
         return sum(a.nbytes for a in arrays) + self._sampler.nbytes
 
     @property
@@ -121,7 +122,6 @@ class D1Table:
         except ValueError as error:
             raise ValueError(f"segment of actor {key[0]!r} episode {key[1]} at step "
                              f"{first_step}: {error}") from None
-        goal_reached, terminal = segment.goal_reached, segment.terminal
 
         written, capacity = self._written, self.capacity
         first_index = first_step + 1 if first_step else 0  # episode index of the first new frame
@@ -141,15 +141,16 @@ class D1Table:
         start = written % capacity
         pad = count - n
         flags = np.zeros(count, np.uint8)
-        flags[pad:] = _HAS_STEP | goal_reached * _GOAL_REACHED | terminal * _TERMINAL
+        flags[pad:] = _HAS_STEP
+        for name, bit in _BITS.items():
+            flags[pad:] |= getattr(segment, name) * np.uint8(bit)
         ring_put(self._frames, start, segment.frames)
         ring_put(self._prev, start, (prev % capacity).astype(np.int32))
         ring_put(self._oldest, start, oldest)
         ring_put(self._flags, start, flags)
-        for column, values in ((self._action, segment.action), (self._goal, segment.goal),
-                               (self._intrinsic, segment.intrinsic),
-                               (self._extrinsic, segment.extrinsic)):
-            ring_put(column, start, np.concatenate([np.zeros(pad, column.dtype), values]))
+        for name, column in self._values.items():
+            ring_put(column, start, np.concatenate([np.zeros(pad, column.dtype),
+                                                    getattr(segment, name)]))
 
         intact = (flags != 0) & (oldest >= floor)
         self._valid += int(intact.sum())
@@ -196,6 +197,10 @@ class D1Table:
         if len(self._open) > self.max_open_episodes:
             self._open.popitem(last=False)
 
+    def _stored_columns(self) -> dict[str, np.ndarray]:
+        """The per-slot arrays a snapshot holds beside the frames."""
+        return {"prev": self._prev, "oldest": self._oldest, **self._values, "flags": self._flags}
+
     def _is_valid(self, slots: np.ndarray) -> np.ndarray:
         floor = self._written - self.capacity
         return ((self._flags[slots] & _HAS_STEP) != 0) & (self._oldest[slots] >= floor)
@@ -217,9 +222,8 @@ class D1Table:
         flags = self._flags[slots]
         return D1Batch(
             frames=self._frames[unique], state=rows[:, :-1], next_state=rows[:, 1:],
-            action=self._action[slots], goal=self._goal[slots],
-            intrinsic=self._intrinsic[slots], extrinsic=self._extrinsic[slots],
-            goal_reached=(flags & _GOAL_REACHED) != 0, terminal=(flags & _TERMINAL) != 0,
+            **{name: column[slots] for name, column in self._values.items()},
+            **{name: (flags & bit) != 0 for name, bit in _BITS.items()},
             indices=ring_counters(slots, self._written, self.capacity), weights=weights)
 
     def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
@@ -245,8 +249,8 @@ class D1Table:
             "max_open_episodes": self.max_open_episodes, "written": self._written,
             "frames": self._frames[:filled],
         }
-        for name in ("prev", "oldest", "action", "goal", "intrinsic", "extrinsic", "flags"):
-            state[name] = getattr(self, f"_{name}")[:filled].copy()
+        for name, column in self._stored_columns().items():
+            state[name] = column[:filled].copy()
         state["open_actor"] = np.array([actor for (actor, _), _ in episodes], dtype=str)
         state["open_episode"] = np.array([ep for (_, ep), _ in episodes], np.int64)
         state["open_next_step"] = np.array([e.next_step for _, e in episodes], np.int64)
@@ -271,19 +275,23 @@ class D1Table:
             raise ValueError(f"state: 'written' must be >= 0, got {written}")
         filled = min(written, capacity)
         frames = state_array(state, "frames", np.uint8, (filled, *table.frame_shape))
-        columns = {name: state_array(state, name, getattr(table, f"_{name}").dtype, (filled,))
-                   for name in ("prev", "oldest", "action", "goal", "intrinsic", "extrinsic",
-                                "flags")}
-        if filled and (columns["prev"].min() < 0 or columns["prev"].max() >= filled
-                       or columns["oldest"].min() < 0 or columns["oldest"].max() >= written
-                       or columns["flags"].max() > _HAS_STEP | _GOAL_REACHED | _TERMINAL):
+        stored = table._stored_columns()
+        loaded = {name: state_array(state, name, column.dtype, (filled,))
+                  for name, column in stored.items()}
+        if filled and (loaded["prev"].min() < 0 or loaded["prev"].max() >= filled
+                       or loaded["oldest"].min() < 0 or loaded["oldest"].max() >= written
+                       or loaded["flags"].max() > _ALL_FLAGS):
             raise ValueError("state: prev, oldest or flags hold values out of range")
+        for spec in _VALUES:
+            problem = spec.violation(loaded[spec.name], {})
+            if problem:
+                raise ValueError(f"state: {problem}")
         if filled == capacity and frames.flags.c_contiguous and frames.flags.writeable:
             table._frames = frames  # adopt the loaded array: a full D1 is gigabytes
         else:
             table._frames[:filled] = frames
-        for name, values in columns.items():
-            getattr(table, f"_{name}")[:filled] = values
+        for name, values in loaded.items():
+            stored[name][:filled] = values
         table._written = written
         intact = table._is_valid(np.arange(filled))
         dependents = np.bincount(table._oldest[:filled][intact] % capacity, minlength=capacity)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hdqn.common.transport.messages import D2Batch, D2Transitions
+from hdqn.common.transport.messages import D2Batch, D2Transitions, columns
 from hdqn.replay_server.sampling import (
     SlotSampler,
     check_state_kind,
@@ -24,8 +24,7 @@ from hdqn.replay_server.sampling import (
 )
 
 _STATE_VERSION = 2
-_COLUMNS = ("start_state", "goal", "extrinsic_return", "end_state", "terminal", "steps",
-            "next_goals")
+_COLUMNS = columns(D2Transitions)  # a meta step is stored as it arrives
 
 
 class D2Table:
@@ -45,13 +44,9 @@ class D2Table:
         self.stack_shape = stack_shape
         self.n_goals = n_goals
         self._sampler = SlotSampler(capacity, sampler, alpha, beta)
-        self._start_state = np.zeros((capacity, *stack_shape), np.uint8)
-        self._end_state = np.zeros((capacity, *stack_shape), np.uint8)
-        self._goal = np.zeros(capacity, np.uint8)
-        self._extrinsic_return = np.zeros(capacity, np.float32)
-        self._terminal = np.zeros(capacity, np.bool_)
-        self._steps = np.zeros(capacity, np.int32)
-        self._next_goals = np.zeros((capacity, n_goals), np.bool_)
+        dims = {"state": stack_shape, "n_goals": (n_goals,)}
+        self._columns = {spec.name: np.zeros((capacity, *spec.item_shape(dims)), spec.dtype)
+                         for spec in _COLUMNS}
         self._written = 0
 
     def __len__(self) -> int:
@@ -63,7 +58,7 @@ class D2Table:
 
     @property
     def nbytes(self) -> int:
-        return sum(getattr(self, f"_{name}").nbytes for name in _COLUMNS) + self._sampler.nbytes
+        return sum(c.nbytes for c in self._columns.values()) + self._sampler.nbytes
 
     def add(self, transitions: D2Transitions) -> int:
         """Store the transitions and return how many; ValueError stores nothing."""
@@ -71,8 +66,8 @@ class D2Table:
         if n > self.capacity:
             raise ValueError(f"d2 transitions: {n} do not fit a table of {self.capacity}")
         start = self._written % self.capacity
-        for name in _COLUMNS:
-            ring_put(getattr(self, f"_{name}"), start, getattr(transitions, name))
+        for name, column in self._columns.items():
+            ring_put(column, start, getattr(transitions, name))
         slots = (start + np.arange(n)) % self.capacity
         self._sampler.on_write(slots, np.ones(n, np.bool_))
         self._written += n
@@ -91,13 +86,13 @@ class D2Table:
                                             self._is_valid)
         stack = self.stack_shape[0]
         per_table = np.arange(batch_size * stack, dtype=np.int32).reshape(batch_size, stack)
-        frames = np.concatenate([self._start_state[slots], self._end_state[slots]]).reshape(
-            2 * batch_size * stack, *self.stack_shape[1:])
+        stored = self._columns
+        frames = np.concatenate([stored["start_state"][slots], stored["end_state"][slots]])
         return D2Batch(
-            frames=frames, start_state=per_table, end_state=per_table + batch_size * stack,
-            goal=self._goal[slots], extrinsic_return=self._extrinsic_return[slots],
-            terminal=self._terminal[slots], steps=self._steps[slots],
-            next_goals=self._next_goals[slots],
+            frames=frames.reshape(2 * batch_size * stack, *self.stack_shape[1:]),
+            start_state=per_table, end_state=per_table + batch_size * stack,
+            **{name: column[slots] for name, column in stored.items()
+               if name not in ("start_state", "end_state")},
             indices=ring_counters(slots, self._written, self.capacity), weights=weights)
 
     def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
@@ -116,8 +111,8 @@ class D2Table:
             "sampler": self.sampler,
             "alpha": self._sampler.alpha, "beta": self._sampler.beta, "written": self._written,
         }
-        for name in _COLUMNS:
-            column = getattr(self, f"_{name}")[:filled]
+        for name, stored in self._columns.items():
+            column = stored[:filled]
             state[name] = column if column.ndim > 1 else column.copy()
         state.update(self._sampler.state_dict(filled))
         return state
@@ -134,16 +129,15 @@ class D2Table:
         if written < 0:
             raise ValueError(f"state: 'written' must be >= 0, got {written}")
         filled = min(written, table.capacity)
-        for name in _COLUMNS:
-            column = getattr(table, f"_{name}")
-            values = state_array(state, name, column.dtype, (filled, *column.shape[1:]))
-            if name == "steps" and filled and values.min() < 1:
-                raise ValueError("state: 'steps' must be >= 1")
-            if name == "extrinsic_return" and not np.isfinite(values).all():
-                raise ValueError("state: 'extrinsic_return' must be finite")
+        for spec in _COLUMNS:
+            column = table._columns[spec.name]
+            values = state_array(state, spec.name, column.dtype, (filled, *column.shape[1:]))
+            problem = spec.violation(values, {"n_goals": table.n_goals})
+            if problem:
+                raise ValueError(f"state: {problem}")
             if filled == table.capacity and values.ndim > 1 and values.flags.c_contiguous \
                     and values.flags.writeable:
-                setattr(table, f"_{name}", values)  # adopt the loaded stacks: no second copy
+                table._columns[spec.name] = values  # adopt the loaded stacks: no second copy
             else:
                 column[:filled] = values
         table._written = written

@@ -14,6 +14,10 @@ from hypothesis import strategies as st
 from hdqn.common.transport import codec
 from hdqn.common.transport.codec import WireError, WireLimits
 from hdqn.common.transport.messages import (
+    Column,
+    D1Batch,
+    D1Segment,
+    D2Batch,
     D2Transitions,
     NotReady,
     Params,
@@ -23,7 +27,10 @@ from hdqn.common.transport.messages import (
     SampleRequest,
     Stats,
     Status,
+    columns,
 )
+from hdqn.replay_server.d1 import D1Table
+from hdqn.replay_server.d2 import D2Table
 from tests.conftest import (
     ACTOR,
     LIMITS,
@@ -210,6 +217,76 @@ def test_sample_replies_must_hold_the_whole_batch_and_index_only_its_frames():
     body = raw(NotReady(REPLAY, "d1", 1, PROGRESS, "wait"))
     body["progress"] = {"incarnation": 1}
     assert reason_of(pack(body)) == "missing_field"
+
+
+def _breaking(spec: Column, good: np.ndarray) -> np.ndarray | None:
+    """`good` with one value outside the column's declared bounds, or None when it has none."""
+    bad = good.copy()
+    flat = bad.reshape(len(bad), -1)
+    if spec.below:
+        flat[0, 0] = {"n_actions": MONTEZUMA.n_actions, "n_goals": MONTEZUMA.n_goals,
+                      "frame_rows": 10**6}[spec.below]
+    elif spec.at_least is not None:
+        flat[0, 0] = spec.at_least - 1
+    elif spec.finite:
+        flat[0, 0] = np.nan
+    elif spec.nonnegative:
+        flat[0, 0] = -1
+    elif spec.any_true:
+        flat[0] = False
+    else:
+        return None
+    return bad
+
+
+def _data_messages() -> list:
+    return [(segment(RNG), D1Segment, None), (transitions(RNG), D2Transitions, None),
+            (SampleReply(REPLAY, 1, PROGRESS, d1_batch(RNG)), D1Batch, "batch"),
+            (SampleReply(REPLAY, 1, PROGRESS, d2_batch(RNG)), D2Batch, "batch"),
+            (PriorityUpdate(ACTOR, "d2", np.array([4, 9], np.int64),
+                            np.array([0.5, 2.0], np.float32)), PriorityUpdate, None)]
+
+
+@pytest.mark.parametrize("message, record, nested", _data_messages(),
+                         ids=lambda x: x.__name__ if isinstance(x, type) else "")
+def test_every_declared_column_is_checked_on_arrival(message, record, nested):
+    """The codec's checks come from the column declarations: each column refuses another
+    dtype, another item count and every bound it declares."""
+    assert columns(record), "the record declares its columns"
+    decoded = codec.decode(codec.encode(message), LIMITS)
+    for spec in columns(record):
+        good = getattr(getattr(decoded, nested) if nested else decoded, spec.name)
+        body = raw(message)
+        target = body[nested] if nested else body
+        wrong_dtype = good.astype(np.float32 if spec.dtype != "float32" else np.int32)
+        with_array(target, spec.name, wrong_dtype)
+        assert reason_of(pack(body)) == "bad_dtype", spec.name
+        body = raw(message)
+        target = body[nested] if nested else body
+        with_array(target, spec.name, np.concatenate([good, good[:1]]))
+        assert reason_of(pack(body)) in ("bad_shape", "out_of_range"), spec.name
+        broken = _breaking(spec, good)
+        if broken is not None:
+            body = raw(message)
+            target = body[nested] if nested else body
+            with_array(target, spec.name, broken)
+            assert reason_of(pack(body)) == "out_of_range", spec.name
+
+
+def test_replay_tables_store_the_declared_columns():
+    d2 = D2Table(8, MONTEZUMA.state, MONTEZUMA.n_goals)
+    d2.add(transitions(RNG))
+    stored = d2.state_dict()
+    for spec in columns(D2Transitions):
+        assert stored[spec.name].dtype == np.dtype(spec.dtype), spec.name
+        assert stored[spec.name].shape[1:] == spec.item_shape(MONTEZUMA.dims), spec.name
+    d1 = D1Table(64, MONTEZUMA.frame, MONTEZUMA.stack)
+    d1.add(segment(RNG))
+    batch = d1.sample(4, RNG)
+    for spec in columns(D1Batch):
+        column = getattr(batch, spec.name)
+        assert column.dtype == np.dtype(spec.dtype), spec.name
+        assert column.shape == (4, *spec.item_shape(MONTEZUMA.dims)), spec.name
 
 
 def test_params_take_finite_float32_or_float16_only_and_counters_nest_once():

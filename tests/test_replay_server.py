@@ -259,8 +259,8 @@ def plan_d1(run: str, seed: int, actors: list[str], episodes_per_actor: int,
                 for name, values in steps.items():
                     episode.steps[name].extend(values.tolist())
                 pending[actor].append(D1Segment(
-                    Sender(run, "actor", actor), episode.number, step, np.stack(frames),
-                    **steps, episode_end=last))
+                    sender=Sender(run, "actor", actor), episode=episode.number,
+                    first_step=step, frames=np.stack(frames), **steps, episode_end=last))
                 step += n
     # Interleave the actors at random, each actor's segments in order.
     segments = []
@@ -286,10 +286,12 @@ def plan_d2(run: str, seed: int, count: int) -> list[D2Transitions]:
         next_goals = rng.random((n, 6)) < 0.5
         next_goals[:, 2] = True
         batches.append(D2Transitions(
-            Sender(run, "actor", f"a{sent % 2}"), start, rng.integers(0, 6, n, dtype=np.uint8),
-            rng.standard_normal(n).astype(np.float32),
-            rng.integers(0, 256, (n, 4, *FRAME), dtype=np.uint8), rng.random(n) < 0.5,
-            rng.integers(1, 100, n, dtype=np.int32), next_goals))
+            sender=Sender(run, "actor", f"a{sent % 2}"), start_state=start,
+            goal=rng.integers(0, 6, n, dtype=np.uint8),
+            extrinsic_return=rng.standard_normal(n).astype(np.float32),
+            end_state=rng.integers(0, 256, (n, 4, *FRAME), dtype=np.uint8),
+            terminal=rng.random(n) < 0.5, steps=rng.integers(1, 100, n, dtype=np.int32),
+            next_goals=next_goals))
         sent += n
     return batches
 

@@ -21,6 +21,7 @@ import msgpack
 import numpy as np
 
 from hdqn.common.transport.messages import (
+    BATCH_TYPES,
     SCHEMA_VERSION,
     TABLES,
     D1Batch,
@@ -38,6 +39,7 @@ from hdqn.common.transport.messages import (
     Shapes,
     Stats,
     Status,
+    columns,
 )
 
 _INT64_MAX = 2**63 - 1
@@ -202,32 +204,34 @@ def _count(n: int, what: str, hi: int) -> int:
     return n
 
 
-def _below(array: np.ndarray, bound: int, what: str) -> np.ndarray:
-    if array.size and int(array.max()) >= bound:
-        raise WireError("out_of_range", f"{what}: every value must be < {bound}, "
-                                        f"got {int(array.max())}")
-    return array
+def _items(m: Mapping[str, Any], record: type, shapes: Shapes, what: str, hi: int) -> int:
+    """How many items a record's message holds, read from its first column."""
+    first = columns(record)[0]
+    array = _array(m, first.name, first.dtype, (None, *first.item_shape(shapes.dims)))
+    return _count(array.shape[0], what, hi)
 
 
-def _at_least(array: np.ndarray, bound: int, what: str) -> np.ndarray:
-    if array.size and int(array.min()) < bound:
-        raise WireError("out_of_range", f"{what}: every value must be >= {bound}, "
-                                        f"got {int(array.min())}")
-    return array
+def _columns(m: Mapping[str, Any], record: type, n: int, shapes: Shapes | None = None,
+             frame_rows: int = 0) -> dict[str, np.ndarray]:
+    """Every column of `record`, n items each, checked against its declaration."""
+    dims = shapes.dims if shapes else {}
+    bounds = {"frame_rows": frame_rows}
+    if shapes:
+        bounds.update(n_actions=shapes.n_actions, n_goals=shapes.n_goals)
+    found = {}
+    for spec in columns(record):
+        array = _array(m, spec.name, spec.dtype, (n, *spec.item_shape(dims)))
+        problem = spec.violation(array, bounds)
+        if problem:
+            raise WireError("out_of_range", problem)
+        found[spec.name] = array
+    return found
 
 
-def _finite(array: np.ndarray, what: str, nonnegative: bool = False) -> np.ndarray:
+def _finite(array: np.ndarray, what: str) -> np.ndarray:
     if array.size and not np.isfinite(array).all():
         raise WireError("out_of_range", f"{what}: values must be finite")
-    if nonnegative and array.size and float(array.min()) < 0:
-        raise WireError("out_of_range", f"{what}: values must be >= 0")
     return array
-
-
-def _some_goal(next_goals: np.ndarray) -> np.ndarray:
-    if next_goals.size and not next_goals.any(axis=1).all():
-        raise WireError("out_of_range", "next_goals: every row must allow at least one goal")
-    return next_goals
 
 
 def _map(m: Mapping[str, Any], key: str, limits: WireLimits) -> Mapping[str, Any]:
@@ -286,91 +290,38 @@ def _fields(message: Any, names: tuple[str, ...]) -> dict[str, Any]:
     return packed
 
 
-_D1_SEGMENT = ("episode", "first_step", "frames", "action", "goal", "intrinsic", "extrinsic",
-               "goal_reached", "terminal", "episode_end")
-_D2_TRANSITIONS = ("start_state", "goal", "extrinsic_return", "end_state", "terminal", "steps",
-                   "next_goals")
-_D1_BATCH = ("frames", "state", "next_state", "action", "goal", "intrinsic", "extrinsic",
-             "goal_reached", "terminal", "indices", "weights")
-_D2_BATCH = ("frames", "start_state", "end_state", "goal", "extrinsic_return", "terminal",
-             "steps", "next_goals", "indices", "weights")
+def _wire_fields(record: type, *others: str) -> tuple[str, ...]:
+    return (*others, *(spec.name for spec in columns(record)))
+
+
+_D1_SEGMENT = _wire_fields(D1Segment, "episode", "first_step", "frames", "episode_end")
+_D2_TRANSITIONS = _wire_fields(D2Transitions)
+_BATCH_FIELDS = {"d1": _wire_fields(D1Batch, "frames"), "d2": _wire_fields(D2Batch, "frames")}
 
 
 def _d1_segment(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> D1Segment:
     shapes = limits.need_shapes("d1_segment")
-    action = _array(m, "action", "uint8", (None,))
-    n = _count(action.shape[0], "action (steps in the segment)", limits.max_segment_steps)
+    n = _items(m, D1Segment, shapes, "action (steps in the segment)", limits.max_segment_steps)
     first_step = _int(m, "first_step")
     return D1Segment(
-        sender, episode=_int(m, "episode"), first_step=first_step,
+        sender=sender, episode=_int(m, "episode"), first_step=first_step,
         frames=_array(m, "frames", "uint8", (n + (first_step == 0), *shapes.frame)),
-        action=_below(action, shapes.n_actions, "action"),
-        goal=_below(_array(m, "goal", "uint8", (n,)), shapes.n_goals, "goal"),
-        intrinsic=_finite(_array(m, "intrinsic", "float32", (n,)), "intrinsic"),
-        extrinsic=_finite(_array(m, "extrinsic", "float32", (n,)), "extrinsic"),
-        goal_reached=_array(m, "goal_reached", "bool", (n,)),
-        terminal=_array(m, "terminal", "bool", (n,)), episode_end=_bool(m, "episode_end"))
+        episode_end=_bool(m, "episode_end"), **_columns(m, D1Segment, n, shapes))
 
 
 def _d2_transitions(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> D2Transitions:
     shapes = limits.need_shapes("d2_transitions")
-    goal = _array(m, "goal", "uint8", (None,))
-    n = _count(goal.shape[0], "goal (transitions in the batch)", limits.max_batch)
-    return D2Transitions(
-        sender, start_state=_array(m, "start_state", "uint8", (n, *shapes.state)),
-        goal=_below(goal, shapes.n_goals, "goal"),
-        extrinsic_return=_finite(_array(m, "extrinsic_return", "float32", (n,)),
-                                 "extrinsic_return"),
-        end_state=_array(m, "end_state", "uint8", (n, *shapes.state)),
-        terminal=_array(m, "terminal", "bool", (n,)),
-        steps=_at_least(_array(m, "steps", "int32", (n,)), 1, "steps"),
-        next_goals=_some_goal(_array(m, "next_goals", "bool", (n, shapes.n_goals))))
+    n = _items(m, D2Transitions, shapes, "goal (transitions in the batch)", limits.max_batch)
+    return D2Transitions(sender=sender, **_columns(m, D2Transitions, n, shapes))
 
 
-def _frames_and_index(m: Mapping[str, Any], shapes: Shapes, n: int, states: tuple[str, str],
-                      limits: WireLimits) -> dict[str, np.ndarray]:
+def _batch(m: Mapping[str, Any], table: str, limits: WireLimits) -> D1Batch | D2Batch:
+    shapes = limits.need_shapes(f"{table} batch")
+    record = BATCH_TYPES[table]
+    n = _items(m, record, shapes, f"batch of {table}", limits.max_batch)
     frames = _array(m, "frames", "uint8", (None, *shapes.frame))
-    unique = _count(frames.shape[0], "frames", 2 * shapes.stack * limits.max_batch)
-    found = {"frames": frames}
-    for name in states:
-        found[name] = _below(_at_least(_array(m, name, "int32", (n, shapes.stack)), 0, name),
-                             unique, name)
-    return found
-
-
-def _priority_columns(m: Mapping[str, Any], n: int) -> dict[str, np.ndarray]:
-    return {"indices": _at_least(_array(m, "indices", "int64", (n,)), 0, "indices"),
-            "weights": _finite(_array(m, "weights", "float32", (n,)), "weights",
-                               nonnegative=True)}
-
-
-def _d1_batch(m: Mapping[str, Any], limits: WireLimits) -> D1Batch:
-    shapes = limits.need_shapes("d1 batch")
-    action = _array(m, "action", "uint8", (None,))
-    n = _count(action.shape[0], "batch of d1", limits.max_batch)
-    return D1Batch(
-        **_frames_and_index(m, shapes, n, ("state", "next_state"), limits),
-        action=_below(action, shapes.n_actions, "action"),
-        goal=_below(_array(m, "goal", "uint8", (n,)), shapes.n_goals, "goal"),
-        intrinsic=_finite(_array(m, "intrinsic", "float32", (n,)), "intrinsic"),
-        extrinsic=_finite(_array(m, "extrinsic", "float32", (n,)), "extrinsic"),
-        goal_reached=_array(m, "goal_reached", "bool", (n,)),
-        terminal=_array(m, "terminal", "bool", (n,)), **_priority_columns(m, n))
-
-
-def _d2_batch(m: Mapping[str, Any], limits: WireLimits) -> D2Batch:
-    shapes = limits.need_shapes("d2 batch")
-    goal = _array(m, "goal", "uint8", (None,))
-    n = _count(goal.shape[0], "batch of d2", limits.max_batch)
-    return D2Batch(
-        **_frames_and_index(m, shapes, n, ("start_state", "end_state"), limits),
-        goal=_below(goal, shapes.n_goals, "goal"),
-        extrinsic_return=_finite(_array(m, "extrinsic_return", "float32", (n,)),
-                                 "extrinsic_return"),
-        terminal=_array(m, "terminal", "bool", (n,)),
-        steps=_at_least(_array(m, "steps", "int32", (n,)), 1, "steps"),
-        next_goals=_some_goal(_array(m, "next_goals", "bool", (n, shapes.n_goals))),
-        **_priority_columns(m, n))
+    rows = _count(frames.shape[0], "frames", 2 * shapes.stack * limits.max_batch)
+    return record(frames=frames, **_columns(m, record, n, shapes, rows))
 
 
 def _progress(m: Mapping[str, Any]) -> ReplayProgress:
@@ -386,7 +337,7 @@ def _sample_reply(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> S
     if not isinstance(batch, dict):
         raise WireError("bad_type", f"batch: expected a map, got {type(batch).__name__}")
     return SampleReply(sender, _int(m, "request_id"), _progress(m),
-                       _d1_batch(batch, limits) if table == "d1" else _d2_batch(batch, limits))
+                       _batch(batch, table, limits))
 
 
 def _params(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> Params:
@@ -428,7 +379,7 @@ _KINDS: tuple[_Kind, ...] = (
           lambda m: {"table": m.table, "request_id": m.request_id,
                      "progress": {"incarnation": m.progress.incarnation,
                                   "env_steps": m.progress.env_steps},
-                     "batch": _fields(m.batch, _D1_BATCH if m.table == "d1" else _D2_BATCH)},
+                     "batch": _fields(m.batch, _BATCH_FIELDS[m.table])},
           _sample_reply),
     _Kind("not_ready", NotReady,
           lambda m: {"table": m.table, "request_id": m.request_id, "reason": m.reason,
@@ -452,10 +403,8 @@ _KINDS: tuple[_Kind, ...] = (
 
 def _priority_update(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> PriorityUpdate:
     table = _table(m)
-    indices = _at_least(_array(m, "indices", "int64", (None,)), 0, "indices")
-    n = _count(indices.shape[0], "indices", limits.max_batch)
-    return PriorityUpdate(sender, table, indices, _finite(
-        _array(m, "priorities", "float32", (n,)), "priorities", nonnegative=True))
+    n = _count(_array(m, "indices", "int64", (None,)).shape[0], "indices", limits.max_batch)
+    return PriorityUpdate(sender, table, **_columns(m, PriorityUpdate, n))
 
 
 _BY_NAME = {kind.name: kind for kind in _KINDS}
@@ -544,11 +493,8 @@ def decode(payload: Payload, limits: WireLimits = DEFAULT_LIMITS,
 
 def batch_nbytes(shapes: Shapes, table: str, batch_size: int) -> int:
     """The most bytes a reply's arrays take, to refuse a request whose reply would be too big."""
-    frame = math.prod(shapes.frame)
-    if table == "d1":
-        frames = batch_size * (shapes.stack + 1)
-        per_item = 2 * 4 * shapes.stack + 1 + 1 + 4 + 4 + 1 + 1 + 8 + 4
-    else:
-        frames = 2 * batch_size * shapes.stack
-        per_item = 2 * 4 * shapes.stack + 1 + 4 + 1 + 4 + shapes.n_goals + 8 + 4
-    return frames * frame + batch_size * per_item
+    frames = batch_size * (shapes.stack + 1) if table == "d1" else 2 * batch_size * shapes.stack
+    per_item = sum(np.dtype(_DTYPES[spec.dtype]).itemsize
+                   * math.prod(spec.item_shape(shapes.dims))
+                   for spec in columns(BATCH_TYPES[table]))
+    return frames * math.prod(shapes.frame) + batch_size * per_item

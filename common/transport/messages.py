@@ -12,13 +12,18 @@ Actors send D1Segment and D2Transitions; the replay server stores exactly those 
 answers a SampleRequest with a SampleReply holding a D1Batch or a D2Batch, which the learner
 trains on as they are. A batch carries each frame once (`frames`) and, per item, the indices
 of the frames that make its states, oldest first: s and s' of a controller step share all
-but one frame, and the steps of one batch often share more. The codec (`codec.py`) checks
-every message that arrives against the run's `Shapes`; nothing after it checks again.
+but one frame, and the steps of one batch often share more. Each table's columns are
+declared once below (`column`), and the codec (`codec.py`), the replay tables and the actors
+derive their checks, storage and packing from them; the codec checks every message that
+arrives against the run's `Shapes`, and nothing after it checks again.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import functools
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +45,11 @@ class Shapes:
     def state(self) -> tuple[int, ...]:
         return (self.stack, *self.frame)
 
+    @property
+    def dims(self) -> dict[str, tuple[int, ...]]:
+        """The per-item dimensions a column may name."""
+        return {"state": self.state, "stack": (self.stack,), "n_goals": (self.n_goals,)}
+
 
 @dataclass(frozen=True)
 class Sender:
@@ -55,8 +65,107 @@ def stacks(frames: np.ndarray, index: np.ndarray) -> np.ndarray:
     return frames[index]
 
 
-@dataclass(frozen=True, eq=False)
-class D1Segment:
+# --- each table's columns, once -----------------------------------------------------------
+#
+# A column is a field of a record declared with `column(...)`: its dtype, the shape of one item
+# (named after `Shapes.dims`) and the bounds every value keeps. The codec checks what arrives
+# against these declarations, the replay tables allocate their storage from them and the actors
+# pack their steps by them, so a column is written here and nowhere else.
+
+_COLUMN = "hdqn.column"
+
+
+@dataclass(frozen=True)
+class Column:
+    """One column of a table: what each item holds and the bounds its values keep."""
+
+    name: str
+    dtype: str  # a wire dtype name: uint8, bool, int32, int64, float32
+    item: tuple[str, ...] = ()  # per-item dimensions, by name in `Shapes.dims`
+    below: str | None = None  # every value < this bound (n_actions, n_goals, frame_rows)
+    at_least: int | None = None
+    finite: bool = False
+    nonnegative: bool = False
+    any_true: bool = False  # each item holds at least one True (a goal that may be chosen)
+
+    def item_shape(self, dims: Mapping[str, tuple[int, ...]]) -> tuple[int, ...]:
+        return tuple(size for name in self.item for size in dims[name])
+
+    def violation(self, values: np.ndarray, bounds: Mapping[str, int]) -> str | None:
+        """What in `values` breaks this column's bounds, or None when nothing does; `below` is
+        checked where `bounds` gives its limit (a replay table does not know n_actions)."""
+        if not values.size:
+            return None
+        if self.below in bounds and int(values.max()) >= bounds[self.below]:
+            return f"{self.name}: every value must be < {bounds[self.below]}, got " \
+                   f"{int(values.max())}"
+        if self.at_least is not None and int(values.min()) < self.at_least:
+            return f"{self.name}: every value must be >= {self.at_least}, got " \
+                   f"{int(values.min())}"
+        if self.finite and not np.isfinite(values).all():
+            return f"{self.name}: values must be finite"
+        if self.nonnegative and float(values.min()) < 0:
+            return f"{self.name}: values must be >= 0"
+        if self.any_true and not values.reshape(len(values), -1).any(axis=1).all():
+            return f"{self.name}: every item must hold at least one True"
+        return None
+
+
+def column(dtype: str, *item: str, **bounds: Any) -> Any:
+    """Declare a record's field as a column (see `Column`); its arrays hold one row per item."""
+    return field(metadata={_COLUMN: (dtype, item, bounds)})
+
+
+@functools.cache
+def columns(record: type) -> tuple[Column, ...]:
+    """The columns of a record type, in field order."""
+    return tuple(Column(f.name, f.metadata[_COLUMN][0], f.metadata[_COLUMN][1],
+                        **f.metadata[_COLUMN][2])
+                 for f in fields(record) if _COLUMN in f.metadata)
+
+
+def column_arrays(record: type, rows: Sequence[Sequence[Any]]) -> dict[str, np.ndarray]:
+    """One array per column of `record` from rows of values in column order (an actor's steps)."""
+    return {spec.name: np.array(values, spec.dtype)
+            for spec, values in zip(columns(record), zip(*rows, strict=True), strict=True)}
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class D1Step:
+    """A controller step's columns (D1): what an actor's segment carries per step, the table
+    stores per slot and a batch samples."""
+
+    action: np.ndarray = column("uint8", below="n_actions")
+    goal: np.ndarray = column("uint8", below="n_goals")
+    intrinsic: np.ndarray = column("float32", finite=True)  # the critic's reward
+    extrinsic: np.ndarray = column("float32", finite=True)  # the game's reward
+    goal_reached: np.ndarray = column("bool")
+    terminal: np.ndarray = column("bool")
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class D2Option:
+    """A meta step's columns (D2) other than its states, whose form differs in a batch."""
+
+    goal: np.ndarray = column("uint8", below="n_goals")
+    extrinsic_return: np.ndarray = column("float32", finite=True)  # F, over the option
+    terminal: np.ndarray = column("bool")
+    steps: np.ndarray = column("int32", at_least=1)  # N
+    next_goals: np.ndarray = column("bool", "n_goals", any_true=True)  # choosable at end_state
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class Sampled:
+    """What every sampled batch carries beside its table's columns: each frame once, and per
+    item where it is stored (for priority updates) and its importance weight (1 when uniform)."""
+
+    frames: np.ndarray  # uint8 (U, *frame)
+    indices: np.ndarray = column("int64", at_least=0)
+    weights: np.ndarray = column("float32", finite=True, nonnegative=True)
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class D1Segment(D1Step):
     """Consecutive controller steps of one actor's episode; each frame is sent once.
 
     `frames` holds the n new frames f_{k+1}..f_{k+n} of steps k..k+n-1 (k = first_step), with
@@ -68,12 +177,6 @@ class D1Segment:
     episode: int
     first_step: int
     frames: np.ndarray  # uint8 (n or n + 1, *frame)
-    action: np.ndarray  # uint8 (n,)
-    goal: np.ndarray  # uint8 (n,)
-    intrinsic: np.ndarray  # float32 (n,)
-    extrinsic: np.ndarray  # float32 (n,)
-    goal_reached: np.ndarray  # bool (n,)
-    terminal: np.ndarray  # bool (n,)
     episode_end: bool  # the segment closes the episode (terminal or truncated)
 
     @property
@@ -81,38 +184,24 @@ class D1Segment:
         return int(self.action.shape[0])
 
 
-@dataclass(frozen=True, eq=False)
-class D2Transitions:
+@dataclass(frozen=True, eq=False, kw_only=True)
+class D2Transitions(D2Option):
     """Meta-controller steps, one whole option each."""
 
     sender: Sender
-    start_state: np.ndarray  # uint8 (n, stack, *frame)
-    goal: np.ndarray  # uint8 (n,)
-    extrinsic_return: np.ndarray  # float32 (n,): F
-    end_state: np.ndarray  # uint8 (n, stack, *frame)
-    terminal: np.ndarray  # bool (n,)
-    steps: np.ndarray  # int32 (n,) >= 1: N
-    next_goals: np.ndarray  # bool (n, n_goals): choosable at end_state, at least one
+    start_state: np.ndarray = column("uint8", "state")
+    end_state: np.ndarray = column("uint8", "state")
 
     def __len__(self) -> int:
         return int(self.goal.shape[0])
 
 
-@dataclass(frozen=True, eq=False)
-class D1Batch:
+@dataclass(frozen=True, eq=False, kw_only=True)
+class D1Batch(D1Step, Sampled):
     """A minibatch of controller steps, frames once each."""
 
-    frames: np.ndarray  # uint8 (U, *frame)
-    state: np.ndarray  # int32 (B, stack): rows of `frames`
-    next_state: np.ndarray  # int32 (B, stack)
-    action: np.ndarray  # uint8 (B,)
-    goal: np.ndarray  # uint8 (B,)
-    intrinsic: np.ndarray  # float32 (B,)
-    extrinsic: np.ndarray  # float32 (B,)
-    goal_reached: np.ndarray  # bool (B,)
-    terminal: np.ndarray  # bool (B,)
-    indices: np.ndarray  # int64 (B,): for priority updates
-    weights: np.ndarray  # float32 (B,): importance weights (1 when uniform)
+    state: np.ndarray = column("int32", "stack", at_least=0, below="frame_rows")
+    next_state: np.ndarray = column("int32", "stack", at_least=0, below="frame_rows")
 
     table = "d1"
 
@@ -125,20 +214,12 @@ class D1Batch:
         return self.goal_reached | self.terminal
 
 
-@dataclass(frozen=True, eq=False)
-class D2Batch:
-    """A minibatch of meta steps, frames once each."""
+@dataclass(frozen=True, eq=False, kw_only=True)
+class D2Batch(D2Option, Sampled):
+    """A minibatch of meta steps, frames once each: the states are rows of `frames`."""
 
-    frames: np.ndarray  # uint8 (U, *frame)
-    start_state: np.ndarray  # int32 (B, stack)
-    end_state: np.ndarray  # int32 (B, stack)
-    goal: np.ndarray  # uint8 (B,)
-    extrinsic_return: np.ndarray  # float32 (B,)
-    terminal: np.ndarray  # bool (B,)
-    steps: np.ndarray  # int32 (B,)
-    next_goals: np.ndarray  # bool (B, n_goals)
-    indices: np.ndarray  # int64 (B,)
-    weights: np.ndarray  # float32 (B,)
+    start_state: np.ndarray = column("int32", "stack", at_least=0, below="frame_rows")
+    end_state: np.ndarray = column("int32", "stack", at_least=0, below="frame_rows")
 
     table = "d2"
 
@@ -202,8 +283,8 @@ class PriorityUpdate:
 
     sender: Sender
     table: str
-    indices: np.ndarray  # int64 (K,) >= 0
-    priorities: np.ndarray  # float32 (K,) finite, >= 0
+    indices: np.ndarray = column("int64", at_least=0)
+    priorities: np.ndarray = column("float32", finite=True, nonnegative=True)
 
 
 @dataclass(frozen=True, eq=False)
