@@ -51,6 +51,11 @@ def replay_d1_size(session, keys: Keys) -> int:
 def fill_d1(session, keys: Keys, transitions: int) -> None:
     """Publish random-frame episodes until the replay server holds `transitions`."""
     rng = np.random.default_rng(0)
+    deadline = time.monotonic() + 30
+    while replay_d1_size(session, keys) < 0:  # what is put before the server serves is lost
+        if time.monotonic() > deadline:
+            raise SystemExit("the replay server did not answer its status in 30 s")
+        time.sleep(0.2)
     publisher = declare_data_publisher(session, keys.d1("filler"))
     sender = Sender(RUN, "actor", "filler")
     zeros = np.zeros(STEPS, np.uint8)
