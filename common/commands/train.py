@@ -31,6 +31,8 @@ from hdqn.common.transport.access import SECURE_ENV, check_guards, config_path
 
 STOP_ORDER = ("actor", "learner", "replay", "router")
 GRACE_S = {"actor": 10.0, "learner": 60.0, "replay": 120.0, "router": 10.0}
+ROUTER_PORT_FILE = "router.port"  # in the run directory: the port the run's router listens on
+ROUTER_START_S = 30.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--envs", type=int, help="environments per actor (default actor.envs)")
     parser.add_argument("--run", help="run name (default run.name)")
     parser.add_argument("--run-dir", help="run directory (default runs/<run>)")
-    parser.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1")
+    parser.add_argument("--port", type=int, default=7447,
+                        help="router port on 127.0.0.1 (default 7447); 0: any free port, "
+                             f"written to <run_dir>/{ROUTER_PORT_FILE} and train-result.json")
     parser.add_argument("--duration", type=float, help="stop after this many seconds")
     parser.add_argument("--steps", type=int, help="stop after this many environment steps")
     parser.add_argument("--device", help="learner device: cpu, cuda, auto")
@@ -47,6 +51,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--secure", nargs="?", const="", metavar="DIR",
                         help="authentication and access control by role, from DIR (default "
                              "<run_dir>/secure, made with hdqn secure init if missing)")
+
+
+class RouterStartError(RuntimeError):
+    """The run's router did not come up: nothing else is started."""
 
 
 @dataclass
@@ -69,8 +77,11 @@ def secure_directory(args: argparse.Namespace, config: Config) -> Path | None:
     return Path(args.secure or config.run.directory() / "secure").resolve()
 
 
-def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, str, list[str]]]:
-    """(role, id, argv) of every process of the run, in start order."""
+def child_commands(args: argparse.Namespace, config: Config,
+                   port: int | None = None) -> list[tuple[str, str, list[str]]]:
+    """(role, id, argv) of every process of the run, in start order: the router listens on
+    --port and writes the port it got to <run_dir>/router.port; the others connect to `port`,
+    the one it got (default --port)."""
     hdqn = [sys.executable, "-m", "hdqn.common.cli", "--log-level", args.log_level]
     shared = ["--profile", args.profile, "--domain", config.run.domain, "--agent",
               config.run.agent, "--run", config.run.name]
@@ -81,9 +92,10 @@ def child_commands(args: argparse.Namespace, config: Config) -> list[tuple[str, 
         shared += ["--config", args.config]
     for item in args.overrides:
         shared += ["--set", item]
-    endpoint = f"tcp/127.0.0.1:{args.port}"
-    connect = ["--connect", endpoint]
-    commands = [("router", "0", [*hdqn, "router", "--listen", endpoint, *shared])]
+    port_file = config.run.directory() / ROUTER_PORT_FILE
+    commands = [("router", "0", [*hdqn, "router", "--listen", f"tcp/127.0.0.1:{args.port}",
+                                 "--port-file", str(port_file), *shared])]
+    connect = ["--connect", f"tcp/127.0.0.1:{args.port if port is None else port}"]
     commands.append(("replay", "0", [*hdqn, "replay", *connect, *shared]))
     learner = [*hdqn, "learner", *connect, *shared]
     if args.device:
@@ -106,7 +118,12 @@ class Launcher:
         self.stop = threading.Event()
         self.stop_reason = ""
         self.stop_cause = ""
+        self.port: int | None = None  # the router's, once it listens
         self.log = process_logger("train", config.run.name)
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
 
     def request_stop(self, reason: str, cause: str = "") -> None:
         """Stop the run; `cause` (steps, duration, signal, child, actors) goes into
@@ -120,24 +137,53 @@ class Launcher:
         with atomic_write(self.run_dir / "train-result.json") as handle:
             handle.write(json.dumps({"stopped_by": self.stop_cause, "reason": self.stop_reason,
                                      "env_steps": env_steps, "seconds": round(seconds, 1),
-                                     "exit_code": code}, indent=1).encode())
+                                     "exit_code": code, "router_port": self.port,
+                                     "children": {c.name: {"pid": c.process.pid,
+                                                           "exit_code": c.process.returncode}
+                                                  for c in self.children}},
+                                    indent=1).encode())
 
     def start(self) -> None:
+        """The router first, and once it listens the others, given the port it got.
+        RouterStartError when it reports none in ROUTER_START_S."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         with atomic_write(self.run_dir / "config.json") as handle:
             handle.write(json.dumps(to_dict(self.config), indent=1).encode())
+        port_file = self.run_dir / ROUTER_PORT_FILE
+        port_file.unlink(missing_ok=True)  # an earlier run's
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env.pop(SECURE_ENV, None)  # secure or not as this run says, not as the shell does
-        for role, ident, argv in child_commands(self.args, self.config):
-            log_path = self.log_dir / f"{role}-{ident}.log"
-            with open(log_path, "ab") as log_file:
-                process = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
-                                           stdin=subprocess.DEVNULL, env=env,
-                                           start_new_session=True)
-            self.children.append(Child(role, ident, process, log_path))
-            self.log.info("started %s/%s pid %d, log %s", role, ident, process.pid, log_path)
-            if role == "router":
-                time.sleep(0.5)  # clients retry, but a router up first saves their backoff
+        self._start_child(*child_commands(self.args, self.config)[0], env)
+        self.port = self._wait_for_port(port_file)
+        self.log.info("router listening on %s", self.endpoint)
+        for role, ident, argv in child_commands(self.args, self.config, self.port)[1:]:
+            self._start_child(role, ident, argv, env)
+
+    def _start_child(self, role: str, ident: str, argv: list[str], env: dict[str, str]) -> None:
+        log_path = self.log_dir / f"{role}-{ident}.log"
+        with open(log_path, "ab") as log_file:
+            process = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL, env=env,
+                                       start_new_session=True)
+        self.children.append(Child(role, ident, process, log_path))
+        self.log.info("started %s/%s pid %d, log %s", role, ident, process.pid, log_path)
+
+    def _wait_for_port(self, port_file: Path) -> int:
+        router = self.children[0].process
+        deadline = time.monotonic() + ROUTER_START_S
+        while not port_file.exists():
+            if router.poll() is not None:
+                raise RouterStartError(f"the router exited with code {router.returncode} "
+                                       f"before listening; see {self.children[0].log_path}")
+            if self.stop.is_set():
+                raise RouterStartError(f"stopped ({self.stop_reason}) before the router "
+                                       "listened")
+            if time.monotonic() >= deadline:
+                raise RouterStartError(f"the router did not report a port in "
+                                       f"{ROUTER_START_S:.0f} s ({port_file}); see "
+                                       f"{self.children[0].log_path}")
+            time.sleep(0.05)
+        return int(port_file.read_text())
 
     def check_children(self) -> None:
         for child in self.children:
@@ -216,6 +262,9 @@ def run(args: argparse.Namespace) -> int:
     if args.actors < 1:
         print("hdqn train: --actors must be at least 1", file=sys.stderr)
         return 2
+    if not 0 <= args.port <= 65535:
+        print("hdqn train: --port must be 0 (any free port) to 65535", file=sys.stderr)
+        return 2
     from hdqn.common.transport.keys import Keys
     from hdqn.common.transport.session import (
         ZenohSettings,
@@ -224,22 +273,24 @@ def run(args: argparse.Namespace) -> int:
         open_session,
     )
 
-    endpoint = f"tcp/127.0.0.1:{args.port}"
-    settings = ZenohSettings(run=config.run.name, connect=(endpoint,), connect_timeout_s=15.0,
-                             explicit_connect=True)
     secure = secure_directory(args, config)
     if secure is not None:
-        _prepare_secure(secure, config.run.name, endpoint)
-        settings = dataclasses.replace(settings, config_file=str(config_path(secure, "status")))
+        _prepare_secure(secure, config.run.name, f"tcp/127.0.0.1:{args.port}")
     launcher = Launcher(args, config)
     keys = Keys(config.run.name)
     started = time.monotonic()
     interactive = sys.stderr.isatty()
     env_steps = 0
+    failed = False  # the router did not come up
     # SIGINT/SIGTERM during the shutdown below must not cut it short: still ours.
     with stop_on_signals(launcher.request_stop):
         try:
             launcher.start()
+            settings = ZenohSettings(run=config.run.name, connect=(launcher.endpoint,),
+                                     connect_timeout_s=15.0, explicit_connect=True)
+            if secure is not None:
+                settings = dataclasses.replace(settings,
+                                               config_file=str(config_path(secure, "status")))
             with open_session(settings) as session:
                 last_line = 0.0
                 while not launcher.stop.wait(args.status_every):
@@ -262,11 +313,15 @@ def run(args: argparse.Namespace) -> int:
                 final = _progress_text(collect_status(session, keys, timeout_s=1.0), started)
             launcher.log.info("stopping (%s)", launcher.stop_reason)
             launcher.log.info("%s", final)
+        except RouterStartError as error:
+            launcher.log.error("%s", error)
+            launcher.request_stop(str(error), "router")
+            failed = True
         except ZenohSetupError as error:
             launcher.log.error("cannot reach the run's router: %s", error)
             launcher.check_children()
         finally:
-            code = launcher.shutdown()
+            code = max(launcher.shutdown(), int(failed))
             launcher.write_result(env_steps, time.monotonic() - started, code)
     print(f"run directory: {launcher.run_dir} (metrics: {launcher.run_dir / 'metrics'}, "
           f"checkpoints: {launcher.run_dir / 'checkpoints'}, logs: {launcher.log_dir}); "

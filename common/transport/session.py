@@ -85,6 +85,8 @@ class ZenohSettings:
     explicit_connect: bool = False
     explicit_listen: bool = False
     explicit_mode: bool = False
+    # The session's own admin space, read-only (a router that reports the port it bound).
+    admin_space: bool = False
 
 
 def zenoh_settings(args: argparse.Namespace, config: Config) -> ZenohSettings:
@@ -160,6 +162,10 @@ def session_config(settings: ZenohSettings, mode: str | None = None) -> zenoh.Co
             listen = [DEFAULT_ROUTER_LISTEN]
         _insert(zconfig, "listen/endpoints", listen, "listen endpoints")
 
+    if settings.admin_space:
+        _insert(zconfig, "adminspace", {"enabled": True,
+                                        "permissions": {"read": True, "write": False}},
+                "admin space")
     if json.loads(zconfig.get_json("scouting/multicast/enabled")) is None:
         _insert(zconfig, "scouting/multicast/enabled", settings.multicast_scouting,
                 "multicast scouting")
