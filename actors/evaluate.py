@@ -167,6 +167,7 @@ def annotate(screen: np.ndarray, box: Sequence[int] | None, goal_name: str, scor
     height, width = screen.shape[:2]
     big = cv2.resize(screen, (width * scale, height * scale), interpolation=cv2.INTER_NEAREST)
     strip = max(14 * scale, big.shape[1] // 12)
+    strip += (big.shape[0] + strip) % 2  # H.264's 4:2:0 frames have an even height
     frame = np.zeros((big.shape[0] + strip, big.shape[1], 3), np.uint8)
     frame[:big.shape[0]] = big
     if box is not None:
@@ -252,8 +253,8 @@ def play(agent: Agent, episodes: int, epsilon: float, seed: int,
 
 
 def format_table(summaries: Sequence[EpisodeSummary], domain: Domain, flat: bool = False) -> str:
-    """Per episode and on average; then how often each goal was chosen and reached (flat DQN
-    chooses no goals)."""
+    """Per episode and on average; then how often each goal chosen was chosen and reached,
+    and which were never chosen (flat DQN chooses no goals)."""
     events = domain.events
     header = (f"{'episode':>7}  {'steps':>6}  {'return':>7}  {'goals chosen':>12}  "
               f"{'goals reached':>13}" + "".join(f"  {event:>5}" for event in events))
@@ -276,11 +277,16 @@ def format_table(summaries: Sequence[EpisodeSummary], domain: Domain, flat: bool
         return "\n".join(lines)
     width = max(len(name) for name in domain.goal_names)
     lines += ["", f"{'goal':<{width}}  {'chosen':>6}  {'reached':>7}  {'success':>7}"]
+    never = []
     for goal, name in enumerate(domain.goal_names):
         chosen = sum(s.goals_chosen.count(goal) for s in summaries)
         reached = sum(s.goals_reached.count(goal) for s in summaries)
-        success = f"{reached / chosen:.0%}" if chosen else "-"
-        lines.append(f"{name:<{width}}  {chosen:>6}  {reached:>7}  {success:>7}")
+        if not chosen:  # of many goals, a layout may hold few
+            never.append(name)
+            continue
+        lines.append(f"{name:<{width}}  {chosen:>6}  {reached:>7}  {reached / chosen:>7.0%}")
+    if never:
+        lines.append(f"never chosen: {', '.join(never)}")
     return "\n".join(lines)
 
 

@@ -1,14 +1,18 @@
-"""h-DQN against flat DQN on MiniGrid's DoorKey, through the processes `hdqn train` starts.
+"""h-DQN against flat DQN on a MiniGrid task, through the processes `hdqn train` starts.
 
 For every method (h-DQN, `--agent dqn`) and seed: `hdqn train --domain minigrid` (router, replay
 server, learner, one actor) runs until the same env-step budget, then its newest checkpoint
 plays 100 episodes greedily (epsilon 0 at both levels, each episode of a new layout, the
 task's own step limit). The table gives method, env, seed, env steps, greedy success (share of
-episodes that reach the goal square) and mean extrinsic return; the learning curves (the share
-of training episodes that reached the goal, by env steps, with exploration) go to
-<out>/learn_minigrid.png, every number to <out>/learn_minigrid.json.
+episodes that solve the task: DoorKey's and MultiRoom's goal square reached, Unlock's door
+opened, the box or ball picked up in UnlockPickup, BlockedUnlockPickup and KeyCorridor) and
+mean extrinsic return; the learning curves (the share of training episodes that solved it, by
+env steps, with exploration) go to <out>/learn_minigrid.png, every number to
+<out>/learn_minigrid.json. Any task of the supported families runs; one without a budget here
+needs --steps.
 
 Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-6x6-v0] [--seeds 3]
+     .venv/bin/python -m bench.learn_minigrid --env MiniGrid-UnlockPickup-v0 --steps 400000
      .venv/bin/python -m bench.learn_minigrid --quick      # 5x5, one seed each, a few minutes
 """
 
@@ -25,6 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from hdqn.actors.evaluate import load_agent, play
+from hdqn.common.config import minigrid_family, minigrid_tasks
+from hdqn.common.domains.minigrid.families import FAMILIES
 from hdqn.common.harness.local_processes import free_port, hdqn_command
 from hdqn.common.model.networks import prepare_torch
 
@@ -51,22 +57,23 @@ def train(env_id: str, method: str, seed: int, steps: int, run_dir: Path,
     return time.monotonic() - started
 
 
-def greedy(run_dir: Path, seed: int) -> tuple[float, float, int]:
-    """(greedy success, mean extrinsic return, env steps trained) of the newest checkpoint."""
+def greedy(run_dir: Path, seed: int, solved_by: str) -> tuple[float, float, int]:
+    """(greedy success, mean extrinsic return, env steps trained) of the newest checkpoint;
+    an episode succeeds where the event `solved_by` happens."""
     agent = load_agent(run_dir)
     prepare_torch(1)
     summaries = play(agent, EPISODES, epsilon=0.0, seed=10_000 + seed)
-    success = np.mean([s.events.get("goal", 0) > 0 for s in summaries])
+    success = np.mean([s.events.get(solved_by, 0) > 0 for s in summaries])
     ret = np.mean([s.extrinsic_return for s in summaries])
     return float(success), float(ret), int(agent.counters.get("env_steps", 0))
 
 
-def curve(run_dir: Path) -> tuple[list[float], list[float]]:
-    """(env steps, share of training episodes that reached the goal) from the metrics."""
+def curve(run_dir: Path, solved_by: str) -> tuple[list[float], list[float]]:
+    """(env steps, share of training episodes that solved the task) from the metrics."""
     steps, values = [], []
     with open(run_dir / "metrics" / "scalars.csv") as handle:
         for row in csv.DictReader(handle):
-            if row["tag"] == "actors/goal":
+            if row["tag"] == f"actors/{solved_by}":
                 steps.append(float(row["step"]))
                 values.append(float(row["value"]))
     return steps, values
@@ -91,7 +98,7 @@ def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
                  for b in range(bins)]
         ax.plot((edges[:-1] + edges[1:]) / 2, means, color=colours[run["method"]], alpha=0.8,
                 label=f"{run['method']} seed {run['seed']}")
-    ax.set(xlabel="environment steps", ylabel="training episodes reaching the goal",
+    ax.set(xlabel="environment steps", ylabel="training episodes solving the task",
            title=f"{runs[0]['env']}: h-DQN and flat DQN (with exploration)", ylim=(-0.02, 1.02))
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -101,7 +108,9 @@ def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="MiniGrid-DoorKey-6x6-v0", choices=sorted(BUDGETS))
+    parser.add_argument("--env", default="MiniGrid-DoorKey-6x6-v0", metavar="ENV_ID",
+                        choices=sorted(minigrid_tasks()),
+                        help="a task of the supported families (default DoorKey-6x6)")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--steps", type=int, help="env steps per run (default: per env)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
@@ -113,7 +122,10 @@ def main() -> None:
     args = parser.parse_args()
     env_id = "MiniGrid-DoorKey-5x5-v0" if args.quick else args.env
     seeds = 1 if args.quick else args.seeds
-    steps = args.steps or BUDGETS[env_id]
+    steps = args.steps or BUDGETS.get(env_id)
+    if steps is None:
+        parser.error(f"no default budget for {env_id}: give --steps")
+    solved_by = FAMILIES[minigrid_family(env_id)].solved_by
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"{env_id}: {', '.join(args.methods)}, seeds 0..{seeds - 1}, {steps:,} env steps "
@@ -126,10 +138,10 @@ def main() -> None:
         for method in args.methods:
             run_dir = out / f"{method}-{seed}"
             seconds = train(env_id, method, seed, steps, run_dir, args.overrides)
-            success, ret, trained = greedy(run_dir, seed)
+            success, ret, trained = greedy(run_dir, seed, solved_by)
             runs.append({"method": method, "env": env_id, "seed": seed, "env_steps": trained,
                          "greedy_success": success, "mean_return": ret, "seconds": seconds,
-                         "curve": curve(run_dir)})
+                         "curve": curve(run_dir, solved_by)})
             print(f"{method:<6} {env_id:<26} {seed:>4} {trained:>10,} {success:>15.2f} "
                   f"{ret:>12.3f} {seconds / 60:>8.1f}", flush=True)
     for method in args.methods:

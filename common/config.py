@@ -85,9 +85,10 @@ class MontezumaConfig:
 
 @dataclass
 class MinigridConfig:
-    env_id: str = _f("MiniGrid-DoorKey-6x6-v0", doc="a DoorKey task of Farama's minigrid: "
-                     "MiniGrid-DoorKey-5x5-v0, -6x6-v0, -8x8-v0 or -16x16-v0 (6x6: the "
-                     "largest that learns within minutes on 2 cores)")
+    env_id: str = _f("MiniGrid-DoorKey-6x6-v0", doc="a task of Farama's minigrid of the "
+                     "families DoorKey, Unlock, UnlockPickup, BlockedUnlockPickup, KeyCorridor "
+                     "and MultiRoom, every size (default DoorKey-6x6, the largest that learns "
+                     "within minutes on 2 cores; the test profile's default: DoorKey-5x5)")
     option_limit_per_side: int = _f(4, lo=0, doc="an option ends unreached after this many "
                                     "times the grid's side in steps; 0: no limit")
     reward_scale: float = _f(1.0, lo=0.0, doc="the extrinsic reward (at most 1) times this")
@@ -290,6 +291,7 @@ DOMAIN_PROFILES: dict[tuple[str, str], dict[str, Any]] = {
         "exploration.anneal_steps": 20_000,
     },
     ("minigrid", "test"): {
+        # The test profile's default task: a task the user sets (TOML, --set) comes after it.
         "minigrid.env_id": "MiniGrid-DoorKey-5x5-v0",
         "exploration.phase1_steps": 5_000,
         "exploration.anneal_steps": 30_000,
@@ -309,6 +311,39 @@ RENAMED: dict[str, tuple[str | None, str]] = {
                                             "flat DQN's discount; the controller's is "
                                             "learner.controller_gamma)"),
 }
+
+
+# minigrid's task families h-DQN plays, by the class each task id is registered with (so a
+# family holds every size minigrid registers, and BabyAI's look-alikes are not in it).
+MINIGRID_FAMILIES: dict[str, str] = {
+    "DoorKey": "minigrid.envs:DoorKeyEnv",
+    "Unlock": "minigrid.envs:UnlockEnv",
+    "UnlockPickup": "minigrid.envs:UnlockPickupEnv",
+    "BlockedUnlockPickup": "minigrid.envs:BlockedUnlockPickupEnv",
+    "KeyCorridor": "minigrid.envs:KeyCorridorEnv",
+    "MultiRoom": "minigrid.envs:MultiRoomEnv",
+}
+
+
+def minigrid_tasks() -> dict[str, str]:
+    """Every task id minigrid registers in a supported family -> the family's name."""
+    import gymnasium
+    import minigrid
+
+    gymnasium.register_envs(minigrid)
+    family_of = {entry: name for name, entry in MINIGRID_FAMILIES.items()}
+    return {env_id: family_of[spec.entry_point] for env_id, spec in gymnasium.registry.items()
+            if spec.entry_point in family_of}
+
+
+def minigrid_family(env_id: str) -> str:
+    """The family of a supported minigrid task; a ConfigError naming the families otherwise."""
+    family = minigrid_tasks().get(env_id)
+    if family is None:
+        raise ConfigError(f"minigrid.env_id: {env_id!r} is not a supported task; the supported "
+                          f"families are {', '.join(MINIGRID_FAMILIES)} (every size minigrid "
+                          f"registers, e.g. MiniGrid-KeyCorridorS3R1-v0)")
+    return family
 
 
 def updates_per_env_step(learner: LearnerConfig, table: str) -> float:
@@ -423,7 +458,8 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> Iterable[tuple[str, 
 
 
 def check_consistency(config: Config) -> None:
-    """Rules that span fields, and the agent, which is one of common/agents/'s modules."""
+    """Rules that span fields, the agent, which is one of common/agents/'s modules, and a
+    MiniGrid run's task, which is one of the supported families'."""
     from hdqn.common import agents
 
     if config.run.agent not in agents.names():
@@ -439,6 +475,8 @@ def check_consistency(config: Config) -> None:
         if low > cap:
             raise ConfigError(f"replay.{table}_min_size: expected at most replay.{table}_capacity "
                               f"({cap}), got {low}")
+    if config.run.domain == "minigrid":
+        minigrid_family(config.minigrid.env_id)
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),

@@ -5,10 +5,10 @@ value). This module reads it as it stands, also while the run goes on: the last 
 learner is half way through writing it, is left out. It draws
 
 - fig6a_extrinsic_reward.png: extrinsic reward per episode over training (Figure 6a);
-- fig6b_key_success.png: the success ratio of the goal "key" (Figure 6b), and how often it is
-  chosen;
-- fig6c_goal_success.png: the success % of each goal over time, and each goal's share of the
-  choices (Figure 6c);
+- fig6b_key_success.png: the success ratio of the goal "key" (Figure 6b; of the keys of every
+  colour together where a MiniGrid family has them), and how often it is chosen;
+- fig6c_goal_success.png: the success % of each goal chosen over time, and each goal's share
+  of the choices (Figure 6c);
 - learner.png: both networks' losses and mean Q, updates/s, and the actors' parameter lag.
 
 Actor rows are means (or sums, for goal counts) over the episodes reported in one second, so
@@ -183,6 +183,32 @@ def goal_counts(scalars: Scalars, name: str) -> tuple[np.ndarray, np.ndarray, np
     return chosen.step, chosen.value, np.rint(ratio * chosen.value)
 
 
+def key_goals(scalars: Scalars) -> list[str]:
+    """The goals that are keys: "key", or one per colour ("red_key", ...) in MiniGrid."""
+    return [name for name in scalars.goal_names() if name == "key" or name.endswith("_key")]
+
+
+def summed_counts(scalars: Scalars, names: list[str]) -> tuple[np.ndarray, np.ndarray,
+                                                                np.ndarray, Series | None]:
+    """(env steps, times chosen, times reached, rows) of several goals together, per row."""
+    if not names:
+        return np.zeros(0), np.zeros(0), np.zeros(0), None
+    rows = scalars.series[CHOSEN + names[0]]
+    chosen, reached = np.zeros(len(rows)), np.zeros(len(rows))
+    for name in names:
+        own = scalars.series[CHOSEN + name]
+        _, _, hits = goal_counts(scalars, name)
+        chosen += np.nan_to_num(own.at(rows))
+        reached += np.nan_to_num(Series(own.wall_time, own.step, hits).at(rows))
+    return rows.step, chosen, reached, rows
+
+
+def chosen_goals(scalars: Scalars) -> list[str]:
+    """The goals chosen at least once (of many goals, a layout may hold few)."""
+    return [name for name in scalars.goal_names()
+            if np.nansum(scalars.series[CHOSEN + name].value) > 0]
+
+
 def choices_per_row(scalars: Scalars, rows: Series) -> np.ndarray:
     """All goals chosen (of any goal) on each row of `rows`."""
     total = np.zeros(len(rows))
@@ -229,22 +255,24 @@ def plot_key(scalars: Scalars, bins: int, phase2: float | None, path: Path) -> P
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    step, chosen, reached = goal_counts(scalars, "key")
-    if not len(step):
+    keys = key_goals(scalars)
+    step, chosen, reached, rows = summed_counts(scalars, keys)
+    if rows is None:
         _no_data(ax, "choices of the key")
     else:
         edges = bin_edges([step], bins)
         centres, ratio = binned_ratio(step, reached, chosen, edges)
         ax.plot(centres, ratio, color="tab:red", linewidth=2, marker=".",
                 label="success ratio: reached / chosen")
-        total = choices_per_row(scalars, scalars.series[CHOSEN + "key"])
+        total = choices_per_row(scalars, rows)
         centres, share = binned_ratio(step, chosen, total, edges)
         ax.plot(centres, share, color="tab:gray", linewidth=1.5,
                 label="share of all goals chosen")
         _mark_phase(ax, phase2)
         ax.set_ylim(-0.02, 1.02)
         ax.legend(loc="upper left", fontsize=8)
-    ax.set(title="(b) Success ratio for reaching the goal 'key'", xlabel="environment steps",
+    which = "the goal 'key'" if len(keys) <= 1 else "a key (of any colour)"
+    ax.set(title=f"(b) Success ratio for reaching {which}", xlabel="environment steps",
            ylabel="ratio")
     return _save(fig, path)
 
@@ -253,7 +281,7 @@ def plot_goals(scalars: Scalars, bins: int, phase2: float | None, path: Path) ->
     import matplotlib.pyplot as plt
 
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 7), sharex=True)
-    names = scalars.goal_names()
+    names = chosen_goals(scalars)
     if not names:
         _no_data(top, "goals")
         _no_data(bottom, "goals")

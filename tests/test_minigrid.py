@@ -13,7 +13,12 @@ from minigrid.core.actions import Actions
 
 from hdqn.common.config import load_config
 from hdqn.common.domains import make_domain
-from hdqn.common.domains.minigrid.env import ACTIONS, PLANES, DoorKeyEnv, P
+from hdqn.common.domains.minigrid.env import GridEnv
+from hdqn.common.domains.minigrid.families import FAMILIES
+
+DOORKEY = FAMILIES["DoorKey"]
+PLANES, P = DOORKEY.planes, DOORKEY.plane
+KEY, DOOR, GOAL = range(3)
 
 LEFT, RIGHT, FORWARD, PICKUP, TOGGLE = range(5)
 DIRECTIONS = ((1, 0), (0, 1), (-1, 0), (0, -1))
@@ -23,8 +28,8 @@ def domain(env_id: str = "MiniGrid-DoorKey-8x8-v0"):
     return make_domain(load_config(None, ["run.domain=minigrid", f"minigrid.env_id={env_id}"]))
 
 
-def expected_planes(env: DoorKeyEnv) -> np.ndarray:
-    """The planes from minigrid's own encoding of the grid (independent of DoorKeyEnv)."""
+def expected_planes(env: GridEnv) -> np.ndarray:
+    """The planes from minigrid's own encoding of the grid (independent of GridEnv)."""
     task = env.task
     encoded = task.grid.encode()  # (W, H, 3): object, colour, state
     objects, states = encoded[..., 0].T, encoded[..., 2].T  # (H, W)
@@ -40,7 +45,7 @@ def expected_planes(env: DoorKeyEnv) -> np.ndarray:
     return planes
 
 
-def route(env: DoorKeyEnv):
+def route(env: GridEnv):
     """Actions that solve the layout, to be taken as they come: face the key, pick it up, face
     the door, open it, walk through and on to the goal; each leg planned by breadth-first search
     over (x, y, facing) on the grid as the previous legs left it."""
@@ -73,22 +78,22 @@ def route(env: DoorKeyEnv):
                     queue.append(nxt)
         raise AssertionError(f"no way to {target}")
 
-    yield from walk(env.key_pos, False, onto=False)
+    yield from walk(env.goal_cells(KEY)[0], False, onto=False)
     yield PICKUP
-    yield from walk(env.door_pos, False, onto=False)
+    yield from walk(env.goal_cells(DOOR)[0], False, onto=False)
     yield TOGGLE
-    yield from walk(env.goal_pos, True, onto=True)
+    yield from walk(env.goal_cells(GOAL)[0], True, onto=True)
 
 
 @pytest.mark.parametrize("env_id", ["MiniGrid-DoorKey-5x5-v0", "MiniGrid-DoorKey-8x8-v0"])
 def test_planes_are_the_grid_read_exactly_through_random_play(env_id):
-    env = DoorKeyEnv(env_id, seed=3)
+    env = GridEnv(env_id, seed=3)
     rng = np.random.default_rng(3)
     state, _ = env.reset()
     seen_carrying = False
     for _ in range(3000):
         assert np.array_equal(state[0], expected_planes(env))
-        state, _, terminated, truncated, info = env.step(int(rng.integers(len(ACTIONS))))
+        state, _, terminated, truncated, info = env.step(int(rng.integers(len(env.actions))))
         if info["carrying"]:
             seen_carrying = True
             assert state[0, P["key"]].sum() == 0 and state[0, P["carrying_key"]].all()
@@ -99,16 +104,16 @@ def test_planes_are_the_grid_read_exactly_through_random_play(env_id):
 
 
 def test_skipping_the_egocentric_view_plays_minigrids_own_game():
-    ours, theirs = DoorKeyEnv("MiniGrid-DoorKey-8x8-v0"), gym.make(
+    ours, theirs = GridEnv("MiniGrid-DoorKey-8x8-v0"), gym.make(
         "MiniGrid-DoorKey-8x8-v0").unwrapped
     rng = np.random.default_rng(5)
     for episode in range(20):
         ours.reset(seed=episode)
         theirs.reset(seed=episode)
         for _ in range(200):
-            action = int(rng.integers(len(ACTIONS)))
+            action = int(rng.integers(len(ours.actions)))
             _, reward, terminated, truncated, _ = ours.step(action)
-            _, their_reward, their_end, their_cut, _ = theirs.step(ACTIONS[action])
+            _, their_reward, their_end, their_cut, _ = theirs.step(ours.actions[action])
             assert (reward, terminated, truncated) == (their_reward, their_end, their_cut)
             assert ours.task.hash() == theirs.hash()
             if terminated or truncated:
@@ -126,7 +131,8 @@ def test_a_solved_layout_fires_key_door_and_goal_in_order(seed):
     for action in route(env):
         state, reward, terminated, _, info = env.step(action)
         x, y = env.task.agent_pos
-        if (x, y) == env.door_pos:  # in the doorway: the door keeps its plane under the agent
+        # In the doorway the door keeps its plane under the agent.
+        if (x, y) == env.goal_cells(DOOR)[0]:
             doorway = True
             assert state[0, P["door_open"], y, x] == 1 and state[0, P["agent_right"]:P[
                 "agent_up"] + 1, y, x].sum() == 1
@@ -158,9 +164,11 @@ def test_goal_masks_are_their_entities_planes_and_follow_the_key():
             assert cells[0] == {tuple(np.argwhere(states[0][0, P["key"]])[0])}
             assert cells[-1] == set()  # carried: nowhere on the grid
         elif name == "door":
-            assert all(c == {(env.door_pos[1], env.door_pos[0])} for c in cells)
+            (x, y), = env.goal_cells(DOOR)
+            assert all(c == {(y, x)} for c in cells)
         else:
-            assert all(c == {(env.goal_pos[1], env.goal_pos[0])} for c in cells)
+            (x, y), = env.goal_cells(GOAL)
+            assert all(c == {(y, x)} for c in cells)
 
 
 def test_the_domain_has_the_grids_shapes_and_a_network_that_fits():
@@ -179,10 +187,10 @@ def test_the_domain_has_the_grids_shapes_and_a_network_that_fits():
     assert picture.shape == (160, 160, 3) and (bottom - top, right - left) == (32, 32)
 
 
-def test_only_doorkey_tasks_and_valid_actions_are_taken():
-    with pytest.raises(ValueError, match="only the DoorKey tasks"):
-        DoorKeyEnv("MiniGrid-Empty-8x8-v0")
-    env = DoorKeyEnv("MiniGrid-DoorKey-5x5-v0", seed=0)
+def test_only_supported_tasks_and_valid_actions_are_taken():
+    with pytest.raises(ValueError, match="not a supported task"):
+        GridEnv("MiniGrid-Empty-8x8-v0")
+    env = GridEnv("MiniGrid-DoorKey-5x5-v0", seed=0)
     with pytest.raises(RuntimeError, match="reset"):
         env.step(0)
     env.reset()

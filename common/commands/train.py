@@ -277,6 +277,8 @@ def run(args: argparse.Namespace) -> int:
     if secure is not None:
         _prepare_secure(secure, config.run.name, f"tcp/127.0.0.1:{args.port}")
     launcher = Launcher(args, config)
+    launcher.log.info("task: %s %s, agent %s", config.run.domain,
+                      getattr(config, config.run.domain).env_id, config.run.agent)
     keys = Keys(config.run.name)
     started = time.monotonic()
     interactive = sys.stderr.isatty()

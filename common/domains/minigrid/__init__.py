@@ -1,12 +1,15 @@
-"""MiniGrid's DoorKey tasks: pick up the key, open the door, reach the goal; reward only there.
+"""MiniGrid's tasks of keys, doors, balls, boxes and goal squares; reward only when solved.
 
-The goals are the task's entities, read exactly from the grid: the key (reached when picked
-up), the door (when open) and the goal square (when the agent stands on it, which ends the
-episode). A goal already achieved cannot be chosen: the key while carried, the door while open.
-A goal's mask is the plane of its entity in the state itself (the key where it lies, the door
-whatever its state, the goal square), so masks need no table and follow the entities. The
-network is two layers of 256 units over every plane of every cell (`grid_torso`): the paper's
-Atari network is built to find entities in 84x84 screens, where here every cell is one.
+The goals are the family's vocabulary of (object type, colour) (families.py): DoorKey's key,
+door and goal; UnlockPickup's keys, doors and boxes of every colour; and so on. Each is read
+exactly from the grid and reached by its kind: a key, ball or box when picked up, a door when
+opened, the goal square when the agent stands on it. A goal may be chosen while one of its
+objects can still be reached (lies on the grid, a door of its kind is not open): the others,
+absent from the layout or achieved, are masked out. A goal's mask is the planes of its objects
+in the state itself (a door whatever its state), so masks need no table and follow the
+objects. The network is two layers of 256 units over every plane of every cell
+(`grid_torso`): the paper's Atari network is built to find entities in 84x84 screens, where
+here every cell is one.
 """
 
 from __future__ import annotations
@@ -20,62 +23,70 @@ from torch import nn
 from hdqn.common.algo.loop import Assessment
 from hdqn.common.config import Config, MinigridConfig
 from hdqn.common.domains import Box, Domain
-from hdqn.common.domains.minigrid.env import ACTIONS, PLANES, TILE, DoorKeyEnv, P
+from hdqn.common.domains.minigrid.env import TILE, GridEnv
+from hdqn.common.domains.minigrid.families import Family
 from hdqn.common.model.networks import grid_torso
 from hdqn.common.transport.messages import Shapes
 
-GOALS = ("key", "door", "goal")
-GOAL_PLANES = {"key": ("key",), "door": ("door_locked", "door_closed", "door_open"),
-               "goal": ("goal",)}
 
+class GridCritic:
+    """Intrinsic reward 1 when the goal is reached (its object picked up, its door opened, its
+    square stood on), -`step_cost` for every other step."""
 
-class DoorKeyCritic:
-    """Intrinsic reward 1 when the goal is achieved (key carried, door open, goal square),
-    -`step_cost` for every other step."""
-
-    def __init__(self, step_cost: float) -> None:
+    def __init__(self, family: Family, step_cost: float) -> None:
+        self.names = tuple(goal.name for goal in family.goals)
         self.step_cost = step_cost
 
     def reset(self, info: dict[str, Any]) -> None:
-        """Stateless: the grid says what is achieved."""
+        """Stateless: the grid says what is reached."""
 
     def assess(self, goal: int, info: dict[str, Any], terminated: bool) -> Assessment:
-        reached = (info["carrying"], info["door_open"], info["at_goal"])[goal]
         events = tuple(info["events"])
-        if reached:
-            return Assessment(1.0, True, (*events, f"goal:{GOALS[goal]}"))
+        if goal in info["reached"]:
+            return Assessment(1.0, True, (*events, f"goal:{self.names[goal]}"))
         return Assessment(-self.step_cost, False, events)
 
     def available(self, info: dict[str, Any]) -> np.ndarray:
-        return np.array([not info["carrying"], not info["door_open"], True])
+        """The goals that can still be reached; all of them where none can (the task lost, a
+        box toggled away, or just solved), so that an option is still chosen and runs out."""
+        available = np.array(info["available"], bool)
+        return available if available.any() else np.ones_like(available)
 
 
 class MinigridDomain(Domain):
     name = "minigrid"
-    goal_names = GOALS
     pixel_scale = 1.0
-    events = ("key", "door", "goal")
 
     def __init__(self, cfg: MinigridConfig) -> None:
         self.cfg = cfg
         self.hidden = cfg.hidden
-        probe = DoorKeyEnv(cfg.env_id)
+        probe = GridEnv(cfg.env_id)
+        self.family = probe.family
         self.height, self.width = probe.height, probe.width
         probe.close()
-        self.shapes = Shapes((len(PLANES), self.height, self.width), 1, len(ACTIONS), len(GOALS))
+        family = self.family
+        self.goal_names = tuple(goal.name for goal in family.goals)
+        self.events = family.events
+        self.shapes = Shapes((len(family.planes), self.height, self.width), 1,
+                             len(family.actions), len(family.goals))
         self.reward_scale = cfg.reward_scale
         self.max_option_steps = cfg.option_limit_per_side * max(self.height, self.width)
-        selection = np.zeros((len(GOALS), len(PLANES)), np.uint8)
-        for goal, name in enumerate(GOALS):
-            selection[goal, [P[plane] for plane in GOAL_PLANES[name]]] = 1
+        selection = np.zeros((len(family.goals), len(family.planes)), np.uint8)
+        for goal in range(len(family.goals)):
+            selection[goal, list(family.goal_planes(goal))] = 1
         self._selection = torch.from_numpy(selection)
         self._on: dict[torch.device, torch.Tensor] = {}
 
-    def make_env(self, seed: int | None = None) -> DoorKeyEnv:
-        return DoorKeyEnv(self.cfg.env_id, seed)
+    @property
+    def solved_by(self) -> str:
+        """The event that solves the task (of `events`): the reward comes with it."""
+        return self.family.solved_by
 
-    def make_critic(self) -> DoorKeyCritic:
-        return DoorKeyCritic(self.cfg.step_cost)
+    def make_env(self, seed: int | None = None) -> GridEnv:
+        return GridEnv(self.cfg.env_id, seed)
+
+    def make_critic(self) -> GridCritic:
+        return GridCritic(self.family, self.cfg.step_cost)
 
     def torso(self, in_channels: int) -> nn.Sequential:
         return grid_torso(in_channels, self.height, self.width, self.hidden)
@@ -91,10 +102,11 @@ class MinigridDomain(Domain):
         return env.render()
 
     def goal_box(self, env: Any, goal: int) -> Box | None:
-        cell = (env.unwrapped.key_pos, env.unwrapped.door_pos, env.unwrapped.goal_pos)[goal]
-        if cell is None:
+        """The cell of the goal's object nearest the agent (of those it may be reached at)."""
+        cells = env.unwrapped.goal_cells(goal)
+        if not cells:
             return None
-        x, y = cell
+        x, y = cells[0]
         return (y * TILE, x * TILE, (y + 1) * TILE, (x + 1) * TILE)
 
 

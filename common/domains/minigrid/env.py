@@ -1,18 +1,21 @@
-"""A DoorKey task of Farama's minigrid as h-DQN sees it: the whole grid as 0/1 planes.
+"""A task of Farama's minigrid as h-DQN sees it: the whole grid as 0/1 planes.
 
-The observation is one frame, the grid from above, as (planes, height, width) uint8 0/1 in
-`PLANES` order: walls, the key where it lies, the door by its state (locked, closed, open), the
-goal square, the agent on one of four planes by the way it faces, and a plane that is all 1
-while the agent carries the key. The grid is fully observed and the carried key is drawn, so one
-frame is the whole state (a stack of one). It is built from minigrid's own objects, read
-exactly: the door keeps its plane while the agent stands in the doorway, and the key's plane is
-empty while it is carried.
+The observation is one frame, the grid from above, as (planes, height, width) uint8 0/1 in the
+order of the family's `planes` (families.py): walls, each goal's objects where they lie (a
+door on the plane of its state), the goal square, the agent on one of four planes by the way it
+faces, and per kind of object that can be carried a plane that is all 1 while it is. The grid
+is fully observed and the carried object is drawn, so one frame is the whole state (a stack of
+one). It is built from minigrid's own objects, read exactly: a door keeps its plane while the
+agent stands in the doorway, and a carried object's plane is empty. A layout that holds an
+object the family's vocabulary lacks is an error, never an object left out of the planes.
 
 minigrid computes an egocentric view on every step; nothing here uses it, so it is skipped
-(`gen_obs`), which makes a step some forty times cheaper and plays the same game. Actions are
-the five DoorKey needs (left, right, forward, pickup, toggle): drop and done change nothing the
-task needs. `info` of every reset and step holds: carrying (the key), door_open, door_locked,
-at_goal, and events among "key" (picked up), "door" (opened) and "goal" (reached) for this step.
+(`gen_obs`), which makes a step some forty times cheaper and plays the same game. The actions
+are those the family's task needs. `info` of every reset and step holds: available (per goal,
+whether one of its objects lies on the grid, a door of its kind is not open, its goal square
+is there), reached (the goals achieved on this step: an object of the kind picked up, a door
+of the kind opened, the goal square stood on), carrying (the carried object's goal name, or
+""), at_goal, and events: the types achieved on this step ("key", "door", "goal", ...).
 """
 
 from __future__ import annotations
@@ -24,101 +27,151 @@ import gymnasium as gym
 import minigrid
 import numpy as np
 from gymnasium import spaces
-from minigrid.core.actions import Actions
 
+from hdqn.common.config import ConfigError, minigrid_family
 from hdqn.common.domains import FirstResetSeed
+from hdqn.common.domains.minigrid.families import DOOR_STATES, FAMILIES, Family
 
 gym.register_envs(minigrid)
 
-PLANES = ("wall", "key", "door_locked", "door_closed", "door_open", "goal", "agent_right",
-          "agent_down", "agent_left", "agent_up", "carrying_key")
-P = {name: index for index, name in enumerate(PLANES)}
-ACTIONS = (Actions.left, Actions.right, Actions.forward, Actions.pickup, Actions.toggle)
 TILE = 32  # pixels of a cell in rendered pictures
+Cell = tuple[int, int]  # (x, y)
 
 
-def make_task(env_id: str) -> Any:
-    """minigrid's environment for `env_id` (a DoorKey task), without its egocentric view."""
-    if not env_id.startswith("MiniGrid-DoorKey-"):
-        raise ValueError(f"minigrid.env_id {env_id!r}: only the DoorKey tasks are supported "
-                         f"(MiniGrid-DoorKey-5x5-v0 ... -16x16-v0)")
+def make_task(env_id: str) -> tuple[Any, Family]:
+    """minigrid's environment for `env_id`, without its egocentric view, and its family."""
     try:
-        task = gym.make(env_id, disable_env_checker=True).unwrapped
-    except gym.error.Error as error:
-        raise ValueError(f"minigrid.env_id {env_id!r}: {error}") from None
+        family = FAMILIES[minigrid_family(env_id)]
+    except ConfigError as error:
+        raise ValueError(str(error)) from None
+    task = gym.make(env_id, disable_env_checker=True).unwrapped
     task.gen_obs = types.MethodType(lambda self: None, task)
-    return task
+    return task, family
 
 
-class DoorKeyEnv(gym.Env):
+class GridEnv(gym.Env):
     """gymnasium API; observations uint8 (1, planes, height, width) of 0s and 1s."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
 
     def __init__(self, env_id: str, seed: int | None = None) -> None:
-        self.task = make_task(env_id)
+        self.task, self.family = make_task(env_id)
+        self.env_id = env_id
+        self.actions = self.family.actions
         self.render_mode = "rgb_array"
         self.height, self.width = self.task.height, self.task.width
-        self.observation_space = spaces.Box(0, 1, (1, len(PLANES), self.height, self.width),
+        planes = len(self.family.planes)
+        self.observation_space = spaces.Box(0, 1, (1, planes, self.height, self.width),
                                             np.uint8)
-        self.action_space = spaces.Discrete(len(ACTIONS))
+        self.action_space = spaces.Discrete(len(self.actions))
         self._first_seed = FirstResetSeed(seed)
-        self._frame = np.zeros(self.observation_space.shape[1:], np.uint8)
-        self._door: Any = None
-        self._key: Any = None
-        self.door_pos = (0, 0)
-        self.goal_pos = (0, 0)
+        self._goal_of = {(goal.type, goal.colour): index
+                         for index, goal in enumerate(self.family.goals)}
+        self._planes_of = [self.family.goal_planes(goal)
+                           for goal in range(len(self.family.goals))]
+        self._carried_plane = {index: self.family.plane[f"carrying_{goal.name}"]
+                               for index, goal in enumerate(self.family.goals) if goal.carriable}
+        self._static = np.zeros(self.observation_space.shape[1:], np.uint8)  # walls, goal
+        self._objects: list[Any] = []  # the layout's keys, balls, boxes and doors
+        self._goals: list[int] = []  # each object's goal
+        self._cells: list[Cell | None] = []  # where each lies; None: carried or gone
+        self._goal_squares: dict[Cell, int] = {}
         self._over = True
 
-    @property
-    def key_pos(self) -> tuple[int, int] | None:
-        """(x, y) of the key while it lies on the grid."""
-        return None if self.carrying else tuple(int(v) for v in self._key.cur_pos)
+    # --- what the layout holds --------------------------------------------------------
+    def _read_layout(self) -> None:
+        """The static planes and the objects of a new layout, each with its goal."""
+        self._static[:] = 0
+        self._objects, self._goals, self._cells, self._goal_squares = [], [], [], {}
+        for index, obj in enumerate(self.task.grid.grid):
+            if obj is None:
+                continue
+            cell = (index % self.width, index // self.width)
+            if obj.type == "wall":
+                self._static[0, cell[1], cell[0]] = 1
+                continue
+            goal = self._goal_of.get((obj.type, obj.color))
+            if goal is None:
+                raise RuntimeError(f"{self.env_id}: a layout holds a {obj.color} {obj.type}, "
+                                   f"which the {self.family.name} family's goals lack")
+            if obj.type == "goal":
+                self._static[self._planes_of[goal][0], cell[1], cell[0]] = 1
+                self._goal_squares[cell] = goal
+            else:
+                self._objects.append(obj)
+                self._goals.append(goal)
+                self._cells.append(cell)
+
+    def _follow_objects(self) -> None:
+        """Where each object lies after a step: carried, dropped (minigrid sets cur_pos) or
+        gone (a box toggled open leaves its contents, here nothing)."""
+        grid = self.task.grid
+        for index, obj in enumerate(self._objects):
+            cell = self._cells[index]
+            if cell is not None and grid.get(*cell) is obj:
+                continue
+            self._cells[index] = None
+            if obj is not self.task.carrying and obj.cur_pos is not None:
+                x, y = (int(v) for v in obj.cur_pos)
+                if 0 <= x < self.width and 0 <= y < self.height and grid.get(x, y) is obj:
+                    self._cells[index] = (x, y)
 
     @property
-    def carrying(self) -> bool:
-        return self.task.carrying is not None
+    def agent_cell(self) -> Cell:
+        return tuple(int(v) for v in self.task.agent_pos)
 
-    def _find(self, kind: str) -> Any:
-        return next(cell for cell in self.task.grid.grid if cell is not None
-                    and cell.type == kind)
+    def goal_cells(self, goal: int) -> list[Cell]:
+        """Where goal `goal`'s objects are, those it may be reached at first (a door not
+        open), nearest the agent first; [] when none is on the grid."""
+        ax, ay = self.agent_cell
+        squares = [cell for cell, g in self._goal_squares.items() if g == goal]
+        placed = [(cell, obj) for obj, g, cell in zip(self._objects, self._goals, self._cells,
+                                                      strict=True) if g == goal and cell]
+        shut = [cell for cell, obj in placed if not (obj.type == "door" and obj.is_open)]
+        cells = squares + (shut or [cell for cell, _ in placed])
+        return sorted(cells, key=lambda c: (abs(c[0] - ax) + abs(c[1] - ay), c))
 
+    # --- what the agent sees and is told ----------------------------------------------
     def _draw(self) -> np.ndarray:
-        """The dynamic planes over the static ones drawn at reset; returns a new frame."""
-        frame = self._frame
-        frame[P["key"]:P["door_open"] + 1] = 0
-        frame[P["agent_right"]:] = 0
-        if not self.carrying:
-            x, y = self._key.cur_pos
-            frame[P["key"], y, x] = 1
-        door = self._door
-        state = "door_open" if door.is_open else "door_locked" if door.is_locked else "door_closed"
-        frame[P[state], self.door_pos[1], self.door_pos[0]] = 1
-        x, y = self.task.agent_pos
-        frame[P["agent_right"] + int(self.task.agent_dir), y, x] = 1
-        if self.carrying:
-            frame[P["carrying_key"]] = 1
-        return frame[None].copy()
+        """A new frame: the objects and the agent over the static planes."""
+        frame = self._static.copy()
+        carried = self.task.carrying
+        for obj, goal, cell in zip(self._objects, self._goals, self._cells, strict=True):
+            if obj is carried:
+                frame[self._carried_plane[goal]] = 1
+            elif cell is not None:
+                planes = self._planes_of[goal]
+                plane = planes[_door_state(obj)] if obj.type == "door" else planes[0]
+                frame[plane, cell[1], cell[0]] = 1
+        x, y = self.agent_cell
+        frame[self.family.plane["agent_right"] + int(self.task.agent_dir), y, x] = 1
+        return frame[None]
 
-    def _info(self, events: tuple[str, ...]) -> dict[str, Any]:
-        return {"carrying": self.carrying, "door_open": bool(self._door.is_open),
-                "door_locked": bool(self._door.is_locked),
-                "at_goal": tuple(int(v) for v in self.task.agent_pos) == self.goal_pos,
-                "events": events}
+    def _available(self) -> tuple[bool, ...]:
+        available = [False] * len(self.family.goals)
+        for goal in self._goal_squares.values():
+            available[goal] = True
+        for obj, goal, cell in zip(self._objects, self._goals, self._cells, strict=True):
+            if cell is not None and not (obj.type == "door" and obj.is_open):
+                available[goal] = True
+        return tuple(available)
 
+    def _info(self, reached: tuple[int, ...]) -> dict[str, Any]:
+        goals = self.family.goals
+        carried = self.task.carrying
+        carrying = next((goals[g].name for obj, g in zip(self._objects, self._goals,
+                                                         strict=True) if obj is carried), "")
+        return {"available": self._available(), "reached": reached, "carrying": carrying,
+                "at_goal": self.agent_cell in self._goal_squares,
+                "events": tuple(dict.fromkeys(goals[g].type for g in reached))}
+
+    # --- gymnasium --------------------------------------------------------------------
     def reset(self, *, seed: int | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
         seed = self._first_seed.take(seed)
         super().reset(seed=seed)
         self.task.reset(seed=seed)
-        self._door, self._key = self._find("door"), self._find("key")
-        self.door_pos = tuple(int(v) for v in self._door.cur_pos)
-        self.goal_pos = tuple(int(v) for v in self._find("goal").cur_pos)
-        self._frame[:] = 0
-        for index, cell in enumerate(self.task.grid.grid):
-            if cell is not None and cell.type == "wall":
-                self._frame[P["wall"], index // self.width, index % self.width] = 1
-        self._frame[P["goal"], self.goal_pos[1], self.goal_pos[0]] = 1
+        self._read_layout()
         self._over = False
         return self._draw(), self._info(())
 
@@ -126,24 +179,34 @@ class DoorKeyEnv(gym.Env):
         if self._over:
             raise RuntimeError("the episode is over (or never began): call reset() first")
         if isinstance(action, bool) or not isinstance(action, (int, np.integer)) or not (
-                0 <= action < len(ACTIONS)):
-            raise ValueError(f"action must be an integer in [0, {len(ACTIONS)}), got {action!r}")
-        carried, opened = self.carrying, self._door.is_open
-        _, reward, terminated, truncated, _ = self.task.step(ACTIONS[action])
-        info = self._info(())
-        events = []
-        if self.carrying and not carried:
-            events.append("key")
-        if self._door.is_open and not opened:
-            events.append("door")
-        if info["at_goal"]:
-            events.append("goal")
-        info["events"] = tuple(events)
+                0 <= action < len(self.actions)):
+            raise ValueError(f"action must be an integer in [0, {len(self.actions)}), "
+                             f"got {action!r}")
+        carried_before = self.task.carrying
+        open_before = [obj.type == "door" and obj.is_open for obj in self._objects]
+        _, reward, terminated, truncated, _ = self.task.step(self.actions[action])
+        self._follow_objects()
+        reached = []
+        carried = self.task.carrying
+        for index, obj in enumerate(self._objects):
+            picked = obj is carried and obj is not carried_before
+            if picked or (obj.type == "door" and obj.is_open and not open_before[index]):
+                reached.append(self._goals[index])
+        square = self._goal_squares.get(self.agent_cell)
+        if square is not None:
+            reached.append(square)
         self._over = bool(terminated or truncated)
-        return self._draw(), float(reward), bool(terminated), bool(truncated), info
+        return (self._draw(), float(reward), bool(terminated), bool(truncated),
+                self._info(tuple(reached)))
 
     def render(self) -> np.ndarray:
         return self.task.get_frame(highlight=False, tile_size=TILE)
 
     def close(self) -> None:
         self.task.close()
+
+
+def _door_state(door: Any) -> int:
+    """The index in DOOR_STATES of a door's state."""
+    state = "open" if door.is_open else "locked" if door.is_locked else "closed"
+    return DOOR_STATES.index(state)
