@@ -100,3 +100,15 @@ def test_every_sub_package_is_in_the_distribution():
              for folder, package in PACKAGES.items() for init in (ROOT / folder).rglob(
                  "__init__.py")}
     assert found <= listed, sorted(found - listed)
+
+
+def test_nothing_outside_the_tests_imports_them():
+    """The benches, the scripts and the package run without tests/ (what they share with the
+    tests lives in hdqn.common.harness)."""
+    folders = ("bench", "scripts", *PACKAGES)
+    offenders = sorted(
+        f"{path.relative_to(ROOT)}: {name}" for folder in folders
+        for path in (ROOT / folder).rglob("*.py")
+        for name in imports(ast.parse(path.read_text()))
+        if name == "tests" or name.startswith("tests."))
+    assert not offenders, offenders
