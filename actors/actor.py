@@ -34,6 +34,7 @@ from hdqn.common.algo.loop import EpisodeSummary
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config
 from hdqn.common.domains import make_domain
+from hdqn.common.failures import Misfit, ProcessMissing
 from hdqn.common.model.networks import pick_device, prepare_torch
 from hdqn.common.model.params import unpack_networks
 from hdqn.common.runtime import process_logger, stop_on_signals, worth_logging
@@ -43,7 +44,6 @@ from hdqn.common.transport.messages import HOLD_INSERTS, Params, Sender, Stats
 from hdqn.common.transport.session import (
     AliveWatcher,
     StatusResponder,
-    ZenohSetupError,
     add_zenoh_arguments,
     declare_data_publisher,
     declare_liveliness,
@@ -61,7 +61,7 @@ LIVE_CHECK_GAP_S = 1.0  # at most one check a second, however many broadcasts lo
 QUERY_TIMEOUT_S = 2.0
 
 
-class ActorMismatch(Exception):
+class ActorMismatch(Misfit):
     """The run's learner trains networks this actor cannot load: another profile, domain,
     agent or frame stack. Acting on would only fill the replay server's rejection counts."""
 
@@ -97,6 +97,9 @@ class Actor:
         self.epsilon = 1.0
         self.phase = 1
         self.params_rejected = 0
+        self.first_param_version: int | None = None  # what it started acting with
+        # Learners and replay servers seen joining and leaving (status: learners, replays).
+        self.presence = {role: {"joined": 0, "left": 0} for role in ("learner", "replay")}
         publishers = {"d1": declare_data_publisher(session, keys.d1(ident)),
                       "d2": declare_data_publisher(session, keys.d2(ident))}
         self.outbox = Outbox(lambda table, payload: publishers[table].put(payload), stop)
@@ -122,6 +125,7 @@ class Actor:
     # --- parameters -------------------------------------------------------------------
     def _on_replay(self, role: str, ident: str, joined: bool, alive: int) -> None:
         self.outbox.replay_changed(ident, joined)
+        self.presence[role]["joined" if joined else "left"] += 1
         if joined:
             self.log.info("replay server %s is alive", ident)
         else:
@@ -131,6 +135,7 @@ class Actor:
     def _on_learner(self, role: str, ident: str, joined: bool, alive: int) -> None:
         """A learner restarted from its checkpoint counts versions again from the checkpoint's,
         which may be below what its dead predecessor had broadcast: follow the new one."""
+        self.presence[role]["joined" if joined else "left"] += 1
         if joined:
             self.follower.learner_joined()
             self.log.info("learner %s joined; taking its next parameters", ident)
@@ -228,6 +233,8 @@ class Actor:
             return False
         previous = self.follower.version
         self.follower.applied(message)
+        if self.first_param_version is None:
+            self.first_param_version = message.version
         self.epsilon, self.phase = message.epsilon, message.phase
         if previous == 0 or message.version < previous:
             self.log.info("applied parameters v%d (phase %d, epsilon %.3f)%s", message.version,
@@ -268,7 +275,12 @@ class Actor:
                     "held_s": round(self.outbox.held_s, 3),
                     "no_replay_s": round(self.outbox.no_replay_s, 3),
                     "params_rejected": self.params_rejected,
-                    "resyncs": self.follower.resyncs}
+                    "resyncs": self.follower.resyncs,
+                    "learners": {"alive": len(self.learners.ids()),
+                                 **self.presence["learner"]},
+                    "replays": {"alive": len(self.outbox.replays), **self.presence["replay"]}}
+        if self.first_param_version is not None:
+            counters["first_param_version"] = self.first_param_version
         counters.update({f"{event}s": writer.events.get(event, 0)
                          for event in self.domain.events})
         return counters
@@ -290,6 +302,11 @@ class Actor:
         if self.config.replay.pacing == "cadence":
             threading.Thread(target=self._follow_pace, name="pace", daemon=True).start()
         self.fetch_latest(PARAMS_WAIT_S)
+        if not self.outbox.replays:
+            self.log.warning("no replay server alive in run %s: holding data (at most %d "
+                             "messages, then acting pauses) until one joins; start one with "
+                             "`hdqn replay --run %s`, or check --run and --connect",
+                             self.keys.run, OUTBOX_LIMIT, self.keys.run)
         self._live_checker.start()
         while not self.stop.is_set():
             if max_steps is not None and self.loop.total_steps >= max_steps:
@@ -313,20 +330,19 @@ class Actor:
         self.log.warning("stopping before the replay server confirmed all %d steps sent",
                          self.writer.steps_sent)
 
-    def close(self) -> None:
-        """Send what is complete and what is held, so a clean stop loses nothing sent."""
+    def close(self) -> int:
+        """Send what is complete and what is held, so a clean stop loses nothing sent; the
+        count of messages no replay server took."""
         self._closing.set()
         self._check_now.set()
         if self._live_checker.is_alive():
             self._live_checker.join(timeout=2 * QUERY_TIMEOUT_S)
         self.writer.flush()
         left = self.outbox.flush(timeout_s=5.0)
-        if left:
-            self.log.warning("stopping with %d messages never delivered (no replay server)",
-                             left)
-        else:
+        if not left:
             self._linger(timeout_s=LINGER_S)
         self.loop.close()
+        return left
 
 
 def run(args: argparse.Namespace) -> int:
@@ -337,26 +353,24 @@ def run(args: argparse.Namespace) -> int:
     prepare_torch(config.actor.torch_threads)
     log = process_logger(ROLE, ident)
     keys = Keys(config.run.name)
-    try:
-        with stop_on_signals() as stop, open_session(settings) as session:
-            token = declare_liveliness(session, keys, ROLE, ident)
-            actor = Actor(config, ident, session, keys, stop)
-            envs = actor.loop.envs
-            log.info("joined run %s (%s on %s) with %d env(s) %s, goals %s", config.run.name,
-                     config.run.agent, actor.domain.name, config.actor.envs,
-                     f"in worker processes {envs.pids}" if isinstance(envs, EnvPool)
-                     else "in this process", ", ".join(actor.domain.goal_names))
-            try:
-                actor.run(args.max_steps)
-            except ActorMismatch as error:
-                log.error("%s", error)
-                return 2
-            finally:
-                actor.close()
-                token.undeclare()
-            log.info("stopping after %d env steps, %d episodes", actor.loop.total_steps,
-                     actor.writer.episodes)
-        return 0
-    except ZenohSetupError as error:  # e.g. an unreachable router: one line, no traceback
-        log.error("%s", error)
-        return 1
+    with stop_on_signals() as stop, open_session(settings) as session:
+        token = declare_liveliness(session, keys, ROLE, ident)
+        actor = Actor(config, ident, session, keys, stop)
+        envs = actor.loop.envs
+        log.info("joined run %s (%s on %s) with %d env(s) %s, goals %s", config.run.name,
+                 config.run.agent, actor.domain.name, config.actor.envs,
+                 f"in worker processes {envs.pids}" if isinstance(envs, EnvPool)
+                 else "in this process", ", ".join(actor.domain.goal_names))
+        try:
+            actor.run(args.max_steps)
+        finally:
+            undelivered = actor.close()
+            token.undeclare()
+        log.info("stopping after %d env steps, %d episodes", actor.loop.total_steps,
+                 actor.writer.episodes)
+    if undelivered:
+        raise ProcessMissing(f"stopped with {undelivered} messages never delivered: no replay "
+                             f"server of run {config.run.name} was alive to take them; start "
+                             f"one with `hdqn replay --run {config.run.name}`, or check --run "
+                             f"and --connect")
+    return 0

@@ -30,6 +30,7 @@ from hdqn.common.algo.exploration import AnnealedGoalEpsilon
 from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary, MetaTransition
 from hdqn.common.config import Config, ConfigError, apply_overrides, from_dict
 from hdqn.common.domains import Domain, make_domain
+from hdqn.common.failures import no_space, out_of_space
 from hdqn.common.model.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 from hdqn.common.model.networks import prepare_torch
 
@@ -78,13 +79,18 @@ class Agent:
 def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint file as given, or the newest one in a run or checkpoints directory."""
     path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint file or directory; give a "
+                              f"checkpoint-*.pt file, or a run directory (runs/NAME) with one")
     if not path.is_dir():
         return path
     for folder in (path, path / "checkpoints"):
         newest = latest_checkpoint(folder)
         if newest is not None:
             return newest
-    raise CheckpointError(f"{path}: no checkpoint-*.pt in it or in its checkpoints/ folder")
+    raise CheckpointError(f"{path}: no checkpoint-*.pt in it or in its checkpoints/ folder; "
+                          f"a learner writes one every learner.checkpoint_every_s and when it "
+                          f"stops: wait for it, or give another run")
 
 
 def load_agent(path: str | Path, overrides: Sequence[str] = ()) -> Agent:
@@ -152,9 +158,17 @@ class VideoWriter:
                 str(self.path), self.size, pix_fmt_in="rgb24", pix_fmt_out=pixels,
                 fps=max(1, self.fps // self.stride), codec=codec, macro_block_size=1,
                 quality=None if self.gif else 8, ffmpeg_log_level="error")
-            self._frames.send(None)
-        self._frames.send(np.ascontiguousarray(frame))
+            self._send(None)
+        self._send(np.ascontiguousarray(frame))
         self.written += 1
+
+    def _send(self, frame: np.ndarray | None) -> None:
+        try:
+            self._frames.send(frame)
+        except OSError:  # ffmpeg stopped; its own lines above say why
+            if out_of_space(self.path.parent):
+                raise no_space(str(self.path)) from None
+            raise
 
     def close(self) -> None:
         if self._frames is not None:
@@ -317,11 +331,7 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         print(f"hdqn eval: {problem}", file=sys.stderr)
         return 2
-    try:
-        agent = load_agent(args.checkpoint, args.overrides)
-    except CheckpointError as error:
-        print(f"hdqn eval: {error}", file=sys.stderr)
-        return 2
+    agent = load_agent(args.checkpoint, args.overrides)
     prepare_torch(agent.config.actor.torch_threads)
     counters = agent.counters
     updates = " / ".join(f"{counters.get(f'{name}_updates', 0)} {name}"

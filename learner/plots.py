@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hdqn.common.failures import BadInput
+
 HEADER = ["wall_time", "step", "tag", "value"]
 NETWORK_COLOURS = (("controller", "tab:blue"), ("meta", "tab:orange"), ("q", "tab:green"))
 CHOSEN, SUCCESS = "goals/chosen/", "goals/success/"
@@ -44,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="spans of steps each curve is averaged over (default 40)")
 
 
-class MetricsError(Exception):
+class MetricsError(BadInput):
     """Metrics that cannot be plotted: no file, or not the learner's CSV."""
 
 
@@ -381,15 +383,10 @@ def write_plots(scalars: Scalars, folder: str | Path, bins: int = 40) -> list[Pa
 
 def run(args: argparse.Namespace) -> int:
     if not 1 <= args.bins <= 10_000:
-        print(f"hdqn plot: --bins must lie in [1, 10000], got {args.bins}", file=sys.stderr)
-        return 2
-    try:
-        scalars_path = metrics_file(args.run_dir)
-        scalars = read_scalars(scalars_path)
-        paths = write_plots(scalars, args.out or default_out(args.run_dir), args.bins)
-    except (MetricsError, OSError) as error:
-        print(f"hdqn plot: {error}", file=sys.stderr)
-        return 2
+        raise BadInput(f"--bins must lie in [1, 10000], got {args.bins}")
+    scalars_path = metrics_file(args.run_dir)
+    scalars = read_scalars(scalars_path)
+    paths = write_plots(scalars, args.out or default_out(args.run_dir), args.bins)
     if scalars.skipped:
         print(f"hdqn plot: left out {scalars.skipped} malformed row(s) of {scalars_path}",
               file=sys.stderr)

@@ -76,6 +76,7 @@ class LearnerProcess:
         self.limits = codec.WireLimits.of_run(self.domain.shapes, config.zenoh.max_message_mib)
         self.core = Learner(config, self.domain, device)
         self.checkpoint_dir = config.run.directory() / "checkpoints"
+        self.resumed_from: dict[str, Any] = {}  # the checkpoint's file name and counters
         self._resume()
         self.metrics = Metrics(config.run.directory() / "metrics")
         goal_names = self.domain.goal_names if self.core.agent.hierarchical else ()
@@ -115,6 +116,10 @@ class LearnerProcess:
             self.core.resume(state)
         except ValueError as error:
             raise CheckpointError(f"{path}: {error}") from None
+        self.resumed_from = {"checkpoint": path.name, "param_version": self.core.version,
+                             "env_steps": self.core.env_steps,
+                             **{f"{name}_updates": learner.updates
+                                for name, learner in self.core.update_steps.items()}}
         self.log.info("resumed from %s: %s, parameter v%d, %d env steps", path,
                       self._updates_text(), self.core.version, self.core.env_steps)
 
@@ -157,6 +162,8 @@ class LearnerProcess:
         counters.update({"actors": len(self.actors.members),
                          "updates_per_s": round(self.updates_per_s, 2),
                          "stats_rejected": self.stats_rejected})
+        if self.resumed_from:
+            counters["resumed_from"] = self.resumed_from
         for table, fetcher in self.fetchers.items():
             counters[f"{table}_waiting"] = fetcher.batches.qsize()
             counters[f"{table}_not_ready"] = fetcher.not_ready[:200]

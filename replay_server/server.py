@@ -23,8 +23,9 @@ from typing import Any
 import zenoh
 
 from hdqn.common.cli import add_config_arguments, config_from_args
-from hdqn.common.config import Config
+from hdqn.common.config import Config, ConfigError
 from hdqn.common.domains import make_domain
+from hdqn.common.failures import CheckpointUnusable
 from hdqn.common.runtime import process_logger, stop_on_signals
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys, check_key_chunk
@@ -39,7 +40,6 @@ from hdqn.common.transport.session import (
     AliveWatcher,
     SharedMemoryPayloads,
     StatusResponder,
-    ZenohSetupError,
     add_zenoh_arguments,
     declare_liveliness,
     open_session,
@@ -214,20 +214,19 @@ def run(args: argparse.Namespace) -> int:
     settings = zenoh_settings(args, config)
     check_key_chunk(args.id, "--id")
     log = process_logger(ROLE, args.id)
-    with stop_on_signals() as stop:
+    with stop_on_signals() as stop, open_session(settings) as session:
         try:
-            with open_session(settings) as session:
-                server = ReplayServer(config, session, args.id, stop)
-                try:
-                    if not stop.is_set():
-                        server.serve()
-                finally:
-                    server.shutdown()
-            log.info("stopped")
-            return 0
-        except ZenohSetupError as error:
-            log.error("%s", error)
-            return 1
-        except (ValueError, OSError) as error:  # a snapshot that cannot be read or written
-            log.error("%s", error)
-            return 1
+            server = ReplayServer(config, session, args.id, stop)
+        except ConfigError:
+            raise
+        except ValueError as error:  # its snapshot cannot be restored
+            raise CheckpointUnusable(
+                f"{error}; move it away to start with empty tables, or give this run another "
+                f"--run or run.run_dir") from None
+        try:
+            if not stop.is_set():
+                server.serve()
+        finally:
+            server.shutdown()
+    log.info("stopped")
+    return 0

@@ -131,10 +131,11 @@ def test_a_flat_dqn_checkpoint_plays_without_goals(tmp_path):
     assert not _goal_rows(result.stdout, DOMAIN.goal_names)  # it chooses no goals
 
 
-def _refusal(capsys, *args: str) -> str:
-    code = main(["eval", *args])
+def _refusal(capsys, *args: str, code: int = 4) -> str:
+    """The one line of a refused eval: 4 for a checkpoint that cannot be used, 2 for a bad
+    option (`hdqn --help`)."""
+    assert main(["eval", *args]) == code
     captured = capsys.readouterr()
-    assert code == 2
     lines = [line for line in captured.err.splitlines() if line.startswith("hdqn eval:")]
     assert len(lines) == 1, captured.err
     assert "Traceback" not in captured.err
@@ -176,8 +177,10 @@ def test_a_checkpoint_of_another_schema_goal_set_or_network_is_refused(checkpoin
 
 
 def test_bad_options_are_refused_before_playing(checkpoint, capsys):
-    assert "must end in .mp4 or .gif" in _refusal(capsys, str(checkpoint), "--video", "a.avi")
-    assert "--epsilon" in _refusal(capsys, str(checkpoint), "--epsilon", "1.5")
-    assert "--episodes" in _refusal(capsys, str(checkpoint), "--episodes", "0")
-    assert "--max-steps" in _refusal(capsys, str(checkpoint), "--max-steps", "0")
-    assert "unknown config key" in _refusal(capsys, str(checkpoint), "--set", "replay.nope=1")
+    assert "must end in .mp4 or .gif" in _refusal(capsys, str(checkpoint), "--video", "a.avi",
+                                                  code=2)
+    assert "--epsilon" in _refusal(capsys, str(checkpoint), "--epsilon", "1.5", code=2)
+    assert "--episodes" in _refusal(capsys, str(checkpoint), "--episodes", "0", code=2)
+    assert "--max-steps" in _refusal(capsys, str(checkpoint), "--max-steps", "0", code=2)
+    assert "unknown config key" in _refusal(capsys, str(checkpoint), "--set", "replay.nope=1",
+                                            code=2)

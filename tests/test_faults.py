@@ -372,7 +372,7 @@ def test_process_uses_the_zenoh_config_file_it_is_given(live_run, tmp_path):
     assert f"alive in run {RUN}: learner/0" in found.stdout
     without = subprocess.run(hdqn_command("health", "learner", *nowhere), capture_output=True,
                              text=True, timeout=60)
-    assert without.returncode == 1
+    assert without.returncode == 5  # no router there: no Zenoh session
 
 
 def _certificates(folder: Path) -> dict[str, Path]:
@@ -422,4 +422,4 @@ def test_tls_example_config_joins_a_tls_router_and_plain_tcp_does_not(tmp_path, 
 
     wait_until(lambda: health("--zenoh-config", str(client_config)).returncode == 0, 60,
                "the replay server alive over TLS", every_s=1.0)
-    assert health("--connect", f"tcp/127.0.0.1:{port}").returncode == 1
+    assert health("--connect", f"tcp/127.0.0.1:{port}").returncode == 5  # plain TCP: refused

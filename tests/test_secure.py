@@ -81,12 +81,12 @@ def test_secure_init_writes_private_credentials_and_keeps_existing_ones(tmp_path
         auth = json.loads(config_path(directory, user).read_text())["transport"]["auth"]
         assert auth["usrpwd"] == {"user": user, "password": first[user]}
 
-    assert secure_init(directory) == 1  # kept: running processes hold these passwords
+    assert secure_init(directory) == 2  # kept: running processes hold these passwords
     assert "--force" in capsys.readouterr().err
     assert passwords(directory) == first
     assert secure_init(directory, "--force") == 0
     assert set(passwords(directory).values()).isdisjoint(first.values())
-    assert hdqn_main(["secure", "init", str(tmp_path / "other"), "--run", "a/b"]) == 1
+    assert hdqn_main(["secure", "init", str(tmp_path / "other"), "--run", "a/b"]) == 2
     assert "--run: expected 1-64" in capsys.readouterr().err
 
 
@@ -360,7 +360,7 @@ def test_secure_local_run_trains_and_outsiders_cannot_join(tmp_path, processes):
                               capture_output=True, text=True, timeout=60)
 
     outsider = status_command("--connect", endpoint)
-    assert outsider.returncode == 2 and "cannot open a Zenoh session" in outsider.stderr
+    assert outsider.returncode == 5 and "cannot open a Zenoh session" in outsider.stderr
     insider = status_command("--secure", str(directory), "--connect", endpoint)
     assert insider.returncode == 0, insider.stderr
     assert {"actor/actor-0", "learner/0", "replay/0"} <= set(

@@ -105,14 +105,3 @@ def test_prioritized_replay_goes_through_the_learner_and_back(tmp_path, processe
     assert replay["rejected_total"] == 0, replay["rejected"]
     launcher.send_signal(signal.SIGINT)
     assert launcher.wait(timeout=180) == 0
-
-
-@pytest.mark.parametrize("role", ["actor", "learner", "replay"])
-def test_a_process_whose_router_is_unreachable_says_so_in_one_line(role):
-    done = subprocess.run(hdqn_command(role, "--connect", "tcp/127.0.0.1:1", "--run", "x",
-                                       "--set", "zenoh.connect_timeout_s=2"),
-                          capture_output=True, text=True, timeout=120)
-    assert done.returncode == 1
-    assert "Traceback" not in done.stderr, done.stderr
-    [line] = [line for line in done.stderr.splitlines() if "ERROR" in line]
-    assert "cannot open a Zenoh session" in line and "tcp/127.0.0.1:1" in line

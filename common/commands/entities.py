@@ -25,6 +25,7 @@ from hdqn.common.domains.montezuma.detector import (
 )
 from hdqn.common.domains.montezuma.env import make_montezuma_env
 from hdqn.common.domains.montezuma.goals import GoalSet
+from hdqn.common.failures import no_space, out_of_space
 
 # BGR colours of the drawing, by what is drawn.
 _GOAL_COLOUR = (0, 215, 255)
@@ -109,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
         written, why = cv2.imwrite(str(out), image), "an image path (.png) in a writable folder?"
     except cv2.error as error:  # e.g. a suffix OpenCV has no writer for
         written, why = False, str(error).strip().splitlines()[-1]
+    if not written and out_of_space(out.parent):
+        raise no_space(str(out))
     if not written:
         print(f"hdqn entities: cannot write {out}: {why}", file=sys.stderr)
         return 2

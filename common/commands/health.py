@@ -10,12 +10,11 @@ although its own pid differs.
 from __future__ import annotations
 
 import argparse
-import sys
 
 from hdqn.common.cli import add_config_arguments, config_from_args
+from hdqn.common.failures import ProcessMissing
 from hdqn.common.transport.keys import Keys, host_actor_prefix
 from hdqn.common.transport.session import (
-    ZenohSetupError,
     add_zenoh_arguments,
     alive_members,
     open_session,
@@ -39,12 +38,8 @@ def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
     keys = Keys(config.run.name)
-    try:
-        with open_session(settings) as session:
-            ids = [ident for _, ident in alive_members(session, keys, args.role, args.timeout)]
-    except ZenohSetupError as error:
-        print(f"hdqn health: {error}", file=sys.stderr)
-        return 1
+    with open_session(settings) as session:
+        ids = [ident for _, ident in alive_members(session, keys, args.role, args.timeout)]
     if args.id or args.role != "actor":
         wanted = args.id or DEFAULT_IDS[args.role]
         matches = [ident for ident in ids if ident == wanted]
@@ -54,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
         matches = [ident for ident in ids if ident.startswith(prefix)]
         what = f"an actor of this host ({prefix}*)"
     if not matches:
-        print(f"hdqn health: {what} is not alive in run {config.run.name}", file=sys.stderr)
-        return 1
+        raise ProcessMissing(f"{what} is not alive in run {config.run.name}: start it (`hdqn "
+                             f"{args.role} --run {config.run.name}`), or check --run, --id "
+                             f"and --connect")
     print(f"alive in run {config.run.name}: {', '.join(f'{args.role}/{m}' for m in matches)}")
     return 0

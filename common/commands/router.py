@@ -64,7 +64,7 @@ def write_port_file(path: Path, locators: list[str]) -> int:
 
 def run(args: argparse.Namespace) -> int:
     if args.mode:
-        raise ConfigError("hdqn router: --mode does not apply, a router is always a router")
+        raise ConfigError("--mode does not apply, a router is always a router")
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
     # A router listens (default tcp/127.0.0.1:7447) and connects only to routers it is told of.

@@ -14,10 +14,10 @@ import argparse
 import json
 import re
 import secrets
-import sys
 from pathlib import Path
 
-from hdqn.common.config import Config
+from hdqn.common.config import Config, ConfigError
+from hdqn.common.failures import BadInput
 from hdqn.common.runtime import atomic_write
 from hdqn.common.transport.access import (
     DEFAULT_ENDPOINT,
@@ -104,8 +104,8 @@ def init_directory(directory: str | Path, run: str, connect: str = DEFAULT_ENDPO
     check_key_chunk(run, "--run")
     for what, endpoint in (("--connect", connect), ("--listen", listen)):
         if not _ENDPOINT.match(endpoint):
-            raise ValueError(f"{what}: expected an endpoint like {DEFAULT_ENDPOINT}, "
-                             f"got {endpoint!r}")
+            raise ConfigError(f"{what}: expected an endpoint like {DEFAULT_ENDPOINT}, "
+                              f"got {endpoint!r}")
     directory = Path(directory).resolve()
     existing = [path for path in secure_files(directory) if path.exists()]
     if existing and not force:
@@ -132,9 +132,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         written = init_directory(args.directory, args.run, args.connect, args.listen,
                                  args.force)
-    except (FileExistsError, ValueError) as error:
-        print(f"hdqn secure init: {error}", file=sys.stderr)
-        return 1
+    except FileExistsError as error:  # its message says: --force, or another DIR
+        raise BadInput(str(error)) from None
     print(f"wrote the secure run {args.run!r} into {written[0].parent}: "
           f"{', '.join(p.name for p in written)}")
     return 0

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from typing import Any
 
 from hdqn.common.cli import add_config_arguments, config_from_args
+from hdqn.common.failures import ProcessMissing
 from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.session import (
-    ZenohSetupError,
     add_zenoh_arguments,
     alive_members,
     collect_status,
@@ -70,26 +69,24 @@ def _format(alive: set[str], status: dict[str, dict]) -> str:
         lines.append(f"{name:<24} {state}: {shown}")
         lines.extend(f"{'':<26}{k}: {json.dumps(v)}" for k, v in counters.items()
                      if isinstance(v, dict))
-    return "\n".join(lines) if lines else "no process alive in this run"
+    return "\n".join(lines)
 
 
 def run(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     settings = zenoh_settings(args, config)
     keys = Keys(config.run.name)
-    try:
-        with open_session(settings) as session:
-            alive = {f"{role}/{ident}" for role, ident in alive_members(
-                session, keys, timeout_s=args.timeout)}
-            status = collect_status(session, keys, timeout_s=args.timeout)
-    except ZenohSetupError as error:
-        print(f"hdqn status: {error}", file=sys.stderr)
-        return 2
+    with open_session(settings) as session:
+        alive = {f"{role}/{ident}" for role, ident in alive_members(
+            session, keys, timeout_s=args.timeout)}
+        status = collect_status(session, keys, timeout_s=args.timeout)
     if args.json:
         print(json.dumps({"alive": sorted(alive), "status": status}, indent=1))
-    else:
+    elif alive or status:
         print(f"run {config.run.name}:")
         print(_format(alive, status))
-    return 0 if alive else 1
-
-
+    if not alive:
+        raise ProcessMissing(f"no process alive in run {config.run.name}: start it with "
+                             f"`hdqn train --run {config.run.name}`, or check --run and "
+                             f"--connect")
+    return 0

@@ -14,9 +14,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -26,6 +28,7 @@ from pathlib import Path
 
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import Config, ConfigError, to_dict
+from hdqn.common.failures import PortInUse
 from hdqn.common.runtime import atomic_write, process_logger, stop_on_signals
 from hdqn.common.transport.access import SECURE_ENV, check_guards, config_path
 
@@ -224,6 +227,20 @@ class Launcher:
         return 1 if failures else 0
 
 
+def refuse_a_taken_port(port: int) -> None:
+    """PortInUse, before anything starts, when something listens on 127.0.0.1:`port`."""
+    with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the router binds
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError as error:
+            if error.errno != errno.EADDRINUSE:
+                raise
+            raise PortInUse(f"port {port} on 127.0.0.1 is in use (another run's router?): "
+                            f"stop what holds it, or pass another --port (0: any free one)"
+                            ) from None
+
+
 def _progress_text(status: dict[str, dict], started: float) -> str:
     from hdqn.common.commands.status import summarise
 
@@ -276,6 +293,8 @@ def run(args: argparse.Namespace) -> int:
     secure = secure_directory(args, config)
     if secure is not None:
         _prepare_secure(secure, config.run.name, f"tcp/127.0.0.1:{args.port}")
+    if args.port:
+        refuse_a_taken_port(args.port)
     launcher = Launcher(args, config)
     launcher.log.info("task: %s %s, agent %s", config.run.domain,
                       getattr(config, config.run.domain).env_id, config.run.agent)

@@ -22,6 +22,7 @@ from typing import Any
 
 import torch
 
+from hdqn.common.failures import CheckpointUnusable
 from hdqn.common.runtime import atomic_write, remove_partial_writes
 
 FORMAT = "hdqn-learner-checkpoint"
@@ -30,8 +31,9 @@ _FILE = re.compile(r"^checkpoint-(\d{8,})\.pt$")
 _LEARNER_KEYS = ("online", "target", "optimizer_name", "optimizer", "updates")
 
 
-class CheckpointError(Exception):
-    """A checkpoint that cannot be resumed from: unreadable, corrupted, or of another run."""
+class CheckpointError(CheckpointUnusable):
+    """A checkpoint that cannot be resumed from: unreadable, corrupted, or of another run
+    (`hdqn` exits with the code of a CheckpointUnusable)."""
 
 
 def save_checkpoint(directory: str | Path, *, networks: Mapping[str, Mapping[str, Any]],
@@ -91,9 +93,11 @@ def load_checkpoint(path: str | Path, *,
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many kinds for a damaged or foreign file
+        why = str(error).splitlines()[0]
+        if why.startswith("Weights only load failed"):  # its advice would run the file's code
+            why = "not a torch file of tensors and plain values"
         raise CheckpointError(f"{path}: not a readable checkpoint (truncated, corrupted, or "
-                              f"holding more than tensors and plain values): "
-                              f"{str(error).splitlines()[0]}") from None
+                              f"holding more than tensors and plain values): {why}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not an hdqn learner checkpoint")
     if payload.get("schema") != SCHEMA_VERSION:

@@ -30,6 +30,7 @@ from typing import Any
 import zenoh
 
 from hdqn.common.config import Config, ConfigError, set_value
+from hdqn.common.failures import PortInUse, RouterUnreachable
 from hdqn.common.transport import codec
 from hdqn.common.transport.access import CONFIG_ROLES, SECURE_ENV, check_guards, config_path
 from hdqn.common.transport.keys import Keys, check_key_chunk
@@ -41,8 +42,9 @@ MODES = ("client", "peer", "router")
 _RETRY_S = 0.25
 
 
-class ZenohSetupError(RuntimeError):
-    """A Zenoh session that cannot be opened as configured; the message says which setting."""
+class ZenohSetupError(RouterUnreachable):
+    """A Zenoh session that cannot be opened: the router is not there or refuses this process.
+    (A setting Zenoh cannot take is a ConfigError, a listening port in use a PortInUse.)"""
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser, role: str) -> None:
@@ -129,7 +131,7 @@ def _insert(zconfig: zenoh.Config, key: str, value: object, what: str) -> None:
     try:
         zconfig.insert_json5(key, json.dumps(value))
     except zenoh.ZError as error:
-        raise ZenohSetupError(f"{what} {value!r}: {str(error).split(' at /')[0]}") from None
+        raise ConfigError(f"{what} {value!r}: {str(error).split(' at /')[0]}") from None
 
 
 def session_config(settings: ZenohSettings, mode: str | None = None) -> zenoh.Config:
@@ -138,15 +140,15 @@ def session_config(settings: ZenohSettings, mode: str | None = None) -> zenoh.Co
         try:
             zconfig = zenoh.Config.from_file(settings.config_file)
         except zenoh.ZError as error:
-            raise ZenohSetupError(f"Zenoh config {settings.config_file}: "
-                                  f"{str(error).split(' at /')[0]}") from None
+            raise ConfigError(f"Zenoh config {settings.config_file}: "
+                              f"{str(error).split(' at /')[0].strip()}") from None
     else:
         zconfig = zenoh.Config()
     file_mode = json.loads(zconfig.get_json("mode"))
     if mode is None:
         mode = settings.mode if settings.explicit_mode or not file_mode else file_mode
     if mode not in MODES:
-        raise ZenohSetupError(f"Zenoh mode {mode!r}: expected one of {', '.join(MODES)}")
+        raise ConfigError(f"Zenoh mode {mode!r}: expected one of {', '.join(MODES)}")
     _insert(zconfig, "mode", mode, "Zenoh mode")
 
     file_connect = json.loads(zconfig.get_json("connect/endpoints"))
@@ -180,11 +182,21 @@ def open_session(settings: ZenohSettings, mode: str | None = None) -> zenoh.Sess
         try:
             return zenoh.open(zconfig)
         except zenoh.ZError as error:
+            session_mode = json.loads(zconfig.get_json("mode"))
+            what = (f"cannot open a Zenoh session (mode {session_mode}, connect "
+                    f"{list(settings.connect)}, listen {list(settings.listen)}): "
+                    f"{str(error).split(' at /')[0].strip()}")
+            if "Address already in use" in str(error):  # waiting would not free it
+                raise PortInUse(f"{what}; stop what holds the port, or listen on another "
+                                f"(--listen tcp/127.0.0.1:PORT)") from None
+            if session_mode == "router":  # it connects to no one: only its endpoints can fail
+                raise ConfigError(f"{what}; check --listen (an endpoint of this host) and the "
+                                  f"Zenoh config (--zenoh-config, --secure)") from None
             if time.monotonic() >= deadline:
                 raise ZenohSetupError(
-                    f"cannot open a Zenoh session (mode {json.loads(zconfig.get_json('mode'))}, "
-                    f"connect {list(settings.connect)}, listen {list(settings.listen)}): "
-                    f"{str(error).split(' at /')[0]}") from None
+                    f"{what}; start a router with `hdqn router` (or `hdqn train`), or pass "
+                    f"--connect with its endpoint (and --secure with this role's credentials "
+                    f"if the run is secure)") from None
         time.sleep(_RETRY_S)
 
 
