@@ -21,8 +21,9 @@ import torch
 import zenoh
 
 from hdqn.common.cli import add_config_arguments, config_from_args
-from hdqn.common.config import Config
+from hdqn.common.config import Config, ConfigError
 from hdqn.common.domains import make_domain
+from hdqn.common.failures import AlreadyRunning
 from hdqn.common.model.checkpoint import (
     CheckpointError,
     latest_checkpoint,
@@ -37,7 +38,6 @@ from hdqn.common.transport.messages import PriorityUpdate, ReplayProgress, Sende
 from hdqn.common.transport.session import (
     AliveWatcher,
     StatusResponder,
-    ZenohSetupError,
     add_zenoh_arguments,
     alive_members,
     collect_status,
@@ -295,34 +295,31 @@ def run(args: argparse.Namespace) -> int:
     log = process_logger(ROLE, args.id)
     try:
         device = pick_device(config.learner.device)
-    except ValueError as error:
-        log.error("%s", error)
-        return 2
+    except ValueError as error:  # e.g. cuda asked for on a host without a GPU
+        raise ConfigError(f"--device: {error}") from None
     prepare_torch(learner_threads(config, device))
     keys = Keys(config.run.name)
-    try:
-        with stop_on_signals() as stop, open_session(settings) as session:
-            rivals = [ident for _, ident in alive_members(session, keys, ROLE)]
-            if rivals:
-                log.error("run %s already has a learner (%s); refusing to start a second one "
-                          "that would fight it over the parameters", config.run.name,
-                          ", ".join(rivals))
-                return 3
-            token = declare_liveliness(session, keys, ROLE, args.id)
-            try:
-                learner = LearnerProcess(config, args.id, session, keys, stop, device)
-            except CheckpointError as error:
-                log.error("cannot resume: %s", error)
-                return 4
-            log.info("%s learning on %s with %d torch threads, pacing %s; goals %s",
-                     config.run.agent, device, torch.get_num_threads(), config.replay.pacing,
-                     ", ".join(learner.domain.goal_names))
-            try:
-                learner.run(args.max_updates)
-            finally:
-                learner.close()
-                token.undeclare()
-        return 0
-    except ZenohSetupError as error:  # e.g. an unreachable router: one line, no traceback
-        log.error("%s", error)
-        return 1
+    with stop_on_signals() as stop, open_session(settings) as session:
+        rivals = [ident for _, ident in alive_members(session, keys, ROLE)]
+        if rivals:
+            raise AlreadyRunning(
+                f"run {config.run.name} already has a learner ({', '.join(rivals)}); refusing "
+                f"to start a second one that would fight it over the parameters: stop that "
+                f"one first, or give this one another --run")
+        token = declare_liveliness(session, keys, ROLE, args.id)
+        try:
+            learner = LearnerProcess(config, args.id, session, keys, stop, device)
+        except CheckpointError as error:  # the message says what to do about it here
+            raise CheckpointError(
+                f"cannot resume: {error}; move the checkpoints out of "
+                f"{config.run.directory() / 'checkpoints'} to start afresh, or give this "
+                f"run another --run or run.run_dir") from None
+        log.info("%s learning on %s with %d torch threads, pacing %s; goals %s",
+                 config.run.agent, device, torch.get_num_threads(), config.replay.pacing,
+                 ", ".join(learner.domain.goal_names))
+        try:
+            learner.run(args.max_updates)
+        finally:
+            learner.close()
+            token.undeclare()
+    return 0
