@@ -10,16 +10,14 @@ router from the hdqn image, the host's network) and checks what a user relies on
 - `down` leaves a checkpoint and a replay snapshot in the volumes, and the next `up` resumes
   the learner and restores the replay server from them.
 
-What the processes count is read from `hdqn status` (their counters); only the learner's
-resumption from a checkpoint is read from its log, which alone tells it. Every wait is bounded
-and fails naming what it waited for.
+What the processes count is read from `hdqn status` (their counters), never from the wording
+of their logs. Every wait is bounded and fails naming what it waited for.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import re
 import subprocess
 
 import yaml
@@ -74,9 +72,6 @@ class Compose:
         if len(found) != 1:
             raise Failure(f"expected one {service} container, found {len(found)}")
         return found[0]
-
-    def logs(self, service: str) -> str:
-        return container_logs(self.container(service)["Id"])
 
     def status(self) -> dict:
         """`hdqn status --json`, run in the learner's container."""
@@ -186,24 +181,13 @@ def replay_restored(compose: Compose) -> str | None:
     return f"d1 {restored['d1']}, d2 {restored.get('d2', 0)} from {path}"
 
 
-def log_line(compose: Compose, service: str, pattern: str, timeout_s: float) -> str:
-    """The first line of the service's log (of its container, since it was created) that
-    matches pattern."""
-    def found() -> str | None:
-        return next((line for line in compose.logs(service).splitlines()
-                     if re.search(pattern, line)), None)
-
-    line = poll(found, timeout_s, f"{service} logging {pattern!r}", 2.0)
-    print(f"   {service}: {line.strip()[-160:]}")
-    return line
-
-
-def resumed_updates(line: str) -> int:
-    """The updates of a learner's "resumed from PATH: 272 controller / 271 meta updates, ..."."""
-    match = re.search(r": ([\w /]+) updates, parameter", line)
-    if not match:
-        raise Failure(f"no update counts in {line!r}")
-    return sum(int(n) for n in re.findall(r"\d+", match[1]))
+def learner_resumed(compose: Compose) -> tuple[str, int] | None:
+    """The checkpoint the learner resumed from and the updates it held, once a learner answers
+    that resumed from one (its `resumed_from` counter; a fresh learner has none)."""
+    resumed = compose.status().get("learner/0", {}).get("resumed_from")
+    if not resumed:
+        return None
+    return resumed["checkpoint"], sum(n for key, n in resumed.items() if key.endswith("_updates"))
 
 
 # --- the run ---------------------------------------------------------------------------------
@@ -234,10 +218,14 @@ def run_stack(compose: Compose, phases: Phases) -> None:
         at_stop = learner_updates(compose)
         compose("stop", "learner", timeout_s=120)
         compose("start", "learner", timeout_s=120)
-        line = log_line(compose, "learner", r"resumed from \S+/checkpoints/", 180)
-        if resumed_updates(line) < at_stop:
-            raise Failure(f"the learner resumed with fewer updates than {at_stop}: {line}")
-        poll(lambda: learner_updates(compose) > resumed_updates(line), 180,
+        checkpoint, resumed = poll(lambda: learner_resumed(compose), 180,
+                                   "the learner resumed from a checkpoint (status: resumed_from)",
+                                   3.0)
+        print(f"   learner resumed from {checkpoint}: {resumed} updates (at stop: {at_stop})")
+        if resumed < at_stop:
+            raise Failure(f"the learner resumed from {checkpoint} with {resumed} updates, fewer "
+                          f"than the {at_stop} it had when stopped")
+        poll(lambda: learner_updates(compose) > resumed, 180,
              "learner updates rising after its restart", 3.0)
         wait_healthy(compose, {"router": 1, "replay": 1, "learner": 1, "actor": 3}, 120)
 
@@ -259,5 +247,8 @@ def run_stack(compose: Compose, phases: Phases) -> None:
         restored = poll(lambda: replay_restored(compose), 180,
                         "the replay server restored from its snapshot (status: restored d1)", 3.0)
         print(f"   replay restored {restored}")
-        log_line(compose, "learner", r"resumed from \S+/checkpoints/", 180)
+        checkpoint, resumed = poll(lambda: learner_resumed(compose), 180,
+                                   "the learner resumed from a checkpoint (status: resumed_from)",
+                                   3.0)
+        print(f"   learner resumed from {checkpoint}: {resumed} updates")
         wait_healthy(compose, {"router": 1, "replay": 1, "learner": 1, "actor": 2}, 180)
