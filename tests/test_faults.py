@@ -1,16 +1,16 @@
 """A running `--profile test` run survives its processes joining, dying and coming back.
 
 One run (router, replay, learner, actor-0) is shared by the tests of this module to save start
-time; each test checks its own fault from the outside (status queries, logs, the run directory)
-and leaves the run as it found it: a learner, a replay server and actor-0 alive. The processes
-are started with the command lines `hdqn train` gives them (`child_commands`).
+time; each test checks its own fault from the outside (status queries, exit codes, the run
+directory; never a log's wording) and leaves the run as it found it: a learner, a replay server
+and actor-0 alive. The processes are started with the command lines `hdqn train` gives them
+(`child_commands`), the router on port 0 (it reports the port it got).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import re
 import shutil
 import signal
 import subprocess
@@ -27,7 +27,7 @@ from hdqn.common.config import load_config
 from hdqn.common.model.checkpoint import latest_checkpoint, load_checkpoint
 from hdqn.common.transport.keys import Keys, host_actor_prefix
 from hdqn.common.transport.session import ZenohSettings, collect_status, open_session
-from tests.conftest import Processes, free_port, hdqn_command, wait_until
+from tests.conftest import Processes, hdqn_command, wait_until
 
 # One live run per module, on one xdist worker (make test runs --dist loadgroup).
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("faults")]
@@ -40,11 +40,20 @@ SEGMENT_STEPS = TEST_PROFILE.actor.segment_steps
 D1_MIN_SIZE = TEST_PROFILE.replay.d1_min_size
 
 
+def reported_port(port_file: Path, process: subprocess.Popen, timeout_s: float = 60) -> int:
+    """The port a router (`hdqn router --port-file`) or `hdqn train` started on port 0 wrote."""
+    def written() -> int:
+        assert process.poll() is None, f"exited with code {process.returncode}, no port"
+        return port_file.is_file() and int(port_file.read_text())
+    return wait_until(written, timeout_s, f"the router's port in {port_file}", every_s=0.05)
+
+
 def launcher_commands(port: int, run: str, run_dir: Path | str, *, profile: str = "test",
                       actors: int = 1, overrides: tuple[str, ...] = (),
                       options: tuple[str, ...] = ()) -> dict[tuple[str, str], list[str]]:
-    """(role, id) -> argv, as `hdqn train --profile P --run RUN --run-dir DIR [options]` starts
-    them (`--run` and `--run-dir` reach the launcher's children as these two overrides)."""
+    """(role, id) -> argv, as `hdqn train --profile P --run RUN --run-dir DIR --port PORT
+    [options]` starts them once its router listens on PORT (`--run` and `--run-dir` reach the
+    launcher's children as these two overrides)."""
     parser = argparse.ArgumentParser()
     launcher.add_arguments(parser)
     sets = [f"run.name={run}", f"run.run_dir={run_dir}", *overrides]
@@ -61,16 +70,27 @@ class LiveRun:
     def __init__(self, root: Path, processes: Processes, run: str,
                  overrides: tuple[str, ...] = ()) -> None:
         self.root, self.processes, self.run = root, processes, run
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.overrides = overrides
         self.run_dir = root / "run"
         self.log_dir = root / "logs"
         self.log_dir.mkdir()
-        self.commands = launcher_commands(self.port, run, self.run_dir, actors=2,
-                                          overrides=overrides)
+        self.commands = launcher_commands(0, run, self.run_dir, actors=2, overrides=overrides)
+        self.port = 0
         self.running: dict[tuple[str, str], subprocess.Popen] = {}
         self.logs: dict[tuple[str, str], Path] = {}
         self.session = None
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    def start_router(self) -> None:
+        """The router on port 0, then every command given the port it got (a restarted router
+        listens on that port again)."""
+        router = self.start("router", "0")
+        self.port = reported_port(self.run_dir / launcher.ROUTER_PORT_FILE, router)
+        self.commands = launcher_commands(self.port, self.run, self.run_dir, actors=2,
+                                          overrides=self.overrides)
 
     def start(self, role: str, ident: str, argv: list[str] | None = None) -> subprocess.Popen:
         """Start (or restart) a process; every start has its own log file."""
@@ -87,10 +107,6 @@ class LiveRun:
 
     def log(self, role: str, ident: str) -> str:
         return self.logs[(role, ident)].read_text(errors="replace")
-
-    def wait_log(self, role: str, ident: str, pattern: str, timeout_s: float = 30) -> re.Match:
-        return wait_until(lambda: re.search(pattern, self.log(role, ident)), timeout_s,
-                          f"{pattern!r} in the log of {role}/{ident}", every_s=0.5)
 
     def status(self, role: str = "*") -> dict[str, dict]:
         return collect_status(self.session, Keys(self.run), role, timeout_s=1.0)
@@ -116,14 +132,27 @@ def learner_updates(status: dict) -> int:
     return int(status.get("learner/0", {}).get("controller_updates", -1))
 
 
+def learner_actors(status: dict) -> int:
+    """How many actors the learner sees alive."""
+    return int(status.get("learner/0", {}).get("actors", -1))
+
+
+def replay_actors(status: dict) -> dict[str, int]:
+    """The actors the replay server sees alive, each with its steps in D1."""
+    return status.get("replay/0", {}).get("actors", {})
+
+
+def actor_status(status: dict, ident: str = "actor-0") -> dict:
+    return status.get(f"actor/{ident}", {})
+
+
 @contextlib.contextmanager
 def started_run(root: Path, run: str, overrides: tuple[str, ...] = ()) -> Iterator[LiveRun]:
     """Router, replay server, learner and actor-0 of `run`, once the learner is updating."""
     processes = Processes()
     live = LiveRun(root, processes, run, overrides)
     try:
-        live.start("router", "0")
-        time.sleep(0.5)
+        live.start_router()
         for role, ident in (("replay", "0"), ("learner", "0"), ("actor", "actor-0")):
             live.start(role, ident)
         settings = ZenohSettings(run=run, connect=(live.endpoint,), connect_timeout_s=30)
@@ -145,23 +174,28 @@ def live_run(tmp_path_factory) -> Iterator[LiveRun]:
 
 
 def test_actor_attached_from_another_shell_gets_latest_parameters_and_feeds_d1(live_run):
-    version_at_attach = live_run.wait_status("the learner's status", lambda s: (
-        "learner/0" in s))["learner/0"]["param_version"]
+    before = live_run.wait_status("the learner's and the replay server's status", lambda s: (
+        "learner/0" in s and "replay/0" in s))
+    version_at_attach = before["learner/0"]["param_version"]
     # As a user types it in another shell: no id (the default is unique per host and process).
-    live_run.start("actor", "attached", hdqn_command(
+    attached = live_run.start("actor", "attached", hdqn_command(
         "actor", "--connect", live_run.endpoint, "--run", RUN, "--profile", "test"))
-    ident = live_run.wait_log("replay", "0", rf"joined: actor/({re.escape(host_actor_prefix())}"
-                              r"\d+)").group(1)
-    live_run.wait_log("learner", "0", rf"actor {ident} joined")
-    applied = int(live_run.wait_log("actor", "attached", r"applied parameters v(\d+)").group(1))
-    assert applied >= version_at_attach  # the latest at once, not v0 then a wait
+    ident = f"{host_actor_prefix()}{attached.pid}"
+    joined = live_run.wait_status("the attached actor acting, seen by the replay server and "
+                                  "the learner", lambda s: (
+        ident in replay_actors(s) and learner_actors(s) == learner_actors(before) + 1
+        and "first_param_version" in actor_status(s, ident)))
+    # the latest at once, not v0 then a wait
+    assert actor_status(joined, ident)["first_param_version"] >= version_at_attach
     live_run.wait_status("the attached actor's steps in D1 and its parameter version", lambda s: (
-        s.get("replay/0", {}).get("actors", {}).get(ident, 0) > 0
-        and s.get(f"actor/{ident}", {}).get("param_version", 0) >= applied), timeout_s=30)
+        replay_actors(s).get(ident, 0) > 0
+        and actor_status(s, ident).get("param_version", 0)
+        >= actor_status(joined, ident)["first_param_version"]), timeout_s=30)
 
     assert live_run.stop("actor", "attached", signal.SIGTERM) == 0
-    live_run.wait_log("learner", "0", rf"actor {ident} left")
-    live_run.wait_log("replay", "0", rf"left: actor/{ident}")
+    live_run.wait_status("the attached actor gone for the learner and the replay server",
+                         lambda s: ident not in replay_actors(s)
+                         and learner_actors(s) == learner_actors(before), timeout_s=30)
 
 
 def test_an_actor_that_does_not_fit_the_run_exits_2_instead_of_acting(live_run):
@@ -180,13 +214,13 @@ def test_an_actor_that_does_not_fit_the_run_exits_2_instead_of_acting(live_run):
 
 def test_actor_killed_costs_only_its_log_line(live_run):
     live_run.start("actor", "actor-1")
-    live_run.wait_status("actor-1's steps in D1", lambda s: (
-        s.get("replay/0", {}).get("actors", {}).get("actor-1", 0) > 0), timeout_s=60)
+    acting = live_run.wait_status("actor-1's steps in D1", lambda s: (
+        replay_actors(s).get("actor-1", 0) > 0), timeout_s=60)
 
     assert live_run.stop("actor", "actor-1", signal.SIGKILL) == -signal.SIGKILL
-    live_run.wait_log("replay", "0", r"left: actor/actor-1")
-    live_run.wait_log("learner", "0", r"actor actor-1 left")
-    before = live_run.status()
+    before = live_run.wait_status("actor-1 gone for the replay server and the learner", lambda s: (
+        "actor-1" not in replay_actors(s)
+        and learner_actors(s) == learner_actors(acting) - 1), timeout_s=30)
     live_run.wait_status("the learner going on with actor-0 alone", lambda s: (
         learner_updates(s) >= learner_updates(before) + 10
         and d1(s).get("inserted", 0) > d1(before).get("inserted", 0)), timeout_s=60)
@@ -205,40 +239,51 @@ def test_learner_killed_resumes_from_its_newest_checkpoint(live_run):
         > 0), timeout_s=3 * CHECKPOINT_EVERY_S)
 
     assert live_run.stop("learner", "0", signal.SIGKILL) == -signal.SIGKILL
-    live_run.wait_log("actor", "actor-0", r"learner 0 left")
+    gone = live_run.wait_status("actor-0 seeing the learner gone", lambda s: (
+        "learner/0" not in s and actor_status(s).get("learners", {}).get("alive") == 0),
+        timeout_s=30)
     newest = latest_checkpoint(checkpoints)
     saved = load_checkpoint(newest)["counters"]
     live_run.start("learner", "0")
-    live_run.wait_log("learner", "0", rf"resumed from {re.escape(str(newest))}: "
-                      rf"{saved['controller_updates']} controller / {saved['meta_updates']} "
-                      rf"meta updates, parameter v{saved['param_version']}\b", timeout_s=60)
+    resumed = live_run.wait_status("the learner restarted", lambda s: (
+        "resumed_from" in s.get("learner/0", {})), timeout_s=60)
+    assert resumed["learner/0"]["resumed_from"] == resumed_counters(newest, saved)
     status = live_run.wait_status("the restarted learner updating past the checkpoint", lambda s: (
         learner_updates(s) > saved["controller_updates"]), timeout_s=60)
     learner = status["learner/0"]
     assert learner["param_version"] > saved["param_version"]
     # The replay server's inserts before the checkpoint are not counted a second time.
     assert saved["env_steps"] <= learner["env_steps"] <= d1(status)["inserted"]
-    live_run.wait_log("actor", "actor-0", r"learner 0 joined")
+    learners = actor_status(status)["learners"]
+    assert learners["alive"] == 1 and learners["joined"] > actor_status(gone)["learners"]["joined"]
     live_run.wait_status("actor-0 acting with the restarted learner's parameters", lambda s: (
         s.get("actor/actor-0", {}).get("param_version", 0) > saved["param_version"]),
         timeout_s=30)
 
 
+def resumed_counters(checkpoint: Path, saved: dict) -> dict:
+    """What a learner resumed from `checkpoint` reports in its status (`resumed_from`)."""
+    return {"checkpoint": checkpoint.name, "param_version": saved["param_version"],
+            "env_steps": saved["env_steps"], "controller_updates": saved["controller_updates"],
+            "meta_updates": saved["meta_updates"]}
+
+
 def test_learner_stopped_resumes_from_the_saved_update_count_and_version(live_run):
-    live_run.wait_status("the learner updating", lambda s: learner_updates(s) > 0)
+    updating = live_run.wait_status("the learner updating", lambda s: learner_updates(s) > 0)
+    stopped_at = time.time()
     assert live_run.stop("learner", "0", signal.SIGTERM) == 0
-    final = re.findall(r"checkpoint (\S+) \(v(\d+), (\d+) controller / \d+ meta updates\)",
-                       live_run.log("learner", "0"))[-1]
-    saved = load_checkpoint(final[0])["counters"]
-    assert (saved["param_version"], saved["controller_updates"]) == (int(final[1]),
-                                                                     int(final[2]))
-    assert Path(final[0]) == latest_checkpoint(live_run.run_dir / "checkpoints")
+    # On SIGTERM it checkpoints: the newest checkpoint is that one, with every update made.
+    final = latest_checkpoint(live_run.run_dir / "checkpoints")
+    saved = load_checkpoint(final)["counters"]
+    assert final.stat().st_mtime >= stopped_at - 0.05, "no checkpoint written on SIGTERM"
+    assert saved["controller_updates"] >= learner_updates(updating)
 
     live_run.start("learner", "0")
-    live_run.wait_log("learner", "0", rf"resumed from {re.escape(final[0])}: "
-                      rf"{saved['controller_updates']} controller / {saved['meta_updates']} "
-                      rf"meta updates, parameter v{saved['param_version']}\b", timeout_s=60)
-    live_run.wait_log("learner", "0", rf"broadcast parameters v{saved['param_version'] + 1};")
+    resumed = live_run.wait_status("the learner restarted", lambda s: (
+        "resumed_from" in s.get("learner/0", {})), timeout_s=60)
+    assert resumed["learner/0"]["resumed_from"] == resumed_counters(final, saved)
+    # Its versions go on from the checkpoint's (a restart from v0 would show a lower one).
+    assert resumed["learner/0"]["param_version"] > saved["param_version"]
     live_run.wait_status("updates going on from the saved count", lambda s: (
         learner_updates(s) > saved["controller_updates"]
         and s["learner/0"]["meta_updates"] >= saved["meta_updates"]))
@@ -312,9 +357,7 @@ def test_replay_server_killed_restores_its_last_periodic_snapshot(live_run):
 
 def test_second_learner_on_a_run_is_refused(live_run):
     rival = live_run.start("learner", "rival", live_run.commands[("learner", "0")])
-    assert rival.wait(timeout=60) == 3
-    assert re.search(rf"run {RUN} already has a learner \(0\); refusing to start a second one",
-                     live_run.log("learner", "rival"))
+    assert rival.wait(timeout=60) == 3  # a second learner on the run: refused
     assert live_run.running[("learner", "0")].poll() is None
     before = learner_updates(live_run.wait_status("the first learner's status", lambda s: (
         learner_updates(s) >= 0)))
@@ -326,12 +369,15 @@ def test_router_killed_and_restarted_the_run_reconnects(live_run):
     before = live_run.wait_status("the run learning", lambda s: (
         learner_updates(s) > 0 and "actor/actor-0" in s and d1(s).get("inserted", 0) > 0))
     assert live_run.stop("router", "0", signal.SIGKILL) == -signal.SIGKILL
-    live_run.wait_log("actor", "actor-0", r"replay server 0 left; holding data")
-    live_run.start("router", "0")
-    live_run.wait_status("learning and acting again through the new router", lambda s: (
+    live_run.start("router", "0")  # on the port it had
+    after = live_run.wait_status("learning and acting again through the new router", lambda s: (
         learner_updates(s) > learner_updates(before) + 5
         and d1(s).get("inserted", 0) > d1(before)["inserted"]
         and s.get("actor/actor-0", {}).get("held", -1) == 0), timeout_s=240)  # a held burst
+    # actor-0 lost the replay server and the learner with the router, and found them again
+    for others in ("replays", "learners"):
+        then, now = actor_status(before)[others], actor_status(after)[others]
+        assert now["left"] > then["left"] and now["alive"] == 1, (others, then, now)
     for role, ident in (("replay", "0"), ("learner", "0"), ("actor", "actor-0")):
         assert live_run.running[(role, ident)].poll() is None, f"{role}/{ident} exited"
 
@@ -397,19 +443,20 @@ def _certificates(folder: Path) -> dict[str, Path]:
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl to make certificates")
 def test_tls_example_config_joins_a_tls_router_and_plain_tcp_does_not(tmp_path, processes):
     certs = _certificates(tmp_path)
-    port = free_port()
     router_config = tmp_path / "router.json5"
-    router_config.write_text(
-        f'{{ listen: {{ endpoints: ["tls/127.0.0.1:{port}"] }}, transport: {{ link: {{ '
+    router_config.write_text(  # any free port: the router writes the one it got
+        f'{{ listen: {{ endpoints: ["tls/127.0.0.1:0"] }}, transport: {{ link: {{ '
         f'protocols: ["tls"], tls: {{ listen_certificate: "{certs["router.pem"]}", '
         f'listen_private_key: "{certs["router.key"]}" }} }} }} }}')
+    router = processes.start(hdqn_command("router", "--zenoh-config", str(router_config),
+                                          "--port-file", str(tmp_path / "router.port")),
+                             log_path=tmp_path / "router.log")
+    port = reported_port(tmp_path / "router.port", router)
     # The example as a user adapts it: the router's address and where the CA certificate is.
     example = (Path(__file__).parents[1] / "docs" / "zenoh-tls.json5").read_text()
     client_config = tmp_path / "client.json5"
     client_config.write_text(example.replace("tls/router:7447", f"tls/localhost:{port}")
                              .replace("/certs/ca.pem", str(certs["ca.pem"])))
-    processes.start(hdqn_command("router", "--zenoh-config", str(router_config)),
-                    log_path=tmp_path / "router.log")
     processes.start(hdqn_command("replay", "--zenoh-config", str(client_config), "--profile",
                                  "test", "--run", "tls", "--set",
                                  f"run.run_dir={tmp_path / 'run'}"),

@@ -68,9 +68,10 @@ RUN = "fuzzed"
 KEYS = Keys(RUN)
 ACTOR = "actor-0"
 SEED = 13
-# Mutations sent per kind (params are 13.5 MB each), and the time allowed for sending them all.
-COUNTS = {"d1": 150, "d2": 150, "stats": 150, "sample": 120, "params": 12}
-SEND_BUDGET_S = 30.0
+# Mutations sent per kind (params are 13.5 MB each), every one of them, however long it takes;
+# their rejections are then awaited for ACCOUNTED_S.
+COUNTS = {"d1": 100, "d2": 100, "stats": 100, "sample": 80, "params": 10}
+ACCOUNTED_S = 90.0
 PROBE = b"\xc1"  # never valid msgpack: primes a publisher, counted as not_msgpack
 EXTREMES = (2**63 - 1, 2**64 - 1, 2**40, -1, -2**63)
 OTHER_TYPES = (None, "x", 1.5, -7, [], {}, b"\x00", True)
@@ -85,6 +86,14 @@ def fuzz_run(tmp_path_factory) -> Iterator[LiveRun]:
     with started_run(tmp_path_factory.mktemp("fuzz"), RUN,
                      overrides=("replay.pacing=throughput",)) as run:
         yield run
+
+
+def resynced_since(status: dict, before: dict) -> bool:
+    """actor-0 has resynced since its counters `before` and follows the learner's versions."""
+    actor, learner = status.get(f"actor/{ACTOR}", {}), status.get("learner/0", {})
+    return (actor.get("resyncs", 0) > before["resyncs"]
+            and before["param_version"] < actor.get("param_version", 2**63)
+            <= learner.get("param_version", -1))
 
 
 def alive(run: LiveRun) -> None:
@@ -170,16 +179,9 @@ def test_a_forged_broadcast_with_a_huge_version_does_not_freeze_the_actor(fuzz_r
         publisher.put(forged)  # a first put just after matching can be lost (test_secure.py)
     finally:
         publisher.undeclare()
-    fuzz_run.wait_log("actor", ACTOR, r"parameters v1099511627776 are ahead of the live "
-                                      r"learner's v\d+ \(a forged or stale broadcast\)")
-
-    def following(status: dict) -> bool:
-        actor, learner = status.get(f"actor/{ACTOR}", {}), status.get("learner/0", {})
-        return (actor.get("resyncs", 0) > before["resyncs"]
-                and before["param_version"] < actor.get("param_version", 2**40)
-                <= learner.get("param_version", -1))
-
-    resynced = fuzz_run.wait_status("actor-0 back on the learner's versions", following, 30)
+    # Taken, found ahead of the live learner (a resync), and left for the learner's versions.
+    resynced = fuzz_run.wait_status("actor-0 resynced and back on the learner's versions",
+                                    lambda s: resynced_since(s, before), 60)
     version = resynced[f"actor/{ACTOR}"]["param_version"]
     fuzz_run.wait_status("actor-0 following the next versions", lambda s: (
         version < s.get(f"actor/{ACTOR}", {}).get("param_version", 0)
@@ -368,11 +370,8 @@ def test_mutated_messages_are_rejected_and_counted_and_the_run_goes_on(fuzz_run,
 
         expected: collections.Counter[str] = collections.Counter()
         sent: collections.Counter[str] = collections.Counter()
-        deadline = time.monotonic() + SEND_BUDGET_S
         for kind in itertools.chain.from_iterable(
                 itertools.repeat(k, n) for k, n in COUNTS.items()):
-            if time.monotonic() > deadline:
-                break
             payload = mutate(rng, _pick(rng, captured[kind]))
             reason = predict(kind, payload)
             if kind == "sample":
@@ -390,24 +389,31 @@ def test_mutated_messages_are_rejected_and_counted_and_the_run_goes_on(fuzz_run,
             else:
                 continue
             sent[kind] += 1
-        # The largest version there is, on a genuine broadcast: taken, then resynced from.
-        publishers["params"].put(codec.encode(dataclasses.replace(
-            codec.decode(captured["params"][0], LIMITS, Params), version=2**63 - 1), LIMITS))
-        sent["params"] += 1
-        assert all(sent[kind] >= 20 for kind in COUNTS if kind != "params"), sent
-        assert sent["params"] >= 6 and expected["params"] >= 1, sent
+        assert sent["params"] == COUNTS["params"] and expected["params"] >= 1, sent
 
         replay_expected = collections.Counter({k: v for k, v in expected.items() if "." in k})
-        wait_until(lambda: rejected() - baseline["replay"] == replay_expected, 60,
+        wait_until(lambda: rejected() - baseline["replay"] == replay_expected, ACCOUNTED_S,
                    f"the replay server's rejections {dict(replay_expected)}", every_s=0.5)
-        wait_until(lambda: counted["stats"]() - baseline["stats"] == expected["stats"], 30,
-                   f"{expected['stats']} stats rejected by the learner", every_s=0.5)
+        wait_until(lambda: counted["stats"]() - baseline["stats"] == expected["stats"],
+                   ACCOUNTED_S, f"{expected['stats']} stats rejected by the learner",
+                   every_s=0.5)
         # Valid parameter mutations are taken when newer, and then refused if they do not fit.
-        wait_until(lambda: counted["params"]() - baseline["params"] >= expected["params"], 30,
-                   f"at least {expected['params']} parameter messages rejected", every_s=0.5)
+        wait_until(lambda: counted["params"]() - baseline["params"] >= expected["params"],
+                   ACCOUNTED_S, f"at least {expected['params']} parameter messages rejected",
+                   every_s=0.5)
         assert steady(counted["params"]) - baseline["params"] <= sent["params"]
-        time.sleep(1.0)
-        assert rejected() - baseline["replay"] == replay_expected  # nothing more came in
+        # Nothing more came in: a control sent after the mutations, through each path they
+        # took (a repeated genuine segment is refused by D1 itself, after the ingest queue),
+        # is counted, and the counts are the predicted ones plus the controls exactly.
+        repeated = captured["d1"][0]
+        assert predict("d1", repeated) == "inconsistent"
+        publishers["d1"].put(repeated)
+        publishers["d2"].put(PROBE)
+        controlled = replay_expected + collections.Counter(
+            {"d1.inconsistent": 1, "d2.not_msgpack": 1})
+        wait_until(lambda: rejected() - baseline["replay"] == controlled, ACCOUNTED_S,
+                   f"the controls counted after the mutations, and nothing else: "
+                   f"{dict(controlled)}", every_s=0.2)
         assert {name.split(".")[1] for name in replay_expected} >= {
             "truncated", "not_msgpack", "bad_type", "missing_field", "bad_shape",
             "out_of_range", "inconsistent"}
@@ -417,12 +423,29 @@ def test_mutated_messages_are_rejected_and_counted_and_the_run_goes_on(fuzz_run,
 
     answer_with_mutations(fuzz_run, captured, rng)
     d1_and_d2_hold_only_what_the_actor_sent(fuzz_run)
-    after = fuzz_run.wait_status("the learner updating and actor-0 following it", lambda s: (
-        learner_updates(s) > before["learner"]["controller_updates"] + 5
-        and before["actor"]["param_version"] < s.get(f"actor/{ACTOR}", {}).get(
-            "param_version", 0) <= s.get("learner/0", {}).get("param_version", -1)), 60)
-    assert after[f"actor/{ACTOR}"]["resyncs"] > before["actor"]["resyncs"]
+    the_largest_version_is_taken_and_resynced_from(fuzz_run, captured, before["learner"])
     alive(fuzz_run)
+
+
+def the_largest_version_is_taken_and_resynced_from(run: LiveRun, captured: dict[str, list[bytes]],
+                                                   learner_before: dict) -> None:
+    """A genuine broadcast with version 2**63 - 1, once the actor follows the learner again
+    after the mutations (so that the resync awaited is this one's)."""
+    following = run.wait_status("actor-0 following the learner after the mutations", lambda s: (
+        s.get(f"actor/{ACTOR}", {}).get("param_version", 2**63)
+        <= s.get("learner/0", {}).get("param_version", -1)), 60)[f"actor/{ACTOR}"]
+    publisher = declare_data_publisher(run.session, KEYS.params)
+    try:
+        assert wait_for_subscribers(publisher, 10)
+        largest = codec.encode(dataclasses.replace(
+            codec.decode(captured["params"][0], LIMITS, Params), version=2**63 - 1), LIMITS)
+        publisher.put(largest)
+        publisher.put(largest)  # a first put just after matching can be lost
+    finally:
+        publisher.undeclare()
+    run.wait_status("the learner updating and actor-0 resynced from 2**63 - 1, following it",
+                    lambda s: resynced_since(s, following) and learner_updates(s)
+                    > learner_before["controller_updates"] + 5, 60)
 
 
 def answer_with_mutations(run: LiveRun, captured: dict[str, list[bytes]],

@@ -17,7 +17,7 @@ import pytest
 import torch
 
 from hdqn.actors.evaluate import Agent, load_agent, play
-from tests.conftest import free_port, hdqn_command
+from tests.conftest import hdqn_command
 
 pytestmark = pytest.mark.slow
 
@@ -56,7 +56,7 @@ def test_hdqn_solves_doorkey_5x5_through_the_real_processes(tmp_path, processes)
     run_dir = tmp_path / "run"
     launcher = processes.start(hdqn_command(
         "train", "--profile", "test", "--domain", "minigrid", "--run", "learns", "--run-dir",
-        str(run_dir), "--port", str(free_port()), "--steps", str(STEPS), "--duration",
+        str(run_dir), "--port", "0", "--steps", str(STEPS), "--duration",
         str(TIME_CAP_S), "--set", f"minigrid.env_id={ENV_ID}"), log_path=tmp_path / "train.log")
     assert launcher.wait(timeout=TIME_CAP_S + 60) == 0, (
         (tmp_path / "train.log").read_text()[-3000:])

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import collections
 import signal
-import socket
 import subprocess
 import sys
 import uuid
@@ -45,7 +44,8 @@ from hdqn.common.transport.session import (
     wait_for_subscribers,
     zenoh_settings,
 )
-from tests.conftest import LIMITS, free_port, wait_until
+from tests.conftest import LIMITS, wait_until
+from tests.test_faults import reported_port
 
 # One live run per module, on one xdist worker (make test runs --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("replay-server")
@@ -71,19 +71,14 @@ def stop_process(process: subprocess.Popen, sig: int = signal.SIGTERM,
 
 @pytest.fixture(scope="module")
 def router(tmp_path_factory) -> Iterator[str]:
-    port = free_port()
-    log = tmp_path_factory.mktemp("router") / "router.log"
-    with open(log, "wb") as out:
-        process = subprocess.Popen([HDQN, "router", "--listen", f"tcp/127.0.0.1:{port}"],
+    folder = tmp_path_factory.mktemp("router")
+    log = folder / "router.log"
+    with open(log, "wb") as out:  # any free port; it writes the one it got once listening
+        process = subprocess.Popen([HDQN, "router", "--listen", "tcp/127.0.0.1:0",
+                                    "--port-file", str(folder / "router.port")],
                                    stdout=out, stderr=subprocess.STDOUT)
-
-    def accepting() -> bool:
-        assert process.poll() is None, log.read_text()
-        with socket.socket() as probe:
-            return probe.connect_ex(("127.0.0.1", port)) == 0
-
     try:
-        wait_until(accepting, START_TIMEOUT_S, "the router to listen")
+        port = reported_port(folder / "router.port", process, START_TIMEOUT_S)
         yield f"tcp/127.0.0.1:{port}"
     finally:
         assert stop_process(process) == 0, log.read_text()

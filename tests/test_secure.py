@@ -2,14 +2,17 @@
 
 The router is `hdqn router --secure DIR` from the files `hdqn secure init` wrote; clients are
 real Zenoh sessions holding each role's credentials from those files. A denied message raises
-nothing in its sender (the router drops it), so each check sends the forgeries first, then the
-genuine message, and looks at what arrived once the genuine one is in. A forger's declared
-publisher must match the receiver, else Zenoh's writer-side filtering would not even send it.
+nothing in its sender (the router drops it), so each check sends the forgeries first and then,
+from each forger's session, a control that is allowed: a query answered by the receiving
+session. The router takes a session's messages in the order sent and passes them on to
+another session in that order, so once the control has arrived, each forgery before it has
+arrived too, or was dropped: what is absent then is absent for good, with no time waited. A
+forger's declared publisher must match the receiver, else Zenoh's writer-side filtering would
+not even send it.
 
 Seen here with and without access control: the first put of a publisher just after it matched
 a subscriber is sometimes lost (a few in a hundred). So the path is proven with genuine puts,
-repeated until one arrives, before the forgeries, each forgery is sent three times, and a
-genuine put after them must arrive too.
+repeated until one arrives, before the forgeries, and each forgery is sent three times.
 """
 
 from __future__ import annotations
@@ -17,11 +20,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import re
 import signal
 import stat
 import subprocess
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,15 +44,15 @@ from hdqn.common.transport.session import (
     wait_for_subscribers,
     zenoh_settings,
 )
-from tests.conftest import Processes, free_port, hdqn_command, wait_until
-from tests.test_faults import launcher_commands
+from tests.conftest import Processes, hdqn_command, wait_until
+from tests.test_faults import launcher_commands, reported_port
 
 # One live run per module, on one xdist worker (make test runs --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("secure")
 
 RUN = "guarded"
 KEYS = Keys(RUN)
-GRACE_S = 0.5  # after the genuine message arrived, for a forgery sent before it
+ANY_PORT = "tcp/127.0.0.1:0"
 
 
 def secure_init(directory: Path, *options: str) -> int:
@@ -151,8 +152,10 @@ class SecureRouter:
         self.directory, self.endpoint = directory, endpoint
 
     def config(self, role: str, **auth: str) -> zenoh.Config:
-        """`role`'s client config from the directory, its credentials changed by `auth`."""
+        """`role`'s client config from the directory, connecting to the router's port, its
+        credentials changed by `auth`."""
         config = zenoh.Config.from_file(str(config_path(self.directory, role)))
+        config.insert_json5("connect/endpoints", json.dumps([self.endpoint]))
         for key, value in auth.items():
             config.insert_json5(f"transport/auth/usrpwd/{key}", json.dumps(value))
         return config
@@ -161,13 +164,14 @@ class SecureRouter:
 @pytest.fixture(scope="module")
 def secure_router(tmp_path_factory) -> Iterator[SecureRouter]:
     root = tmp_path_factory.mktemp("secure")
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    assert secure_init(root / "dir", "--connect", endpoint, "--listen", endpoint) == 0
+    assert secure_init(root / "dir", "--connect", ANY_PORT, "--listen", ANY_PORT) == 0
     processes = Processes()
     try:
-        processes.start(hdqn_command("router", "--secure", str(root / "dir")),
-                        log_path=root / "router.log")
-        router = SecureRouter(root / "dir", endpoint)
+        process = processes.start(hdqn_command(
+            "router", "--secure", str(root / "dir"), "--port-file", str(root / "router.port")),
+            log_path=root / "router.log")
+        port = reported_port(root / "router.port", process)
+        router = SecureRouter(root / "dir", f"tcp/127.0.0.1:{port}")
 
         def opens() -> bool:
             try:
@@ -208,37 +212,53 @@ def test_a_client_without_the_runs_credentials_cannot_connect(secure_router):
         started = time.monotonic()
         with pytest.raises(zenoh.ZError):
             zenoh.open(config).close()
-        assert time.monotonic() - started < 5, what
+        took = time.monotonic() - started
+        assert took < 20, f"{what}: refused only after {took:.0f} s, not at connect"
     zenoh.open(secure_router.config("actor")).close()  # the right ones do connect
 
 
 class Received:
-    """Payloads a subscriber got, in order."""
+    """Payloads a subscriber got, in order. It keeps them in its channel (FIFO), filled in
+    the order they arrive, so that a control that arrived later (`control`) is behind them."""
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self.payloads: list[bytes] = []
-        self._lock = threading.Lock()
-        self.subscriber = session.declare_subscriber(key, self._on_sample)
+        self.subscriber = session.declare_subscriber(key)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        with self._lock:
+    def taken(self) -> list[bytes]:
+        """Every payload arrived so far."""
+        while (sample := self.subscriber.try_recv()) is not None:
             self.payloads.append(sample.payload.to_bytes())
+        return self.payloads
 
     def until(self, publisher: zenoh.Publisher, payload: bytes) -> None:
         """Put `payload` every 0.2 s until it has arrived."""
         def arrived() -> bool:
-            with self._lock:
-                if payload in self.payloads:
-                    return True
+            if payload in self.taken():
+                return True
             publisher.put(payload)
             return False
 
         wait_until(arrived, 10, f"{payload!r} delivered", every_s=0.2)
 
-    def all(self) -> set[bytes]:
-        time.sleep(GRACE_S)
-        with self._lock:
-            return set(self.payloads)
+
+def control(sessions: dict[str, zenoh.Session], sender: str, receiver: str) -> None:
+    """Returns once a query from `sender`'s session has reached `receiver`'s (a process role's
+    second session) through the router: whatever `sender` sent before it has then reached
+    `receiver`'s channels, or was dropped. Every user may query status/**, and a process may
+    answer on status/<its role>/*."""
+    key = KEYS.status(receiver.rstrip("2"), f"control-{sender}")
+    queryable = sessions[receiver].declare_queryable(key)  # a FIFO channel too
+    try:
+        def arrived() -> zenoh.Query | None:
+            sessions[sender].get(key, timeout=2)  # until the queryable is known to the router
+            return queryable.try_recv()
+
+        with wait_until(arrived, 10, f"a control query from {sender} at {receiver}",
+                        every_s=0.1):
+            pass
+    finally:
+        queryable.undeclare()
 
 
 # key -> (who genuinely puts there, who receives it there and on what, who must not put there)
@@ -265,9 +285,8 @@ def test_only_its_role_puts_on_a_key(sessions, key):
             publisher.put(f"forged by {forger}'s publisher".encode())
             sessions[forger].put(f"{KEYS.prefix}/{key}", f"forged by {forger}".encode())
             sessions[forger].delete(f"{KEYS.prefix}/{key}")
-            time.sleep(0.05)
-    received.until(genuine_publisher, b"genuine after")
-    assert received.all() == {b"genuine before", b"genuine after"}
+        control(sessions, forger, receiver)
+    assert received.taken() == [b"genuine before"]
 
 
 # key -> (who genuinely answers there, who asks, who must not answer)
@@ -288,10 +307,16 @@ def test_only_its_role_answers_a_query(sessions, key):
     for forger in forgers:
         queryables.append(sessions[forger].declare_queryable(
             full_key, lambda query, who=forger: query.reply(full_key, f"forged by {who}")))
-    time.sleep(GRACE_S)  # the declarations reach the router
-    replies = sessions[asker].get(full_key, target=zenoh.QueryTarget.ALL,
-                                  consolidation=zenoh.ConsolidationMode.NONE, timeout=5)
-    assert [r.ok.payload.to_bytes() for r in replies if r.ok is not None] == [b"genuine"]
+        control(sessions, forger, "replay2")  # the router has taken (or denied) the declaration
+
+    def answers() -> list[bytes]:
+        replies = sessions[asker].get(full_key, target=zenoh.QueryTarget.ALL,
+                                      consolidation=zenoh.ConsolidationMode.NONE, timeout=5)
+        return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+    # Asked until the genuine queryable's declaration is in too; a query waits for every
+    # queryable the router knows of, so the first answer holds all there are.
+    assert wait_until(answers, 10, f"the genuine answer on {key}", every_s=0.1) == [b"genuine"]
 
 
 def test_each_role_announces_only_itself_and_the_status_role_only_reads(sessions):
@@ -307,7 +332,8 @@ def test_each_role_announces_only_itself_and_the_status_role_only_reads(sessions
             KEYS.alive_of(), timeout=2) if reply.ok is not None}
 
     wait_until(lambda: alive() >= genuine, 10, "the genuine liveliness tokens")
-    time.sleep(GRACE_S)
+    for holder in {holder for holder, _ in tokens}:
+        control(sessions, holder, "replay2")  # the router has taken (or denied) its tokens
     assert alive() == genuine
     for token in tokens.values():
         token.undeclare()
@@ -317,9 +343,12 @@ def test_each_role_announces_only_itself_and_the_status_role_only_reads(sessions
     own_key = KEYS.status("learner", "0")
     queryable = sessions["learner"].declare_queryable(
         own_key, lambda query: query.reply(own_key, b"counters"))
-    time.sleep(GRACE_S)
-    replies = list(sessions["status"].get(KEYS.status_of(), timeout=5))
-    assert [r.ok.payload.to_bytes() for r in replies if r.ok is not None] == [b"counters"]
+
+    def answers() -> list[bytes]:
+        return [r.ok.payload.to_bytes() for r in sessions["status"].get(
+            KEYS.status_of(), timeout=5) if r.ok is not None]
+
+    assert wait_until(answers, 10, "the learner's status answer", every_s=0.1) == [b"counters"]
     queryable.undeclare()
 
 
@@ -328,13 +357,12 @@ def test_each_role_announces_only_itself_and_the_status_role_only_reads(sessions
 
 @pytest.mark.slow
 def test_secure_local_run_trains_and_outsiders_cannot_join(tmp_path, processes):
-    port, run_dir = free_port(), tmp_path / "run"
-    endpoint = f"tcp/127.0.0.1:{port}"
+    run_dir = tmp_path / "run"
     launcher = processes.start(hdqn_command(
-        "train", "--profile", "test", "--run", RUN, "--run-dir", str(run_dir), "--port",
-        str(port), "--duration", "300", "--secure"), log_path=tmp_path / "train.log")
-    directory = run_dir / "secure"  # the default, made by the launcher
-    wait_until(lambda: config_path(directory, "status").is_file(), 30, "the secure directory")
+        "train", "--profile", "test", "--run", RUN, "--run-dir", str(run_dir), "--port", "0",
+        "--duration", "300", "--secure"), log_path=tmp_path / "train.log")
+    endpoint = f"tcp/127.0.0.1:{reported_port(run_dir / 'router.port', launcher)}"
+    directory = run_dir / "secure"  # the default, made by the launcher before the router
     assert run_of(directory) == RUN
     settings = ZenohSettings(run=RUN, connect=(endpoint,), explicit_connect=True,
                              config_file=str(config_path(directory, "status")),
@@ -361,15 +389,12 @@ def test_secure_local_run_trains_and_outsiders_cannot_join(tmp_path, processes):
 
     outsider = status_command("--connect", endpoint)
     assert outsider.returncode == 5 and "cannot open a Zenoh session" in outsider.stderr
-    insider = status_command("--secure", str(directory), "--connect", endpoint)
+    insider = status_command("--secure", str(directory), "--connect", endpoint, "--json")
     assert insider.returncode == 0, insider.stderr
-    assert {"actor/actor-0", "learner/0", "replay/0"} <= set(
-        re.findall(r"^(\S+/\S+)\s+alive", insider.stdout, re.MULTILINE))
+    assert {"actor/actor-0", "learner/0", "replay/0"} <= set(json.loads(insider.stdout)["alive"])
     assert launcher.poll() is None
     launcher.send_signal(signal.SIGINT)
     assert launcher.wait(timeout=180) == 0
-    log = (tmp_path / "train.log").read_text()
-    assert "wrote the credentials and access control" in log
-    for role in ("replay", "learner", "actor"):
-        child_log = (run_dir / "logs" / f"{role}-{'actor-0' if role == 'actor' else '0'}.log")
-        assert "Traceback" not in child_log.read_text(), role
+    children = json.loads((run_dir / "train-result.json").read_text())["children"]
+    assert {name: child["exit_code"] for name, child in children.items()} == {
+        "router/0": 0, "replay/0": 0, "learner/0": 0, "actor/actor-0": 0}

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import csv
-import re
+import json
 import signal
 import subprocess
 
@@ -11,7 +11,8 @@ import pytest
 
 from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.session import ZenohSettings, collect_status, open_session
-from tests.conftest import free_port, hdqn_command, wait_until
+from tests.conftest import hdqn_command, wait_until
+from tests.test_faults import reported_port
 
 pytestmark = pytest.mark.slow
 
@@ -25,11 +26,12 @@ def pid_alive(pid: int) -> bool:
 
 
 def test_local_training_run_end_to_end(tmp_path, processes):
-    port, run = free_port(), "e2e"
+    run = "e2e"
     run_dir = tmp_path / "run"
     launcher = processes.start(hdqn_command(
-        "train", "--profile", "test", "--run", run, "--run-dir", str(run_dir), "--port",
-        str(port), "--duration", "400"), log_path=tmp_path / "train.log")
+        "train", "--profile", "test", "--run", run, "--run-dir", str(run_dir), "--port", "0",
+        "--duration", "400"), log_path=tmp_path / "train.log")
+    port = reported_port(run_dir / "router.port", launcher)
     settings = ZenohSettings(run=run, connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=60)
     first_version = {}
 
@@ -56,10 +58,14 @@ def test_local_training_run_end_to_end(tmp_path, processes):
     assert launcher.poll() is None
     launcher.send_signal(signal.SIGINT)
     assert launcher.wait(timeout=180) == 0
-    log = (tmp_path / "train.log").read_text()
-    pids = [int(p) for p in re.findall(r"pid (\d+)", log)]
-    assert len(pids) == 4  # router, replay, learner, one actor
-    assert not [pid for pid in pids if pid_alive(pid)]
+    result = json.loads((run_dir / "train-result.json").read_text())
+    assert (result["stopped_by"], result["exit_code"], result["router_port"]) == (
+        "signal", 0, port)
+    children = result["children"]
+    assert sorted(children) == ["actor/actor-0", "learner/0", "replay/0", "router/0"]
+    assert {name: child["exit_code"] for name, child in children.items()} == dict.fromkeys(
+        children, 0)
+    assert not [name for name, child in children.items() if pid_alive(child["pid"])]
     assert status["actor/actor-0"]["d1_sent"] > 0
     assert list((run_dir / "checkpoints").glob("*.pt"))
     assert list((run_dir / "replay").glob("snapshot*"))
@@ -68,7 +74,7 @@ def test_local_training_run_end_to_end(tmp_path, processes):
         tags = {row["tag"] for row in csv.DictReader(handle)}
     assert {"controller/loss", "meta/loss", "learner/updates_per_s",
             "learner/param_version", "actors/extrinsic_return"} <= tags
-    assert "run directory:" in log
+    assert str(run_dir) in (tmp_path / "train.log").read_text()  # told where the run is
 
     # The run's own checkpoint is self-describing: eval and plot need nothing else.
     video = tmp_path / "play.mp4"
@@ -86,11 +92,12 @@ def test_local_training_run_end_to_end(tmp_path, processes):
 def test_prioritized_replay_goes_through_the_learner_and_back(tmp_path, processes):
     """Under replay.sampler=prioritized the learner sends each batch's |TD errors| back and the
     replay server applies them to both tables."""
-    port, run = free_port(), "prioritized"
+    run = "prioritized"
     launcher = processes.start(hdqn_command(
         "train", "--profile", "test", "--domain", "minigrid", "--run", run, "--run-dir",
-        str(tmp_path / "run"), "--port", str(port), "--duration", "300",
+        str(tmp_path / "run"), "--port", "0", "--duration", "300",
         "--set", "replay.sampler=prioritized"), log_path=tmp_path / "train.log")
+    port = reported_port(tmp_path / "run" / "router.port", launcher)
     settings = ZenohSettings(run=run, connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=60)
     with open_session(settings) as session:
         def updated() -> dict | None:
@@ -105,3 +112,28 @@ def test_prioritized_replay_goes_through_the_learner_and_back(tmp_path, processe
     assert replay["rejected_total"] == 0, replay["rejected"]
     launcher.send_signal(signal.SIGINT)
     assert launcher.wait(timeout=180) == 0
+
+
+def test_a_router_that_cannot_start_stops_the_run_before_anything_else_starts(tmp_path):
+    secure = tmp_path / "secure"
+    made = subprocess.run(hdqn_command("secure", "init", str(secure), "--run", "broken"),
+                          capture_output=True, text=True, timeout=60)
+    assert made.returncode == 0, made.stderr
+    (secure / "users.txt").unlink()  # the router cannot authenticate anyone: it does not start
+    done = subprocess.run(hdqn_command(
+        "train", "--profile", "test", "--run", "broken", "--run-dir", str(tmp_path / "run"),
+        "--port", "0", "--secure", str(secure), "--set", "zenoh.connect_timeout_s=1"),
+        capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1, done.stderr
+    result = json.loads((tmp_path / "run" / "train-result.json").read_text())
+    assert (result["stopped_by"], result["router_port"]) == ("router", None)
+    assert list(result["children"]) == ["router/0"]  # nothing started without a router
+    assert result["children"]["router/0"]["exit_code"] not in (0, None)
+
+
+def test_train_refuses_a_port_out_of_range(tmp_path):
+    done = subprocess.run(hdqn_command("train", "--port", "70000", "--run-dir",
+                                       str(tmp_path / "run")),
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert not (tmp_path / "run").exists()
