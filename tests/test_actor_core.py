@@ -4,7 +4,6 @@ parameters it applies."""
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 
@@ -70,10 +69,11 @@ def test_a_stop_unblocks_a_full_outbox_and_keeps_the_message_for_flush():
     stop = threading.Event()
     outbox = Outbox(lambda table, payload: None, stop, 1)
     outbox.publish("d1", b"1")
-    threading.Timer(0.2, stop.set).start()
-    started = time.monotonic()
-    outbox.publish("d1", b"2")  # returns on stop, dropping nothing
-    assert time.monotonic() - started < 5.0
+    done = threading.Event()
+    threading.Thread(target=lambda: (outbox.publish("d1", b"2"), done.set()), daemon=True).start()
+    assert not done.wait(0.2)  # full, and no replay server: it waits
+    stop.set()
+    assert done.wait(30), "a full outbox's publish did not return on stop"  # dropping nothing
     assert outbox.flush(timeout_s=0.2) == 2  # no replay server came: both left, both counted
     assert outbox.no_replay_s > 0.1
 

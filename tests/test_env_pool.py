@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from hdqn.actors.env_pool import EnvPool, EnvWorkerError
+from hdqn.actors.env_pool import REPLY_TIMEOUT_S, EnvPool, EnvWorkerError
 from hdqn.actors.policy import make_loop, make_networks
 from hdqn.common.agents import agent_named
 from hdqn.common.algo.exploration import AnnealedGoalEpsilon
@@ -142,7 +142,9 @@ def test_a_killed_worker_raises_a_clear_error_at_once() -> None:
         with pytest.raises(EnvWorkerError, match=rf"worker 1 \(pid {pool.pids[1]}\) died"):
             pool.step_async([0, 1], [0, 1])
             pool.step_wait()
-        assert time.monotonic() - started < 5.0
+        took = time.monotonic() - started
+        # "died", not "did not answer": the death is seen, without waiting for a reply's timeout
+        assert took < REPLY_TIMEOUT_S, f"the dead worker was noticed after {took:.0f} s"
     assert all(_gone(pid) for pid in pool.pids)
 
 

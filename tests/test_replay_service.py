@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -20,7 +19,7 @@ from hdqn.common.transport.messages import (
     Sender,
 )
 from hdqn.replay_server.service import IngestQueue, ReplayService
-from tests.conftest import ACTOR, MONTEZUMA, segment, transitions
+from tests.conftest import ACTOR, MONTEZUMA, segment, transitions, wait_until
 
 LEARNER = Sender("default", "learner", "0")
 LOG = logging.getLogger("test")
@@ -133,10 +132,14 @@ def test_the_ingest_queue_is_bounded_in_items_and_bytes_and_waits_for_room():
     assert queue.put("a", 60, timeout=0) and not queue.put("b", 60, timeout=0.01)
     assert queue.put("b", 40, timeout=0) and not queue.put("c", 1, timeout=0.01)
     assert queue.waits == 2
-    threading.Timer(0.1, queue.get, args=(1.0,)).start()
-    started = time.monotonic()
-    assert queue.put("c", 1, timeout=5.0)  # room made by the get
-    assert 0.05 < time.monotonic() - started < 4.0
+    put: list[bool] = []
+    waiting = threading.Thread(target=lambda: put.append(queue.put("c", 1, timeout=60.0)))
+    waiting.start()
+    wait_until(lambda: queue.waits == 3, 30, "the put finding the queue full")
+    assert waiting.is_alive() and put == []  # waiting for room
+    assert queue.get(1.0) == "a"
+    waiting.join(30)
+    assert put == [True], "the waiting put did not take the room the get made"
     assert [queue.get(0.1), queue.get(0.1), queue.get(0.01)] == ["b", "c", None]
     big = IngestQueue(max_items=4, max_bytes=10)
     assert big.put("huge", 1_000, timeout=0)  # one oversized item gets through when empty
