@@ -31,7 +31,12 @@ from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary, MetaTran
 from hdqn.common.config import Config, ConfigError, apply_overrides, from_dict
 from hdqn.common.domains import Domain, make_domain
 from hdqn.common.failures import no_space, out_of_space
-from hdqn.common.model.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
+from hdqn.common.model.checkpoint import (
+    CheckpointError,
+    check_fits,
+    latest_checkpoint,
+    load_checkpoint,
+)
 from hdqn.common.model.networks import prepare_torch
 
 VIDEO_SUFFIXES = (".mp4", ".gif")
@@ -111,20 +116,10 @@ def load_agent(path: str | Path, overrides: Sequence[str] = ()) -> Agent:
     except (RuntimeError, ValueError) as error:
         raise CheckpointError(f"{path}: the domain of its config cannot be set up here: "
                               f"{error}") from None
-    if list(domain.goal_names) != state["goal_names"]:
-        raise CheckpointError(f"{path}: written for goals {state['goal_names']}, but its config "
-                              f"gives goals {list(domain.goal_names)} here")
     networks = make_networks(agent_named(config.run.agent), domain)
-    if set(state["networks"]) != set(networks):
-        raise CheckpointError(f"{path}: holds networks {sorted(state['networks'])}, a "
-                              f"{config.run.agent} agent needs {sorted(networks)}")
+    check_fits(state, path, goal_names=domain.goal_names, networks=networks)
     for name, network in networks.items():
-        try:
-            network.load_state_dict(state["networks"][name]["online"])
-        except (RuntimeError, KeyError, TypeError) as error:
-            first_line = str(error).strip().splitlines()[0]
-            raise CheckpointError(f"{path}: the {name} network does not fit "
-                                  f"{type(network).__name__}: {first_line}") from None
+        network.load_state_dict(state["networks"][name]["online"])
     return Agent(path, config, domain, networks, state["counters"])
 
 

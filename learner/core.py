@@ -156,13 +156,9 @@ class Learner:
                 "config": to_dict(self.config), "goal_names": self.domain.goal_names}
 
     def resume(self, state: Mapping[str, Any]) -> None:
-        """Carry on from a checkpoint of this run (ValueError when its networks differ)."""
-        networks = state["networks"]
-        if set(networks) != set(self.update_steps):
-            raise ValueError(f"the checkpoint holds networks {sorted(networks)}, this "
-                             f"{self.agent.name} learner has {sorted(self.update_steps)}")
+        """Carry on from a checkpoint that `check_fits` accepted for this run."""
         for name, learner in self.update_steps.items():
-            learner.load_state_dict(networks[name])
+            learner.load_state_dict(state["networks"][name])
         counters = state["counters"]
         self.env_steps = int(counters["env_steps"])
         self.version = int(counters["param_version"])

@@ -197,22 +197,11 @@ class UpdateStep(abc.ABC):
                 "updates": self.updates}
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore `state_dict()`; ValueError when it belongs to another setup."""
-        if state.get("optimizer_name") != self.optimizer_name:
-            raise ValueError(f"state has optimiser {state.get('optimizer_name')!r}, this learner "
-                             f"uses {self.optimizer_name!r}")
-        updates = state.get("updates")
-        if not isinstance(updates, int) or updates < 0:
-            raise ValueError(f"state has no valid update count: {updates!r}")
-        for part in ("online", "target"):  # checked first, so a misfit changes nothing
-            _check_module_state(state.get(part), self.online, part)
-        try:  # the optimiser checks its groups before it changes; the networks fit (above)
-            self.optimizer.load_state_dict(state["optimizer"])
-            self.online.load_state_dict(state["online"])
-            self.target.load_state_dict(state["target"])
-        except (KeyError, RuntimeError, ValueError, TypeError) as error:
-            raise ValueError(f"state does not fit {type(self.online).__name__}: {error}") from None
-        self.updates = updates
+        """Restore `state_dict()` of a checkpoint that `check_fits` accepted."""
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.updates = state["updates"]
 
     def _tensor(self, array: np.ndarray, dtype: torch.dtype | None = None) -> torch.Tensor:
         return to_device(array, self.device, dtype)
@@ -286,19 +275,6 @@ class FlatUpdate(UpdateStep):
                        chosen=self._tensor(batch.action, torch.int64),
                        reward=self._tensor(reward), discount=self._tensor(discount),
                        weights=self._tensor(batch.weights))
-
-
-def _check_module_state(state: Any, module: nn.Module, part: str) -> None:
-    expected = module.state_dict()
-    if not isinstance(state, Mapping) or list(state) != list(expected):
-        raise ValueError(f"state's {part!r} network does not have the tensors of "
-                         f"{type(module).__name__}")
-    for name, tensor in expected.items():
-        if not isinstance(state[name], torch.Tensor) or state[name].shape != tensor.shape:
-            shape = getattr(state[name], "shape", None)
-            raise ValueError(f"state's {part!r} tensor {name!r} has shape "
-                             f"{tuple(shape) if shape is not None else None}, "
-                             f"{type(module).__name__} needs {tuple(tensor.shape)}")
 
 
 _TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.int32): torch.int32,

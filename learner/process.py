@@ -26,6 +26,7 @@ from hdqn.common.domains import make_domain
 from hdqn.common.failures import AlreadyRunning
 from hdqn.common.model.checkpoint import (
     CheckpointError,
+    check_fits,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
@@ -111,11 +112,11 @@ class LearnerProcess:
         if path is None:
             self.log.info("no checkpoint in %s: starting fresh", self.checkpoint_dir)
             return
-        state = load_checkpoint(path, goal_names=self.domain.goal_names)
-        try:
-            self.core.resume(state)
-        except ValueError as error:
-            raise CheckpointError(f"{path}: {error}") from None
+        state = load_checkpoint(path)
+        check_fits(state, path, goal_names=self.domain.goal_names,
+                   networks={name: step.online for name, step in self.core.update_steps.items()},
+                   optimizer=self.config.learner.optimizer)
+        self.core.resume(state)
         self.resumed_from = {"checkpoint": path.name, "param_version": self.core.version,
                              "env_steps": self.core.env_steps,
                              **{f"{name}_updates": learner.updates

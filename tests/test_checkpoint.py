@@ -15,6 +15,7 @@ from hdqn.common.domains import make_domain
 from hdqn.common.model.checkpoint import (
     SCHEMA_VERSION,
     CheckpointError,
+    check_fits,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
@@ -70,8 +71,10 @@ def _params(module: torch.nn.Module) -> list[torch.Tensor]:
 def test_a_resumed_learner_has_the_same_networks_counters_and_next_update(tmp_path):
     controller, meta = _trained()
     path = _save(tmp_path, controller, meta)
-    state = load_checkpoint(path, goal_names=GOALS)
+    state = load_checkpoint(path)
     restored_controller, restored_meta = _learners(seed=1)
+    check_fits(state, path, goal_names=GOALS, optimizer="rmsprop",
+               networks={"controller": restored_controller.online, "meta": restored_meta.online})
     restored_controller.load_state_dict(state["networks"]["controller"])
     restored_meta.load_state_dict(state["networks"]["meta"])
 
@@ -164,22 +167,24 @@ def test_a_checkpoint_of_another_goal_set_is_refused(tmp_path):
     controller, meta = _learners(seed=0)
     path = _save(tmp_path, controller, meta)
     with pytest.raises(CheckpointError, match="written for goals"):
-        load_checkpoint(path, goal_names=[*GOALS, "rope"])
+        check_fits(load_checkpoint(path), path, goal_names=[*GOALS, "rope"],
+                   networks={"controller": controller.online, "meta": meta.online})
 
 
-def test_a_learner_of_another_shape_refuses_the_state_and_stays_as_it_was(tmp_path):
+def test_a_run_of_another_shape_agent_or_optimiser_is_refused_before_anything_loads(tmp_path):
     controller, meta = _learners(seed=0)
-    state = load_checkpoint(_save(tmp_path, controller, meta))
+    path = _save(tmp_path, controller, meta)
+    state = load_checkpoint(path)
     _, seven_goals = _learners(seed=1, domain=ROPE_DOMAIN)
-    before = _params(seven_goals.online)
-    with pytest.raises(ValueError, match=re.escape("head.weight")):
-        seven_goals.load_state_dict(state["networks"]["meta"])
-    assert seven_goals.updates == 0
-    assert all(torch.equal(a, b) for a, b in zip(before, _params(seven_goals.online),
-                                                 strict=True))
-    adam = MetaUpdate(LearnerConfig(optimizer="adam"), DOMAIN, CPU)
-    with pytest.raises(ValueError, match="optimiser 'rmsprop'"):
-        adam.load_state_dict(state["networks"]["meta"])
+    networks = {"controller": controller.online, "meta": seven_goals.online}
+    with pytest.raises(CheckpointError, match=re.escape("meta network's online state") + ".*"
+                       + re.escape("head.weight")):
+        check_fits(state, path, goal_names=GOALS, networks=networks)
+    with pytest.raises(CheckpointError, match="holds networks"):
+        check_fits(state, path, goal_names=GOALS, networks={"q": meta.online})
+    with pytest.raises(CheckpointError, match="optimiser 'rmsprop'"):
+        check_fits(state, path, goal_names=GOALS, optimizer="adam",
+                   networks={"controller": controller.online, "meta": meta.online})
 
 
 def test_numpy_numbers_in_the_schedule_are_stored_as_plain_numbers(tmp_path):

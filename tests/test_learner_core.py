@@ -13,6 +13,7 @@ import torch
 from bench.cadence import simulate
 from hdqn.common.config import load_config
 from hdqn.common.domains import make_domain
+from hdqn.common.model.checkpoint import CheckpointError, check_fits
 from hdqn.common.transport.messages import ReplayProgress, Sender
 from hdqn.learner.core import EpisodeStats, Learner
 from hdqn.learner.process import learner_threads
@@ -168,8 +169,10 @@ def test_a_resumed_learner_goes_on_where_the_checkpoint_left_it():
     resumed.observe("0", ReplayProgress(4, 2_000))  # the same server: nothing new
     assert resumed.env_steps == 2_000
     assert [learner.updates for learner in resumed.update_steps.values()] == [1, 1]
-    with pytest.raises(ValueError, match="networks"):
-        learner_core("run.agent=dqn").resume(state)
+    flat = learner_core("run.agent=dqn")
+    with pytest.raises(CheckpointError, match="holds networks"):
+        check_fits(state, "saved", goal_names=state["goal_names"],
+                   networks={name: step.online for name, step in flat.update_steps.items()})
 
 
 def test_a_diverging_batch_is_skipped_and_counted():

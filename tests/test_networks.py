@@ -129,7 +129,7 @@ def _mutated(arrays: dict[str, np.ndarray], name: str, value) -> dict[str, np.nd
     (lambda a: _mutated(a, "head.weight", None), "missing \\['head.weight'\\]"),
     (lambda a: {**a, "head.extra": a["head.bias"]}, "unexpected \\['head.extra'\\]"),
     (lambda a: _mutated(a, "head.weight", np.zeros((7, 512), np.float32)),
-     "'head.weight': expected shape \\(6, 512\\)"),
+     "'head.weight' has shape \\(7, 512\\), StateQ needs \\(6, 512\\)"),
     (lambda a: _mutated(a, "head.bias", a["head.bias"].astype(np.float64)),
      "'head.bias': expected a numpy array of float32 or float16"),
     (lambda a: _mutated(a, "head.bias", a["head.bias"].astype(np.float16)), "mix dtypes"),

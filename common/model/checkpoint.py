@@ -23,6 +23,7 @@ from typing import Any
 import torch
 
 from hdqn.common.failures import CheckpointUnusable
+from hdqn.common.model.networks import misfit
 from hdqn.common.runtime import atomic_write, remove_partial_writes
 
 FORMAT = "hdqn-learner-checkpoint"
@@ -79,13 +80,12 @@ def latest_checkpoint(directory: str | Path) -> Path | None:
     return numbered[-1][1] if numbered else None
 
 
-def load_checkpoint(path: str | Path, *,
-                    goal_names: Sequence[str] | None = None) -> dict[str, Any]:
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read and check a checkpoint; tensors come back on the CPU.
 
     Returns the dict that was saved: networks, counters, schedule, config, goal_names.
-    Raises CheckpointError when the file is unreadable or corrupted, has another schema
-    version, or was written for goals other than goal_names (when given).
+    Raises CheckpointError when the file is unreadable or corrupted or has another schema
+    version; whether it fits a run is `check_fits`'s to say.
     """
     path = Path(path)
     if not path.is_file():
@@ -116,13 +116,36 @@ def load_checkpoint(path: str | Path, *,
         for name in ("schedule", "config"):
             if not isinstance(payload.get(name), dict):
                 raise ValueError(f"{path}: {name!r} is missing")
+        goals = payload.get("goal_names")
+        if not isinstance(goals, list) or not all(isinstance(g, str) for g in goals):
+            raise ValueError(f"{path}: 'goal_names' must be a list of names")
     except ValueError as error:
         raise CheckpointError(str(error)) from None
-    stored_goals = payload.get("goal_names")
-    if goal_names is not None and stored_goals != list(goal_names):
-        raise CheckpointError(f"{path}: written for goals {stored_goals}, this run has "
-                              f"{list(goal_names)}")
     return payload
+
+
+def check_fits(state: Mapping[str, Any], path: str | Path, *, goal_names: Sequence[str],
+               networks: Mapping[str, torch.nn.Module], optimizer: str | None = None) -> None:
+    """The one check that a loaded checkpoint belongs to this run: its goals, its networks by
+    name, every network's online and target tensors, and (when resuming training) its
+    optimiser; CheckpointError names the first misfit. What passes is loaded without checks."""
+    if list(state["goal_names"]) != list(goal_names):
+        raise CheckpointError(f"{path}: written for goals {state['goal_names']}, this run has "
+                              f"{list(goal_names)}")
+    stored = state["networks"]
+    if set(stored) != set(networks):
+        raise CheckpointError(f"{path}: holds networks {sorted(stored)}, this agent has "
+                              f"{sorted(networks)}")
+    for name, module in networks.items():
+        if optimizer is not None and stored[name]["optimizer_name"] != optimizer:
+            raise CheckpointError(f"{path}: the {name} network was trained with optimiser "
+                                  f"{stored[name]['optimizer_name']!r}, this run uses "
+                                  f"{optimizer!r}")
+        for part in ("online", "target"):
+            problem = misfit(module, stored[name][part])
+            if problem:
+                raise CheckpointError(f"{path}: the {name} network's {part} state does not "
+                                      f"fit: {problem}")
 
 
 def _numbered(folder: Path) -> list[tuple[int, Path]]:
@@ -137,6 +160,9 @@ def _check_learner_state(state: Any, name: str, where: str) -> None:
     if not isinstance(state, Mapping) or any(key not in state for key in _LEARNER_KEYS):
         raise ValueError(f"{where}: {name!r} must be an UpdateStep.state_dict() with "
                          f"{', '.join(_LEARNER_KEYS)}")
+    updates = state["updates"]
+    if not isinstance(updates, int) or isinstance(updates, bool) or updates < 0:
+        raise ValueError(f"{where}: {name!r} has no valid update count: {updates!r}")
 
 
 def _counters(counters: Any, where: str) -> dict[str, int]:

@@ -16,6 +16,7 @@ checking names, shapes and dtypes, so an actor never loads another architecture'
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -176,24 +177,36 @@ def to_arrays(module: nn.Module, dtype: str = "float32") -> dict[str, np.ndarray
     }
 
 
-def check_arrays(module: nn.Module, arrays: Mapping[str, np.ndarray]) -> None:
-    """ValueError unless `arrays` fit `module`: names, shapes, one wire dtype, finite."""
+def misfit(module: nn.Module, given: Mapping[str, Any]) -> str | None:
+    """What keeps `given` (tensor or array by name: a checkpoint's network, a broadcast's
+    parameters) from loading into `module`, or None when its names and shapes fit."""
     state = module.state_dict()
-    missing = [name for name in state if name not in arrays]
-    unexpected = [name for name in arrays if name not in state]
+    if not isinstance(given, Mapping):
+        return f"expected the tensors of {type(module).__name__}, got {type(given).__name__}"
+    missing = [name for name in state if name not in given]
+    unexpected = [name for name in given if name not in state]
     if missing or unexpected:
-        raise ValueError(f"parameters do not match {type(module).__name__}: missing "
-                         f"{missing or 'none'}, unexpected {unexpected or 'none'}")
-    dtypes = set()
+        return (f"the tensors do not match {type(module).__name__}: missing "
+                f"{missing or 'none'}, unexpected {unexpected or 'none'}")
     for name, expected in state.items():
-        array = arrays[name]
+        shape = getattr(given[name], "shape", None)
+        if shape is None or tuple(shape) != tuple(expected.shape):
+            return (f"tensor {name!r} has shape {None if shape is None else tuple(shape)}, "
+                    f"{type(module).__name__} needs {tuple(expected.shape)}")
+    return None
+
+
+def check_arrays(module: nn.Module, arrays: Mapping[str, np.ndarray]) -> None:
+    """ValueError unless a broadcast's `arrays` fit `module`: names, shapes, one wire dtype."""
+    dtypes = set()
+    for name, array in arrays.items():
         if not isinstance(array, np.ndarray) or array.dtype.name not in WIRE_DTYPES:
             raise ValueError(f"parameter {name!r}: expected a numpy array of "
                              f"{' or '.join(WIRE_DTYPES)}")
-        if array.shape != tuple(expected.shape):
-            raise ValueError(f"parameter {name!r}: expected shape {tuple(expected.shape)}, got "
-                             f"{array.shape}")
         dtypes.add(array.dtype.name)
+    problem = misfit(module, arrays)
+    if problem:
+        raise ValueError(f"parameters: {problem}")
     if len(dtypes) > 1:
         raise ValueError(f"parameters mix dtypes {sorted(dtypes)}; expected one wire dtype")
 
