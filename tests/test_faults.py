@@ -274,6 +274,7 @@ def test_learner_stopped_resumes_from_the_saved_update_count_and_version(live_ru
     assert live_run.stop("learner", "0", signal.SIGTERM) == 0
     # On SIGTERM it checkpoints: the newest checkpoint is that one, with every update made.
     final = latest_checkpoint(live_run.run_dir / "checkpoints")
+    assert final is not None, "no checkpoint written on SIGTERM"
     saved = load_checkpoint(final)["counters"]
     assert final.stat().st_mtime >= stopped_at - 0.05, "no checkpoint written on SIGTERM"
     assert saved["controller_updates"] >= learner_updates(updating)
