@@ -210,7 +210,7 @@ def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
 def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     """Wait until some subscriber matches (what is put before that is lost); says if one does."""
     deadline = time.monotonic() + timeout_s
-    while not publisher.matching_status:
+    while not publisher.matching_status.matching:
         if time.monotonic() >= deadline:
             return False
         time.sleep(0.05)
