@@ -18,20 +18,17 @@ import dataclasses
 import json
 from pathlib import Path
 
-import zenoh
-
 from hdqn.common.cli import add_config_arguments, config_from_args
 from hdqn.common.config import ConfigError
 from hdqn.common.runtime import atomic_write, process_logger, stop_on_signals
 from hdqn.common.transport.session import (
     ZenohSetupError,
     add_zenoh_arguments,
+    listening_locators,
     open_session,
     session_config,
     zenoh_settings,
 )
-
-ADMIN_QUERY_S = 5.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,16 +38,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="once listening, write the port listened on to PATH (one line); "
                              "with it --listen tcp/127.0.0.1:0 takes any free port. Needs one "
                              "listen endpoint")
-
-
-def listening_locators(session: zenoh.Session) -> list[str]:
-    """The endpoints this router session listens on, as bound (port 0 resolved)."""
-    key = f"@/{session.zid()}/router"
-    for reply in session.get(key, timeout=ADMIN_QUERY_S):
-        if reply.ok is not None:
-            return list(json.loads(reply.ok.payload.to_bytes())["locators"])
-    raise ZenohSetupError(f"the router's admin space ({key}) did not answer in "
-                          f"{ADMIN_QUERY_S:.0f} s: its listening port is unknown")
 
 
 def write_port_file(path: Path, locators: list[str]) -> int:

@@ -207,6 +207,19 @@ def declare_data_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
                                      reliability=zenoh.Reliability.RELIABLE)
 
 
+ADMIN_QUERY_S = 5.0
+
+
+def listening_locators(session: zenoh.Session) -> list[str]:
+    """The endpoints this router session listens on, as bound (port 0 resolved)."""
+    key = f"@/{session.zid()}/router"
+    for reply in session.get(key, timeout=ADMIN_QUERY_S):
+        if reply.ok is not None:
+            return list(json.loads(reply.ok.payload.to_bytes())["locators"])
+    raise ZenohSetupError(f"the router's admin space ({key}) did not answer in "
+                          f"{ADMIN_QUERY_S:.0f} s: its listening port is unknown")
+
+
 def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     """Wait until some subscriber matches (what is put before that is lost); says if one does."""
     deadline = time.monotonic() + timeout_s
