@@ -27,8 +27,7 @@ from hdqn.common.failures import AlreadyRunning
 from hdqn.common.model.checkpoint import (
     CheckpointError,
     check_fits,
-    latest_checkpoint,
-    load_checkpoint,
+    load_newest_sound,
     save_checkpoint,
 )
 from hdqn.common.model.networks import pick_device, prepare_torch
@@ -108,16 +107,21 @@ class LearnerProcess:
 
     # --- checkpoints -----------------------------------------------------------------
     def _resume(self) -> None:
-        path = latest_checkpoint(self.checkpoint_dir)
-        if path is None:
+        found = load_newest_sound(self.checkpoint_dir)
+        if found is None:
             self.log.info("no checkpoint in %s: starting fresh", self.checkpoint_dir)
             return
-        state = load_checkpoint(path)
+        path, state, damaged = found
+        if damaged:  # one line: which files were skipped, why, and what is used instead
+            self.log.warning("skipped %d damaged checkpoint(s): %s; resuming from %s instead",
+                             len(damaged), "; ".join(why for _, why in damaged), path)
         check_fits(state, path, goal_names=self.domain.goal_names,
                    networks={name: step.online for name, step in self.core.update_steps.items()},
                    optimizer=self.config.learner.optimizer)
         self.core.resume(state)
-        self.resumed_from = {"checkpoint": path.name, "param_version": self.core.version,
+        self.resumed_from = {"checkpoint": path.name, "fallbacks": len(damaged),
+                             "damaged": [bad.name for bad, _ in damaged],
+                             "param_version": self.core.version,
                              "env_steps": self.core.env_steps,
                              **{f"{name}_updates": learner.updates
                                 for name, learner in self.core.update_steps.items()}}

@@ -41,7 +41,7 @@ from hdqn.common.transport.messages import (
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
 from hdqn.replay_server.rate_limiter import RateLimiter, configured_ratio, limiter_for
-from hdqn.replay_server.snapshot import load_snapshot, save_snapshot
+from hdqn.replay_server.snapshot import load_newest_sound, save_snapshot
 
 SNAPSHOT_NAME = "snapshot.npz"
 RATE_WINDOW_S = 10.0
@@ -177,8 +177,14 @@ class ReplayService:
         replay = self.config.replay
         counts: dict[str, dict[str, Any]] = {}
         self.restored = {"d1": 0, "d2": 0}  # what this incarnation started from
+        self.restored_from = ""  # the snapshot file's name ("": started with empty tables)
+        self.fallbacks = 0  # snapshot files passed over as missing or damaged
         try:
-            stores, extra = load_snapshot(self.snapshot_path)
+            used, stores, extra, passed = load_newest_sound(self.snapshot_path)
+            if passed:  # one line: which file was passed over, why, and what is used instead
+                self.log.warning("passed over %s; restoring from %s instead",
+                                 "; ".join(why for _, why in passed), used)
+            self.restored_from, self.fallbacks = used.name, len(passed)
             self.restored = {name: len(store) for name, store in stores.items()}
             counts = extra.get("limiters", {})
             saved = extra.get("actor_steps", {})
@@ -186,7 +192,7 @@ class ReplayService:
                 self.actor_steps.update(list(
                     (str(k), v) for k, v in saved.items() if isinstance(v, int) and v >= 0
                 )[-replay.max_actors:])
-            self.log.info("restored %s: d1 %d transitions, d2 %d", self.snapshot_path,
+            self.log.info("restored %s: d1 %d transitions, d2 %d", used,
                           len(stores["d1"]), len(stores["d2"]))
             for name, capacity in (("d1", replay.d1_capacity), ("d2", replay.d2_capacity)):
                 if stores[name].capacity != capacity:
@@ -365,6 +371,8 @@ class ReplayService:
                                   "max_items": ingest.max_items, "max_bytes": ingest.max_bytes,
                                   "waits": ingest.waits, "wait_s": round(ingest.wait_s, 3)}
         counters["restored"] = dict(self.restored)
+        counters["restored_from"] = self.restored_from
+        counters["fallbacks"] = self.fallbacks
         counters["snapshot"] = {"path": str(self.snapshot_path)[-self.limits.max_text:],
                                 "count": self.snapshots, **self.snapshot_sizes,
                                 "seconds": round(self.last_snapshot_s, 3),

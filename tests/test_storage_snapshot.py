@@ -12,7 +12,7 @@ import pytest
 from hdqn.common.transport.messages import Sender, Shapes
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
-from hdqn.replay_server.snapshot import load_snapshot, save_snapshot
+from hdqn.replay_server.snapshot import load_snapshot, previous_path, save_snapshot
 from tests.conftest import segment as random_segment
 from tests.conftest import transitions
 
@@ -77,17 +77,20 @@ def test_a_snapshot_restores_the_same_contents_and_behaviour(tmp_path, sampler):
         restored["d1"].add(segment(rng, "a", 0, 0, 2, False))
 
 
-def test_saving_replaces_the_old_snapshot_and_leaves_no_temporary_file(tmp_path):
+def test_saving_keeps_the_old_snapshot_as_the_previous_one_and_no_temporary_file(tmp_path):
     path = tmp_path / "replay.npz"
     empty = {"d1": D1Table(8, frame_shape=SMALL)}
-    save_snapshot(path, empty, {})
+    save_snapshot(path, empty, {"round": 1})
     save_snapshot(path, filled_tables("uniform"), {"round": 2})
-    assert [p.name for p in tmp_path.iterdir()] == ["replay.npz"]
+    kept = ["replay.npz", "replay.prev.npz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == kept
     assert load_snapshot(path)[1] == {"round": 2}
+    assert load_snapshot(previous_path(path))[1] == {"round": 1}
     with pytest.raises(ValueError, match="JSON"):
         save_snapshot(path, empty, {"bad": object()})
-    assert [p.name for p in tmp_path.iterdir()] == ["replay.npz"]
-    assert load_snapshot(path)[1] == {"round": 2}  # the failed save left the old one whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == kept
+    assert load_snapshot(path)[1] == {"round": 2}  # the failed save left both whole
+    assert load_snapshot(previous_path(path))[1] == {"round": 1}
 
 
 def npy_bytes(array: np.ndarray) -> bytes:

@@ -5,7 +5,8 @@ state (online and target networks, optimiser, update count) by network name ("co
 "meta", or "q" for flat DQN), the counters (env steps, parameter version, ...), the exploration
 schedule, the config as a plain dict and the goal names. It is one `torch.save` file written
 with `atomic_write`, so a crash leaves the old or the new checkpoint, never half of one; the
-newest `keep` are kept.
+newest `keep` are kept, so that a damaged newest one (a bad disk, a truncating copy) falls back
+to the one before it (`load_newest_sound`).
 
 Files are read with `torch.load(weights_only=True)`, which refuses anything but tensors and
 plain containers, and carry a SHA-256 digest of their contents, because a torch file with a
@@ -78,6 +79,32 @@ def latest_checkpoint(directory: str | Path) -> Path | None:
     """The newest checkpoint in directory, or None when there is none (or no directory)."""
     numbered = _numbered(Path(directory))
     return numbered[-1][1] if numbered else None
+
+
+def checkpoints_newest_first(directory: str | Path) -> list[Path]:
+    """Every checkpoint in directory, the newest first (none: an empty list)."""
+    return [path for _, path in reversed(_numbered(Path(directory)))]
+
+
+def load_newest_sound(directory: str | Path,
+                      ) -> tuple[Path, dict[str, Any], list[tuple[Path, str]]] | None:
+    """The newest checkpoint of directory that loads, its state, and the newer ones that did
+    not with why (damaged: truncated, corrupted, another schema); None when there is none.
+
+    A crash or a bad disk can damage the newest file, and resuming from the one before it
+    loses only one checkpoint interval. CheckpointError when every checkpoint is damaged.
+    Whether the one found fits the run is still `check_fits`'s to say.
+    """
+    damaged: list[tuple[Path, str]] = []
+    for path in checkpoints_newest_first(directory):
+        try:
+            return path, load_checkpoint(path), damaged
+        except CheckpointError as error:
+            damaged.append((path, str(error)))
+    if damaged:
+        raise CheckpointError("every checkpoint is damaged: " + "; ".join(
+            why for _, why in damaged))
+    return None
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
