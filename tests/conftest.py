@@ -12,7 +12,14 @@ from collections.abc import Iterator
 
 import pytest
 
-from hdqn.common.harness.local_processes import Processes, free_port, hdqn_command, wait_until
+from hdqn.common.harness.local_processes import (
+    Processes,
+    dies_with_parent,
+    free_port,
+    hdqn_command,
+    reported_port,
+    wait_until,
+)
 from hdqn.common.harness.synthetic_messages import (
     ACTOR,
     LIMITS,
@@ -25,7 +32,8 @@ from hdqn.common.harness.synthetic_messages import (
 )
 
 __all__ = ["ACTOR", "LIMITS", "MONTEZUMA", "REPLAY", "Processes", "d1_batch", "d2_batch",
-           "free_port", "hdqn_command", "segment", "transitions", "wait_until"]
+           "dies_with_parent", "free_port", "hdqn_command", "reported_port", "segment",
+           "transitions", "wait_until"]
 
 
 @pytest.fixture

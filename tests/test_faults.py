@@ -27,7 +27,7 @@ from hdqn.common.config import load_config
 from hdqn.common.model.checkpoint import latest_checkpoint, load_checkpoint
 from hdqn.common.transport.keys import Keys, host_actor_prefix
 from hdqn.common.transport.session import ZenohSettings, collect_status, open_session
-from tests.conftest import Processes, hdqn_command, wait_until
+from tests.conftest import Processes, hdqn_command, reported_port, wait_until
 
 # One live run per module, on one xdist worker (make test runs --dist loadgroup).
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("faults")]
@@ -38,14 +38,6 @@ SNAPSHOT_EVERY_S = 10  # and a SIGKILLed replay server a recent snapshot
 TEST_PROFILE = load_config(None, [], "test")
 SEGMENT_STEPS = TEST_PROFILE.actor.segment_steps
 D1_MIN_SIZE = TEST_PROFILE.replay.d1_min_size
-
-
-def reported_port(port_file: Path, process: subprocess.Popen, timeout_s: float = 60) -> int:
-    """The port a router (`hdqn router --port-file`) or `hdqn train` started on port 0 wrote."""
-    def written() -> int:
-        assert process.poll() is None, f"exited with code {process.returncode}, no port"
-        return port_file.is_file() and int(port_file.read_text())
-    return wait_until(written, timeout_s, f"the router's port in {port_file}", every_s=0.05)
 
 
 def launcher_commands(port: int, run: str, run_dir: Path | str, *, profile: str = "test",

@@ -44,8 +44,7 @@ from hdqn.common.transport.session import (
     wait_for_subscribers,
     zenoh_settings,
 )
-from tests.conftest import LIMITS, wait_until
-from tests.test_faults import reported_port
+from tests.conftest import LIMITS, dies_with_parent, reported_port, wait_until
 
 # One live run per module, on one xdist worker (make test runs --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("replay-server")
@@ -116,7 +115,8 @@ class Server:
         for item in self.overrides:
             command += ["--set", item]
         with open(self.log, "wb") as out:
-            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT)
+            self.process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT,
+                                            preexec_fn=dies_with_parent)
 
         def answering() -> bool:
             assert self.process.poll() is None, self.log.read_text()

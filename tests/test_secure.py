@@ -44,8 +44,8 @@ from hdqn.common.transport.session import (
     wait_for_subscribers,
     zenoh_settings,
 )
-from tests.conftest import Processes, hdqn_command, wait_until
-from tests.test_faults import launcher_commands, reported_port
+from tests.conftest import Processes, hdqn_command, reported_port, wait_until
+from tests.test_faults import launcher_commands
 
 # One live run per module, on one xdist worker (make test runs --dist loadgroup).
 pytestmark = pytest.mark.xdist_group("secure")

@@ -11,8 +11,7 @@ import pytest
 
 from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.session import ZenohSettings, collect_status, open_session
-from tests.conftest import hdqn_command, wait_until
-from tests.test_faults import reported_port
+from tests.conftest import hdqn_command, reported_port, wait_until
 
 pytestmark = pytest.mark.slow
 
