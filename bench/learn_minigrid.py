@@ -11,7 +11,7 @@ env steps, with exploration) go to <out>/learn_minigrid.png, every number to
 <out>/learn_minigrid.json. Any task of the supported families runs; one without a budget here
 needs --steps.
 
-Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-6x6-v0] [--seeds 3]
+Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-6x6-v0] [--seeds 0 1 2]
      .venv/bin/python -m bench.learn_minigrid --env MiniGrid-UnlockPickup-v0 --steps 400000
      .venv/bin/python -m bench.learn_minigrid --quick      # 5x5, one seed each, a few minutes
 """
@@ -31,7 +31,7 @@ import numpy as np
 from hdqn.actors.evaluate import load_agent, play
 from hdqn.common.config import minigrid_family, minigrid_tasks
 from hdqn.common.domains.minigrid.families import FAMILIES
-from hdqn.common.harness.local_processes import free_port, hdqn_command
+from hdqn.common.harness.local_processes import hdqn_command
 from hdqn.common.model.networks import prepare_torch
 
 METHODS = ("hdqn", "dqn")
@@ -46,7 +46,7 @@ def train(env_id: str, method: str, seed: int, steps: int, run_dir: Path,
     run_dir.mkdir(parents=True, exist_ok=True)
     command = hdqn_command("train", "--domain", "minigrid", "--agent", method, "--run",
                            f"{method}-{seed}", "--run-dir", str(run_dir), "--port",
-                           str(free_port()), "--steps", str(steps), "--duration", "3600",
+                           "0", "--steps", str(steps), "--duration", "3600",
                            "--set", f"minigrid.env_id={env_id}", "--set", f"run.seed={seed}",
                            *[part for item in settings for part in ("--set", item)])
     started = time.monotonic()
@@ -54,6 +54,10 @@ def train(env_id: str, method: str, seed: int, steps: int, run_dir: Path,
         done = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, timeout=3900)
     if done.returncode:
         sys.exit(f"hdqn train exited with {done.returncode}; see {run_dir / 'train.log'}")
+    result = json.loads((run_dir / "train-result.json").read_text())
+    if result["stopped_by"] != "steps":  # trained to a step count, never to a clock
+        sys.exit(f"{run_dir}: the run stopped by {result['stopped_by']} at "
+                 f"{result['env_steps']:,} of {steps:,} env steps")
     return time.monotonic() - started
 
 
@@ -111,7 +115,8 @@ def main() -> None:
     parser.add_argument("--env", default="MiniGrid-DoorKey-6x6-v0", metavar="ENV_ID",
                         choices=sorted(minigrid_tasks()),
                         help="a task of the supported families (default DoorKey-6x6)")
-    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="SEED",
+                        help="run.seed of each run, e.g. --seeds 100 101 102 (default 0 1 2)")
     parser.add_argument("--steps", type=int, help="env steps per run (default: per env)")
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--out", default="results/learn_minigrid")
@@ -121,20 +126,20 @@ def main() -> None:
                         help="DoorKey-5x5, one seed per method: a few minutes")
     args = parser.parse_args()
     env_id = "MiniGrid-DoorKey-5x5-v0" if args.quick else args.env
-    seeds = 1 if args.quick else args.seeds
+    seeds = args.seeds[:1] if args.quick else args.seeds
     steps = args.steps or BUDGETS.get(env_id)
     if steps is None:
         parser.error(f"no default budget for {env_id}: give --steps")
     solved_by = FAMILIES[minigrid_family(env_id)].solved_by
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"{env_id}: {', '.join(args.methods)}, seeds 0..{seeds - 1}, {steps:,} env steps "
-          f"each, greedy success over {EPISODES} episodes", flush=True)
+    print(f"{env_id}: {', '.join(args.methods)}, seeds {' '.join(map(str, seeds))}, "
+          f"{steps:,} env steps each, greedy success over {EPISODES} episodes", flush=True)
     print(f"{'method':<6} {'env':<26} {'seed':>4} {'env steps':>10} {'greedy success':>15} "
           f"{'mean return':>12} {'minutes':>8}", flush=True)
     runs = []
     started = time.monotonic()
-    for seed in range(seeds):
+    for seed in seeds:
         for method in args.methods:
             run_dir = out / f"{method}-{seed}"
             seconds = train(env_id, method, seed, steps, run_dir, args.overrides)
