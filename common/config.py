@@ -149,6 +149,17 @@ class ReplayConfig:
     shm_pool_mib: int = _f(256, lo=0, hi=65536, doc="Zenoh shared memory for sample replies "
                            "(a learner on the same host reads them in place of a socket); "
                            "0: plain bytes")
+    shared_tables: str = _f("auto", choices=("auto", "shm", "run_dir", "off"),
+                            doc="where D1's frames and D2's stacks live, so that a learner on "
+                            "this host maps them and is answered indices instead of frames: "
+                            "shm: POSIX shared memory (/dev/shm); run_dir: memory-mapped files "
+                            "under <run_dir>/replay/tables; auto: shm when the tables fit "
+                            "replay.shared_tables_max_mib and /dev/shm's free space, else the "
+                            "process's own memory (logged); off: the process's own memory, "
+                            "every answer carries its frames")
+    shared_tables_max_mib: int = _f(65_536, lo=1, hi=2**24, doc="the most shm or run_dir "
+                                    "may take for both tables; more is a config error (auto: "
+                                    "the tables stay in the process's memory)")
 
 
 @dataclass
@@ -188,7 +199,11 @@ class LearnerConfig:
     broadcast_every: int = _f(100, lo=1, doc="parameters sent every K updates")
     broadcast_dtype: str = _f("float32", choices=("float32", "float16"))
     checkpoint_every_s: float = _f(300.0, lo=0.0)
-    prefetch: int = _f(4, lo=1, hi=64, doc="sample queries in flight")
+    prefetch: int = _f(4, lo=1, hi=64, doc="sample queries in flight, and batches gathered "
+                       "ahead of the update that takes them")
+    shared_tables: bool = _f(True, doc="on the replay server's host, ask for indices and gather "
+                             "the frames from its shared tables (replay.shared_tables); false: "
+                             "every answer carries its frames")
     device: str = _f("cpu", choices=("cpu", "cuda", "auto"))
     precision: str = _f("float32", choices=("float32", "bfloat16"),
                         doc="bfloat16: forward passes under autocast (see bench_learner_cuda)")

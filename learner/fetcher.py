@@ -9,16 +9,28 @@ Every answer's `ReplayProgress` goes to `on_progress`, which is how the learner 
 experience. Without access control anyone may answer on `sample` too: every answer is decoded
 on its own and one that does not decode is counted and passed over, so garbage beside the
 replay server's answer costs nothing but its decoding.
+
+On the replay server's host (`SharedTables`, given when `learner.shared_tables` is on) the
+requests name this host, and the server answers where the batch's frames lie in its table
+files instead of the frames: the fetcher maps those files read-only (again when a restarted
+server names new ones), gathers the frames itself, and checks after the gather that no slot was
+overwritten meanwhile; a batch that raced the ring's writer is counted (`raced`) and asked for
+again, never queued. A file it cannot or must not map makes it ask for whole frames from then
+on (`fell_back`), as a learner on another host does. The gathering happens in these threads,
+so the next batches are ready while the learner updates on the current one.
 """
 
 from __future__ import annotations
 
+import collections
 import itertools
 import queue
 import threading
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from hdqn.common.runtime import worth_logging
@@ -31,11 +43,70 @@ from hdqn.common.transport.messages import (
     SampleReply,
     SampleRequest,
     Sender,
+    Shapes,
+    SharedSampleReply,
+)
+from hdqn.common.transport.shared_tables import (
+    Unmappable,
+    frame_rows,
+    gather,
+    host_identity,
+    intact,
+    map_table_file,
 )
 
 NOT_READY_BACKOFF_S = 0.2  # before a table first answers a batch: it is filling up
 PACED_BACKOFF_S = 0.02  # after: it waits for experience the paced actors are making now
 QUERY_TIMEOUT_S = 10.0
+MAPPED_FILES = 2  # per table: the current server's, and a restarted one's before it
+
+
+class SharedTables:
+    """The replay server's table files as this learner maps them, read-only, by file name.
+
+    `allocate(shape)` gives the array a batch's frames are gathered into (pinned memory for a
+    CUDA learner); the newest MAPPED_FILES files per table stay mapped.
+    """
+
+    def __init__(self, directory: Path, run: str, shapes: Shapes,
+                 allocate: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> None:
+        self.directory, self.run, self.shapes = directory, run, shapes
+        self.allocate = allocate
+        self.host = host_identity()
+        self.remaps = 0  # files mapped (a restarted server names new ones)
+        self._mapped: dict[str, collections.OrderedDict[str, dict[str, np.ndarray]]] = {
+            "d1": collections.OrderedDict(), "d2": collections.OrderedDict()}
+        self._lock = threading.Lock()
+
+    def _arrays(self, reply: SharedSampleReply) -> dict[str, np.ndarray]:
+        with self._lock:
+            mapped = self._mapped[reply.table]
+            arrays = mapped.get(reply.file)
+            if arrays is None:
+                arrays = map_table_file(self.directory, reply.file, reply.token, self.run,
+                                        reply.table, self.shapes)
+                mapped[reply.file] = arrays
+                self.remaps += 1
+                while len(mapped) > MAPPED_FILES:
+                    mapped.popitem(last=False)  # unmapped once no gather uses it
+            return arrays
+
+    def gather(self, reply: SharedSampleReply) -> Batch | None:
+        """The batch the reply describes, its frames gathered from the mapped table; None when
+        a slot was overwritten while it was gathered. Unmappable when the file cannot be used
+        or the reply names slots beyond it."""
+        arrays = self._arrays(reply)
+        slots = reply.refs.slots
+        if slots.size and int(slots.max()) >= len(arrays["generation"]):
+            raise Unmappable(f"{reply.file}: the answer names slots beyond the table")
+        out = None
+        if self.allocate is not None:
+            out = self.allocate((frame_rows(reply.table, self.shapes, len(slots)),
+                                 *self.shapes.frame))
+        frames = gather(reply.table, arrays, slots, out)
+        if not intact(arrays, slots, reply.refs.generations):
+            return None
+        return reply.batch(frames)
 
 
 class Fetcher:
@@ -45,15 +116,21 @@ class Fetcher:
                  batch_size: int, in_flight: int, limits: codec.WireLimits,
                  stop: threading.Event, log: Any,
                  on_progress: Callable[[str, ReplayProgress], None],
-                 wanted: Callable[[], bool] = lambda: True) -> None:
+                 wanted: Callable[[], bool] = lambda: True,
+                 shared: SharedTables | None = None) -> None:
         self.session, self.keys, self.sender, self.table = session, keys, sender, table
         self.batch_size, self.limits, self.stop, self.log = batch_size, limits, stop, log
         self.on_progress, self.wanted = on_progress, wanted
+        self.shared = shared
+        self.host = shared.host if shared is not None else ""  # "" asks for whole frames
         self.batches: queue.Queue[Batch] = queue.Queue(maxsize=in_flight)
         self.not_ready = ""
         self.failures = 0
         self.received = 0
         self.replies_rejected = 0  # answers that did not decode
+        self.gathered = 0  # batches gathered from the shared tables
+        self.raced = 0  # of those, batches a write overtook: dropped, asked for again
+        self.fell_back = ""  # why this fetcher asks for whole frames although on the host
         self._ids = itertools.count()
         self.threads = [threading.Thread(target=self._fetch, name=f"fetch-{table}-{i}",
                                          daemon=True) for i in range(in_flight)]
@@ -65,7 +142,8 @@ class Fetcher:
             if not self.wanted():  # a batch taken is a sample counted against the cadence
                 self.stop.wait(NOT_READY_BACKOFF_S)
                 continue
-            request = SampleRequest(self.sender, self.table, self.batch_size, next(self._ids))
+            request = SampleRequest(self.sender, self.table, self.batch_size, next(self._ids),
+                                    self.host)
             try:
                 got = self._answer(self.session.get(
                     self.keys.sample, timeout=QUERY_TIMEOUT_S, payload=codec.encode(request),
@@ -85,15 +163,38 @@ class Fetcher:
                 self.stop.wait(PACED_BACKOFF_S if self.received else NOT_READY_BACKOFF_S)
                 continue
             self.not_ready = ""
+            batch = self._gathered(got) if isinstance(got, SharedSampleReply) else got.batch
+            if batch is None:
+                continue
             self.received += 1
             while not self.stop.is_set():
                 try:
-                    self.batches.put(got.batch, timeout=0.5)
+                    self.batches.put(batch, timeout=0.5)
                     break
                 except queue.Full:
                     continue
 
-    def _answer(self, replies: Any) -> SampleReply | NotReady | None:
+    def _gathered(self, reply: SharedSampleReply) -> Batch | None:
+        """The batch gathered from the shared table, or None (raced, or unusable: then every
+        later request asks for whole frames)."""
+        try:
+            batch = self.shared.gather(reply) if self.shared is not None else None
+        except Unmappable as error:
+            if not self.fell_back:
+                self.log.warning("%s: cannot use the replay server's shared table (%s); asking "
+                                 "for whole frames from now on", self.table, error)
+            self.fell_back, self.host = str(error), ""
+            return None
+        if batch is None:
+            self.raced += 1
+            if worth_logging(self.raced):
+                self.log.info("%s: %d batches raced the replay ring's writer, asked again",
+                              self.table, self.raced)
+            return None
+        self.gathered += 1
+        return batch
+
+    def _answer(self, replies: Any) -> SampleReply | SharedSampleReply | NotReady | None:
         """A batch of this table from the answers if one decodes, else the first `not_ready`
         (all answers are read: the query ends with the last)."""
         batch = waiting = None
@@ -102,14 +203,15 @@ class Fetcher:
                 continue
             try:
                 answer = codec.decode(reply.ok.payload.to_bytes(), self.limits,
-                                      (SampleReply, NotReady))
+                                      (SampleReply, SharedSampleReply, NotReady))
             except codec.WireError as error:
                 self.replies_rejected += 1
                 if worth_logging(self.replies_rejected):
                     self.log.warning("rejected an answer to a %s sample query (%d so far): %s",
                                      self.table, self.replies_rejected, error)
                 continue
-            if isinstance(answer, SampleReply) and answer.table == self.table:
+            if isinstance(answer, (SampleReply, SharedSampleReply)) \
+                    and answer.table == self.table:
                 batch = answer if batch is None else batch
             elif waiting is None:
                 waiting = answer

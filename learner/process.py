@@ -34,7 +34,13 @@ from hdqn.common.model.networks import pick_device, prepare_torch
 from hdqn.common.runtime import process_logger, stop_on_signals
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
-from hdqn.common.transport.messages import PriorityUpdate, ReplayProgress, Sender, Stats
+from hdqn.common.transport.messages import (
+    PriorityUpdate,
+    ReplayProgress,
+    Sender,
+    Shapes,
+    Stats,
+)
 from hdqn.common.transport.session import (
     AliveWatcher,
     StatusResponder,
@@ -46,8 +52,9 @@ from hdqn.common.transport.session import (
     open_session,
     zenoh_settings,
 )
+from hdqn.common.transport.shared_tables import shared_directory
 from hdqn.learner.core import EpisodeStats, Figures, Learner
-from hdqn.learner.fetcher import Fetcher
+from hdqn.learner.fetcher import Fetcher, SharedTables
 from hdqn.learner.metrics import Metrics, PaceWatch
 
 ROLE = "learner"
@@ -91,9 +98,11 @@ class LearnerProcess:
         self._lock = threading.Lock()  # the latest parameters, progress and episode stats
         self._progress: dict[str, ReplayProgress] = {}
         lc = config.learner
+        shared = shared_tables(config, self.domain.shapes, device)
         self.fetchers = {learner.table: Fetcher(
             session, keys, self.sender, learner.table, lc.batch_size, lc.prefetch, self.limits,
-            stop, self.log, self._on_progress, wanted=lambda name=name: self.core.wants(name))
+            stop, self.log, self._on_progress, wanted=lambda name=name: self.core.wants(name),
+            shared=shared)
             for name, learner in self.core.update_steps.items()}
         self.pace = PaceWatch()
         self._pace_thread = threading.Thread(target=self._watch_pace, name="pace-watch",
@@ -173,6 +182,9 @@ class LearnerProcess:
             counters[f"{table}_waiting"] = fetcher.batches.qsize()
             counters[f"{table}_not_ready"] = fetcher.not_ready[:200]
             counters[f"{table}_replies_rejected"] = fetcher.replies_rejected
+            counters[f"{table}_gathered"] = fetcher.gathered
+            counters[f"{table}_raced"] = fetcher.raced
+            counters[f"{table}_fell_back"] = fetcher.fell_back[:200]
         return counters
 
     # --- what the core decides ------------------------------------------------------------
@@ -282,6 +294,19 @@ class LearnerProcess:
         self.metrics.close()
         for fetcher in self.fetchers.values():
             fetcher.join(timeout_s=12.0)
+
+
+def shared_tables(config: Config, shapes: Shapes, device: torch.device) -> SharedTables | None:
+    """The replay server's shared tables as this learner maps them (`learner.shared_tables`);
+    a CUDA learner gathers into pinned memory."""
+    directory = shared_directory(config)
+    if not config.learner.shared_tables or directory is None:
+        return None
+    allocate = None
+    if device.type == "cuda":
+        def allocate(shape: tuple[int, ...]) -> np.ndarray:
+            return torch.empty(shape, dtype=torch.uint8, pin_memory=True).numpy()
+    return SharedTables(directory, config.run.name, shapes, allocate)
 
 
 def learner_threads(config: Config, device: torch.device) -> int:

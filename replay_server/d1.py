@@ -12,10 +12,14 @@ it (action, goal, rewards, flags of step j-1). Beside each slot:
   `oldest >= written - capacity`. Checking one number per candidate keeps sampling vectorised.
 - `dependents`: how many intact transitions have this slot's frame as their oldest, so the
   count of sampleable transitions stays exact as frames are overwritten.
+- `generation`: the write count of the frame the slot holds, -1 while it is rewritten, so that
+  a learner gathering frames from a shared copy of the ring sees an overwrite that raced it.
 
-That is 23 bytes beside each 84x84 frame (7056 bytes); the prioritized sampler adds a float64
-sum tree (about 16 bytes a slot). A sampled batch carries each frame once with the indices that
-make its stacks (`D1Batch`). Segments come from the codec, which checked their arrays; what
+That is 31 bytes beside each 84x84 frame (7056 bytes); the prioritized sampler adds a float64
+sum tree (about 16 bytes a slot). The frames and generations may live in a file a learner maps
+(`place`, `shared_tables.py`). A sampled batch carries each frame once with the indices that
+make its stacks (`D1Batch`), or, for a learner that gathers them itself, where they lie
+(`sample_refs`). Segments come from the codec, which checked their arrays; what
 this table checks are its own invariants: episodes continue where they stopped, and a segment
 fits the ring. It is not thread-safe: the server serialises access.
 """
@@ -27,7 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hdqn.common.transport.messages import D1Batch, D1Segment, D1Step, columns
+from hdqn.common.transport.messages import D1Batch, D1Segment, D1Step, FrameRefs, columns
+from hdqn.common.transport.shared_tables import gather
 from hdqn.replay_server.sampling import (
     SlotSampler,
     check_state_kind,
@@ -83,6 +88,7 @@ class D1Table:
         self.max_open_episodes = max_open_episodes
         self._sampler = SlotSampler(capacity, sampler, alpha, beta)
         self._frames = np.zeros((capacity, *frame_shape), np.uint8)
+        self._generation = np.zeros(capacity, np.int64)  # slots never written are never sampled
         self._prev = np.zeros(capacity, np.int32)
         self._oldest = np.zeros(capacity, np.int64)
         self._dependents = np.zeros(capacity, np.uint8)
@@ -102,8 +108,8 @@ class D1Table:
 
     @property
     def nbytes(self) -> int:
-        arrays = (self._frames, self._prev, self._oldest, self._dependents, self._flags,
-                  *self._values.values())
+        arrays = (self._frames, self._generation, self._prev, self._oldest, self._dependents,
+                  self._flags, *self._values.values())
         return sum(a.nbytes for a in arrays) + self._sampler.nbytes
 
     @property
@@ -144,7 +150,9 @@ class D1Table:
         flags[pad:] = _HAS_STEP
         for name, bit in _BITS.items():
             flags[pad:] |= getattr(segment, name) * np.uint8(bit)
+        ring_put(self._generation, start, np.full(count, -1, np.int64))  # before the frames
         ring_put(self._frames, start, segment.frames)
+        ring_put(self._generation, start, counters)  # after them: the slots are whole again
         ring_put(self._prev, start, (prev % capacity).astype(np.int32))
         ring_put(self._oldest, start, oldest)
         ring_put(self._flags, start, flags)
@@ -209,6 +217,13 @@ class D1Table:
         """A minibatch: each frame its stacks need once, and per transition the frames of s and
         s' (oldest first), the step's data, `indices` for `update_priorities` and importance
         `weights`."""
+        refs, items = self.sample_refs(batch_size, rng)
+        return D1Batch(frames=gather("d1", {"frames": self._frames}, refs.slots), **items)
+
+    def sample_refs(self, batch_size: int,
+                    rng: np.random.Generator) -> tuple[FrameRefs, dict[str, np.ndarray]]:
+        """What `sample` draws, its frames left where they are: the slots of the distinct
+        frames with their generations, and every other column of the D1Batch."""
         if self._valid == 0:
             raise ValueError("d1 holds no sampleable transition yet")
         slots, weights = self._sampler.draw(batch_size, rng, self._filled, self._valid,
@@ -220,11 +235,23 @@ class D1Table:
         unique, rows = np.unique(chain, return_inverse=True)
         rows = rows.reshape(chain.shape).astype(np.int32)
         flags = self._flags[slots]
-        return D1Batch(
-            frames=self._frames[unique], state=rows[:, :-1], next_state=rows[:, 1:],
+        refs = FrameRefs(slots=unique.astype(np.int64), generations=self._generation[unique])
+        return refs, {
+            "state": rows[:, :-1], "next_state": rows[:, 1:],
             **{name: column[slots] for name, column in self._values.items()},
             **{name: (flags & bit) != 0 for name, bit in _BITS.items()},
-            indices=ring_counters(slots, self._written, self.capacity), weights=weights)
+            "indices": ring_counters(slots, self._written, self.capacity), "weights": weights}
+
+    def place(self, arrays: dict[str, np.ndarray]) -> None:
+        """Keep the frames and generations in these arrays from now on (a shared table file's,
+        of this capacity and frame shape), what is stored copied over."""
+        filled = self._filled
+        for name, kept in (("frames", self._frames), ("generation", self._generation)):
+            if arrays[name].shape != kept.shape or arrays[name].dtype != kept.dtype:
+                raise ValueError(f"{name}: expected {kept.dtype} {kept.shape}, got "
+                                 f"{arrays[name].dtype} {arrays[name].shape}")
+            arrays[name][:filled] = kept[:filled]
+        self._frames, self._generation = arrays["frames"], arrays["generation"]
 
     def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
         """New priorities for sampled items (prioritized only); overwritten items are skipped."""
@@ -293,6 +320,7 @@ class D1Table:
         for name, values in loaded.items():
             stored[name][:filled] = values
         table._written = written
+        table._generation[:filled] = ring_counters(np.arange(filled), written, capacity)
         intact = table._is_valid(np.arange(filled))
         dependents = np.bincount(table._oldest[:filled][intact] % capacity, minlength=capacity)
         if dependents.max(initial=0) > stack:

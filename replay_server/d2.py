@@ -2,16 +2,19 @@
 
 D2 keeps its own start and end stacks rather than pointing into D1's frames, because a meta
 transition outlives the frames of D1 (the paper's D2 holds 5e4 options, D1 1e6 steps). The
-arrays are allocated zeroed, so memory pages are only touched as the ring fills. It stores the
-`D2Transitions` the codec checked and answers with a `D2Batch`. Not thread-safe: the server
-serialises access.
+arrays are allocated zeroed, so memory pages are only touched as the ring fills; the stacks and
+each slot's generation (its item's write count, -1 while it is rewritten) may instead live in
+a file a learner maps (`place`, `shared_tables.py`). It stores the `D2Transitions` the codec
+checked and answers with a `D2Batch`, or with where its stacks lie (`sample_refs`). Not
+thread-safe: the server serialises access.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from hdqn.common.transport.messages import D2Batch, D2Transitions, columns
+from hdqn.common.transport.messages import D2Batch, D2Transitions, FrameRefs, columns
+from hdqn.common.transport.shared_tables import gather
 from hdqn.replay_server.sampling import (
     SlotSampler,
     check_state_kind,
@@ -47,6 +50,7 @@ class D2Table:
         dims = {"state": stack_shape, "n_goals": (n_goals,)}
         self._columns = {spec.name: np.zeros((capacity, *spec.item_shape(dims)), spec.dtype)
                          for spec in _COLUMNS}
+        self._generation = np.zeros(capacity, np.int64)  # slots never written are never sampled
         self._written = 0
 
     def __len__(self) -> int:
@@ -58,7 +62,8 @@ class D2Table:
 
     @property
     def nbytes(self) -> int:
-        return sum(c.nbytes for c in self._columns.values()) + self._sampler.nbytes
+        return sum(c.nbytes for c in self._columns.values()) + self._generation.nbytes \
+            + self._sampler.nbytes
 
     def add(self, transitions: D2Transitions) -> int:
         """Store the transitions and return how many; ValueError stores nothing."""
@@ -66,8 +71,10 @@ class D2Table:
         if n > self.capacity:
             raise ValueError(f"d2 transitions: {n} do not fit a table of {self.capacity}")
         start = self._written % self.capacity
+        ring_put(self._generation, start, np.full(n, -1, np.int64))  # before the stacks
         for name, column in self._columns.items():
             ring_put(column, start, getattr(transitions, name))
+        ring_put(self._generation, start, self._written + np.arange(n, dtype=np.int64))
         slots = (start + np.arange(n)) % self.capacity
         self._sampler.on_write(slots, np.ones(n, np.bool_))
         self._written += n
@@ -80,20 +87,41 @@ class D2Table:
     def sample(self, batch_size: int, rng: np.random.Generator) -> D2Batch:
         """A minibatch of stored transitions with `indices` and importance `weights`; its
         frames are the start stacks, then the end stacks."""
+        refs, items = self.sample_refs(batch_size, rng)
+        return D2Batch(frames=gather("d2", self._columns, refs.slots), **items)
+
+    def sample_refs(self, batch_size: int,
+                    rng: np.random.Generator) -> tuple[FrameRefs, dict[str, np.ndarray]]:
+        """What `sample` draws, its stacks left where they are: the items' slots with their
+        generations, and every other column of the D2Batch."""
         if self._written == 0:
             raise ValueError("d2 holds no transition yet")
         slots, weights = self._sampler.draw(batch_size, rng, len(self), len(self),
                                             self._is_valid)
         stack = self.stack_shape[0]
         per_table = np.arange(batch_size * stack, dtype=np.int32).reshape(batch_size, stack)
-        stored = self._columns
-        frames = np.concatenate([stored["start_state"][slots], stored["end_state"][slots]])
-        return D2Batch(
-            frames=frames.reshape(2 * batch_size * stack, *self.stack_shape[1:]),
-            start_state=per_table, end_state=per_table + batch_size * stack,
-            **{name: column[slots] for name, column in stored.items()
+        slots = slots.astype(np.int64)
+        refs = FrameRefs(slots=slots, generations=self._generation[slots])
+        return refs, {
+            "start_state": per_table, "end_state": per_table + batch_size * stack,
+            **{name: column[slots] for name, column in self._columns.items()
                if name not in ("start_state", "end_state")},
-            indices=ring_counters(slots, self._written, self.capacity), weights=weights)
+            "indices": ring_counters(slots, self._written, self.capacity), "weights": weights}
+
+    def place(self, arrays: dict[str, np.ndarray]) -> None:
+        """Keep the stacks and generations in these arrays from now on (a shared table file's,
+        of this capacity and stack shape), what is stored copied over."""
+        filled = len(self)
+        kept = {"start_state": self._columns["start_state"],
+                "end_state": self._columns["end_state"], "generation": self._generation}
+        for name, array in kept.items():
+            if arrays[name].shape != array.shape or arrays[name].dtype != array.dtype:
+                raise ValueError(f"{name}: expected {array.dtype} {array.shape}, got "
+                                 f"{arrays[name].dtype} {arrays[name].shape}")
+            arrays[name][:filled] = array[:filled]
+        self._generation = arrays["generation"]
+        self._columns["start_state"] = arrays["start_state"]
+        self._columns["end_state"] = arrays["end_state"]
 
     def update_priorities(self, indices: np.ndarray, priorities: np.ndarray) -> None:
         """New priorities for sampled items (prioritized only); overwritten items are skipped."""
@@ -141,5 +169,6 @@ class D2Table:
             else:
                 column[:filled] = values
         table._written = written
+        table._generation[:filled] = ring_counters(np.arange(filled), written, table.capacity)
         table._sampler.load_state_dict(state, filled)
         return table

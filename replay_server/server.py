@@ -206,7 +206,10 @@ class ReplayServer:
         self._intake_closed.set()
         if self._worker.is_alive():
             self._worker.join()
-        self.service.snapshot()
+        try:
+            self.service.snapshot()
+        finally:
+            self.service.release_tables()
 
 
 def run(args: argparse.Namespace) -> int:

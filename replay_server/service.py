@@ -37,10 +37,13 @@ from hdqn.common.transport.messages import (
     SampleRequest,
     Sender,
     Shapes,
+    SharedSampleReply,
 )
+from hdqn.common.transport.shared_tables import host_identity
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
 from hdqn.replay_server.rate_limiter import RateLimiter, configured_ratio, limiter_for
+from hdqn.replay_server.shared import share_tables
 from hdqn.replay_server.snapshot import load_newest_sound, save_snapshot
 
 SNAPSHOT_NAME = "snapshot.npz"
@@ -119,6 +122,7 @@ class GuardedTable:
     env_steps: int = 0  # the env steps they hold (a D2 item: its option's)
     sampled: int = 0  # items sampled by this process
     priorities_updated: int = 0  # items whose priority a learner sent
+    shared_answers: int = 0  # batches answered with where their frames lie, not the frames
 
 
 class _Rates:
@@ -153,6 +157,10 @@ class ReplayService:
         # D1 steps stored per actor, carried over restarts by the snapshot (bounded)
         self.actor_steps: collections.OrderedDict[str, int] = collections.OrderedDict()
         self.tables = self._restore_or_create()
+        # Frames in files a learner on this host maps: it is answered where they lie.
+        self.host = host_identity()
+        self.shared_files = share_tables(config, shapes, sender.id, self.incarnation,
+                                         {n: t.storage for n, t in self.tables.items()}, log)
         self.started = time.monotonic()
         self._counts_lock = threading.Lock()
         self.rejected: collections.Counter[str] = collections.Counter()
@@ -291,21 +299,38 @@ class ReplayService:
     def progress(self) -> ReplayProgress:
         return ReplayProgress(self.incarnation, self.env_steps)
 
-    def sample(self, request: SampleRequest) -> SampleReply | NotReady:
-        """A batch, or why there is none yet; WireError for a request too big to answer."""
+    def release_tables(self) -> None:
+        """Remove the shared table files (a learner's mappings stay valid until it drops them)."""
+        for shared in self.shared_files.values():
+            shared.remove()
+
+    def sample(self, request: SampleRequest) -> SampleReply | SharedSampleReply | NotReady:
+        """A batch, or why there is none yet; WireError for a request too big to answer.
+
+        A learner on this host (its request names this host) is answered where the batch's
+        frames lie in the shared table files instead of the frames."""
         if codec.batch_nbytes(self.shapes, request.table, request.batch_size) \
                 > self.limits.max_payload - 4096:
             raise codec.WireError("too_large", f"a {request.table} batch of "
                                   f"{request.batch_size} exceeds the message size limit")
         table = self.tables[request.table]
+        same_host = request.host != "" and request.host == self.host
+        shared = self.shared_files.get(request.table) if same_host else None
         with table.lock:
             reason = table.limiter.try_sample(len(table.storage), request.batch_size)
             if reason is None:
-                batch = table.storage.sample(request.batch_size, table.rng)
+                if shared is None:
+                    batch = table.storage.sample(request.batch_size, table.rng)
+                else:
+                    refs, items = table.storage.sample_refs(request.batch_size, table.rng)
+                    table.shared_answers += 1
                 table.sampled += request.batch_size
         if reason is not None:
             return NotReady(self.sender, request.table, request.request_id, self.progress,
                             reason[:self.limits.max_text])
+        if shared is not None:
+            return SharedSampleReply(self.sender, request.request_id, self.progress,
+                                     request.table, shared.name, shared.token, refs, items)
         return SampleReply(self.sender, request.request_id, self.progress, batch)
 
     # -- presence and status ---------------------------------------------------------------
@@ -349,6 +374,9 @@ class ReplayService:
                 "configured_samples_per_env_step": configured_ratio(self.config, name),
                 "holds_inserts": table.limiter.inserts_ahead(),
                 "not_ready": (ready or "")[:self.limits.max_text],
+                "shared_file": (self.shared_files[name].name if name in self.shared_files
+                                else "")[:self.limits.max_text],
+                "shared_answers": table.shared_answers,
             }
             # The cadence, once the table was first asked for a batch: samples per env step
             # inserted since, over the whole run and over the last minute.

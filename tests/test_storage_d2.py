@@ -39,7 +39,7 @@ def test_sampled_transitions_equal_what_was_added_and_the_oldest_are_evicted():
 
 def test_default_d2_capacity_holds_the_papers_5e4_in_lazily_touched_memory():
     table = D2Table(50_000)
-    assert table.nbytes == 50_000 * (2 * 4 * 84 * 84 + 1 + 4 + 1 + 4 + 6)
+    assert table.nbytes == 50_000 * (2 * 4 * 84 * 84 + 1 + 4 + 1 + 4 + 6 + 8)  # + generation
 
 
 def test_more_transitions_than_capacity_at_once_are_refused_and_nothing_is_stored():

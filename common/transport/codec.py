@@ -28,6 +28,7 @@ from hdqn.common.transport.messages import (
     D1Segment,
     D2Batch,
     D2Transitions,
+    FrameRefs,
     Message,
     NotReady,
     Params,
@@ -37,6 +38,7 @@ from hdqn.common.transport.messages import (
     SampleRequest,
     Sender,
     Shapes,
+    SharedSampleReply,
     Stats,
     Status,
     columns,
@@ -297,6 +299,7 @@ def _wire_fields(record: type, *others: str) -> tuple[str, ...]:
 _D1_SEGMENT = _wire_fields(D1Segment, "episode", "first_step", "frames", "episode_end")
 _D2_TRANSITIONS = _wire_fields(D2Transitions)
 _BATCH_FIELDS = {"d1": _wire_fields(D1Batch, "frames"), "d2": _wire_fields(D2Batch, "frames")}
+_REFS_FIELDS = _wire_fields(FrameRefs)
 
 
 def _d1_segment(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> D1Segment:
@@ -340,6 +343,26 @@ def _sample_reply(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> S
                        _batch(batch, table, limits))
 
 
+def _shared_sample_reply(m: Mapping[str, Any], sender: Sender,
+                         limits: WireLimits) -> SharedSampleReply:
+    table = _table(m)
+    shapes = limits.need_shapes(f"{table} batch")
+    batch = _get(m, "batch")
+    if not isinstance(batch, dict):
+        raise WireError("bad_type", f"batch: expected a map, got {type(batch).__name__}")
+    record = BATCH_TYPES[table]
+    n = _items(batch, record, shapes, f"batch of {table}", limits.max_batch)
+    slots = _array(batch, "slots", "int64", (None,)).shape[0]
+    if table == "d2" and slots != n:
+        raise WireError("bad_shape", f"slots: a d2 batch has one per item ({n}), got {slots}")
+    _count(slots, "slots", (shapes.stack + 1) * limits.max_batch)
+    rows = slots if table == "d1" else 2 * slots * shapes.stack
+    return SharedSampleReply(
+        sender, _int(m, "request_id"), _progress(m), table, _text(_get(m, "file"), "file", limits),
+        _int(m, "token"), FrameRefs(**_columns(batch, FrameRefs, slots)),
+        _columns(batch, record, n, shapes, rows))
+
+
 def _params(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> Params:
     arrays = {}
     for name, obj in _map(m, "arrays", limits).items():
@@ -372,15 +395,24 @@ _KINDS: tuple[_Kind, ...] = (
     _Kind("d2_transitions", D2Transitions, lambda m: _fields(m, _D2_TRANSITIONS),
           _d2_transitions),
     _Kind("sample_request", SampleRequest,
-          lambda m: {"table": m.table, "batch_size": m.batch_size, "request_id": m.request_id},
+          lambda m: {"table": m.table, "batch_size": m.batch_size, "request_id": m.request_id,
+                     "host": m.host},
           lambda m, s, lim: SampleRequest(s, _table(m), _int(m, "batch_size", 1, lim.max_batch),
-                                          _int(m, "request_id"))),
+                                          _int(m, "request_id"),
+                                          _text(m.get("host", ""), "host", lim))),
     _Kind("sample_reply", SampleReply,
           lambda m: {"table": m.table, "request_id": m.request_id,
                      "progress": {"incarnation": m.progress.incarnation,
                                   "env_steps": m.progress.env_steps},
                      "batch": _fields(m.batch, _BATCH_FIELDS[m.table])},
           _sample_reply),
+    _Kind("shared_sample_reply", SharedSampleReply,
+          lambda m: {"table": m.table, "request_id": m.request_id, "file": m.file,
+                     "token": m.token, "progress": {"incarnation": m.progress.incarnation,
+                                                    "env_steps": m.progress.env_steps},
+                     "batch": {**_fields(m.refs, _REFS_FIELDS),
+                               **{k: _pack_array(v) for k, v in m.items.items()}}},
+          _shared_sample_reply),
     _Kind("not_ready", NotReady,
           lambda m: {"table": m.table, "request_id": m.request_id, "reason": m.reason,
                      "progress": {"incarnation": m.progress.incarnation,

@@ -10,12 +10,14 @@ Each record names each quantity once, and the same name is used everywhere it tr
 
 Actors send D1Segment and D2Transitions; the replay server stores exactly those records and
 answers a SampleRequest with a SampleReply holding a D1Batch or a D2Batch, which the learner
-trains on as they are. A batch carries each frame once (`frames`) and, per item, the indices
-of the frames that make its states, oldest first: s and s' of a controller step share all
-but one frame, and the steps of one batch often share more. Each table's columns are
-declared once below (`column`), and the codec (`codec.py`), the replay tables and the actors
-derive their checks, storage and packing from them; the codec checks every message that
-arrives against the run's `Shapes`, and nothing after it checks again.
+trains on as they are, or, to a learner on its host, with a SharedSampleReply: the batch's
+columns and where its frames lie in the server's shared tables (`shared_tables.py`). A batch
+carries each frame once (`frames`) and, per item, the indices of the frames that make its
+states, oldest first: s and s' of a controller step share all but one frame, and the steps
+of one batch often share more. Each table's columns are declared once below (`column`), and
+the codec (`codec.py`), the replay tables and the actors derive their checks, storage and
+packing from them; the codec checks every message that arrives against the run's `Shapes`,
+and nothing after it checks again.
 """
 
 from __future__ import annotations
@@ -233,12 +235,17 @@ BATCH_TYPES: dict[str, type[D1Batch] | type[D2Batch]] = {"d1": D1Batch, "d2": D2
 
 @dataclass(frozen=True)
 class SampleRequest:
-    """A learner asks for a minibatch of one table; `request_id` comes back in the answer."""
+    """A learner asks for a minibatch of one table; `request_id` comes back in the answer.
+
+    `host` says where the learner runs (`shared_tables.host_identity`; "" for nowhere in
+    particular): a replay server on the same host answers with a `SharedSampleReply`.
+    """
 
     sender: Sender
     table: str
     batch_size: int
     request_id: int
+    host: str = ""
 
 
 @dataclass(frozen=True)
@@ -264,6 +271,35 @@ class SampleReply:
     @property
     def table(self) -> str:
         return self.batch.table
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
+class FrameRefs:
+    """Where a batch's frames lie in its table's shared file: the slots they are gathered from
+    (D1: one per distinct frame; D2: one per item, its start and end stacks) and the generation
+    each slot held when the batch was sampled."""
+
+    slots: np.ndarray = column("int64", at_least=0)
+    generations: np.ndarray = column("int64", at_least=0)
+
+
+@dataclass(frozen=True, eq=False)
+class SharedSampleReply:
+    """A sampled batch whose frames stay in the replay server's shared table file: its columns
+    (`items`, every column of the table's Batch) and `refs`; the learner gathers the frames
+    itself and builds the Batch (`batch`)."""
+
+    sender: Sender
+    request_id: int
+    progress: ReplayProgress
+    table: str
+    file: str  # the table file's name, in the run's shared directory
+    token: int  # the one the file's header holds
+    refs: FrameRefs
+    items: dict[str, np.ndarray]
+
+    def batch(self, frames: np.ndarray) -> D1Batch | D2Batch:
+        return BATCH_TYPES[self.table](frames=frames, **self.items)
 
 
 @dataclass(frozen=True)
@@ -320,5 +356,5 @@ class Stats:
     values: dict[str, float] = field(default_factory=dict)
 
 
-Message = (D1Segment | D2Transitions | SampleRequest | SampleReply | NotReady | PriorityUpdate
-           | Params | Status | Stats)
+Message = (D1Segment | D2Transitions | SampleRequest | SampleReply | SharedSampleReply | NotReady
+           | PriorityUpdate | Params | Status | Stats)

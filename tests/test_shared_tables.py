@@ -1,0 +1,316 @@
+"""Tables a same-host learner maps: what it gathers is bit for bit what the server samples.
+
+The in-process part drives real tables placed in real table files and a learner-side mapping
+of them, the answer between them through the codec; the live part runs `hdqn router` and
+`hdqn replay` processes and a learner's fetchers on a real Zenoh session: kill -9 and restart
+while mapped, the size bound, the files' permissions, and the fallback to whole frames.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import signal
+import stat
+import subprocess
+import threading
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hdqn.common.config import load_config
+from hdqn.common.harness.synthetic_messages import MONTEZUMA, REPLAY, segment, transitions
+from hdqn.common.runtime import process_logger
+from hdqn.common.transport import codec
+from hdqn.common.transport.keys import Keys
+from hdqn.common.transport.messages import (
+    ReplayProgress,
+    SampleReply,
+    SampleRequest,
+    Sender,
+    Shapes,
+    SharedSampleReply,
+)
+from hdqn.common.transport.session import (
+    ZenohSettings,
+    declare_data_publisher,
+    open_session,
+    wait_for_subscribers,
+)
+from hdqn.common.transport.shared_tables import (
+    SHM_DIRECTORY,
+    Unmappable,
+    create_table_file,
+    file_name,
+    map_table_file,
+)
+from hdqn.learner.fetcher import Fetcher, SharedTables
+from hdqn.replay_server.d1 import D1Table
+from hdqn.replay_server.d2 import D2Table
+from hdqn.replay_server.service import ReplayService
+from tests.conftest import wait_until
+from tests.test_replay_server import HDQN, START_TIMEOUT_S, stop_process
+from tests.test_replay_server import router as router  # the module's router fixture
+
+# One router for the module's live tests, on one xdist worker (make test: --dist loadgroup).
+pytestmark = pytest.mark.xdist_group("shared-tables")
+SMALL = Shapes(frame=(6, 5), stack=4, n_actions=18, n_goals=6)
+SMALL_LIMITS = codec.WireLimits(SMALL)
+RUN = "shared"
+TOKEN = 0x1234_5678_9ABC_DEF0
+
+
+def answer(table: str, refs, items, shared) -> SharedSampleReply:
+    """The server's answer as the learner receives it: encoded and decoded by the codec."""
+    reply = SharedSampleReply(REPLAY, 7, ReplayProgress(1, 2), table, shared.name, TOKEN,
+                              refs, items)
+    return codec.decode(codec.encode(reply, SMALL_LIMITS), SMALL_LIMITS, SharedSampleReply)
+
+
+class Actors:
+    """Interleaved episodes of three actors, of random lengths: stacks start inside them."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.state = {actor: [0, 0] for actor in ("a0", "a1", "a2")}  # episode, next step
+        self.sent = 0
+
+    def fill(self, table: D1Table, segments: int) -> None:
+        rng, state = self.rng, self.state
+        for _ in range(segments):
+            self.sent += 1
+            actor = ("a0", "a1", "a2")[self.sent % 3]
+            episode, step = state[actor]
+            n = int(rng.integers(1, 7))
+            end = bool(rng.random() < 0.3)
+            table.add(segment(rng, n, step, SMALL, Sender(RUN, "actor", actor), episode, end))
+            state[actor] = [episode + 1, 0] if end else [episode, step + n]
+
+
+def assert_same_batch(got, expected) -> None:
+    for name in ("frames", "state", "next_state", "action", "goal", "intrinsic", "extrinsic",
+                 "goal_reached", "terminal", "indices", "weights", "start_state", "end_state",
+                 "extrinsic_return", "steps", "next_goals"):
+        if hasattr(expected, name):
+            mine, theirs = getattr(got, name), getattr(expected, name)
+            assert mine.dtype == theirs.dtype and mine.shape == theirs.shape, name
+            assert mine.tobytes() == theirs.tobytes(), name
+
+
+@pytest.mark.parametrize("sampler", ["uniform", "prioritized"])
+def test_gathered_d1_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path, sampler):
+    rng = np.random.default_rng(3)
+    capacity = 97
+    table = D1Table(capacity, SMALL.frame, SMALL.stack, sampler=sampler)
+    actors = Actors(rng)
+    actors.fill(table, 20)  # stored before the table moves into its file (a restore)
+    shared = create_table_file(tmp_path, file_name(RUN, "0", TOKEN, "d1"), TOKEN, "d1", SMALL,
+                               capacity)
+    table.place(shared.arrays)
+    learner = SharedTables(tmp_path, RUN, SMALL)
+    repeated_first_frame = 0
+    for round_index in range(12):
+        actors.fill(table, 15)
+        if sampler == "prioritized":
+            probe = table.sample(16, rng)
+            table.update_priorities(probe.indices, rng.random(16).astype(np.float32) * 5)
+        twin = copy.deepcopy(table)  # the same draw, from the table's own arrays
+        expected = twin.sample(64, np.random.default_rng(round_index))
+        refs, items = table.sample_refs(64, np.random.default_rng(round_index))
+        got = learner.gather(answer("d1", refs, items, shared))
+        assert got is not None
+        assert_same_batch(got, expected)
+        assert np.array_equal(got.frames[got.state], expected.frames[expected.state])
+        repeated_first_frame += int((got.state[:, 0] == got.state[:, 1]).sum())
+    assert table._written > 3 * capacity, "the ring must wrap"
+    assert repeated_first_frame, "some stacks must start inside their episode"
+    if sampler == "prioritized":
+        assert len(np.unique(got.weights)) > 1
+
+
+def test_gathered_d2_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path):
+    rng = np.random.default_rng(4)
+    capacity = 23
+    table = D2Table(capacity, SMALL.state, SMALL.n_goals, sampler="prioritized")
+    shared = create_table_file(tmp_path, file_name(RUN, "0", TOKEN, "d2"), TOKEN, "d2", SMALL,
+                               capacity)
+    table.place(shared.arrays)
+    learner = SharedTables(tmp_path, RUN, SMALL)
+    for round_index in range(6):
+        table.add(transitions(rng, 9, SMALL))
+        probe = table.sample(8, rng)
+        table.update_priorities(probe.indices, rng.random(8).astype(np.float32))
+        expected = copy.deepcopy(table).sample(16, np.random.default_rng(round_index))
+        refs, items = table.sample_refs(16, np.random.default_rng(round_index))
+        assert_same_batch(learner.gather(answer("d2", refs, items, shared)), expected)
+
+
+def test_a_batch_overtaken_by_the_writer_is_detected_and_not_returned(tmp_path):
+    rng = np.random.default_rng(5)
+    capacity = 40
+    table = D1Table(capacity, SMALL.frame, SMALL.stack)
+    actors = Actors(rng)
+    shared = create_table_file(tmp_path, file_name(RUN, "0", TOKEN, "d1"), TOKEN, "d1", SMALL,
+                               capacity)
+    table.place(shared.arrays)
+    learner = SharedTables(tmp_path, RUN, SMALL)
+    actors.fill(table, 12)
+    refs, items = table.sample_refs(32, rng)
+    reply = answer("d1", refs, items, shared)
+    assert learner.gather(reply) is not None
+    actors.fill(table, 6)  # the answer was issued; then the ring moves on over some slots
+    overwritten = shared.arrays["generation"][refs.slots] != refs.generations
+    assert overwritten.any() and learner.gather(reply) is None
+
+
+def test_only_this_runs_own_file_written_by_this_user_alone_is_mapped(tmp_path):
+    shared = create_table_file(tmp_path, file_name(RUN, "0", TOKEN, "d1"), TOKEN, "d1", SMALL,
+                               40)
+    info = shared.path.lstat()
+    assert stat.S_IMODE(info.st_mode) == 0o600 and info.st_uid == os.getuid()
+    assert map_table_file(tmp_path, shared.name, TOKEN, RUN, "d1", SMALL)["frames"].shape \
+        == (40, *SMALL.frame)
+    refused = {
+        "another run": (shared.name, TOKEN, "other", "d1"),
+        "another token": (shared.name, TOKEN + 1, RUN, "d1"),
+        "another table": (shared.name, TOKEN, RUN, "d2"),
+        "a path": (f"../{shared.name}", TOKEN, RUN, "d1"),
+    }
+    for what, (name, token, run, table) in refused.items():
+        with pytest.raises(Unmappable):
+            map_table_file(tmp_path, name, token, run, table, SMALL)
+        assert what
+    link = tmp_path / file_name(RUN, "1", TOKEN, "d1")
+    link.symlink_to(shared.path)
+    with pytest.raises(Unmappable):
+        map_table_file(tmp_path, link.name, TOKEN, RUN, "d1", SMALL)
+    os.chmod(shared.path, 0o620)  # a group that may write it
+    with pytest.raises(Unmappable, match="only it can write"):
+        map_table_file(tmp_path, shared.name, TOKEN, RUN, "d1", SMALL)
+    os.chmod(shared.path, 0o600)
+    view = map_table_file(tmp_path, shared.name, TOKEN, RUN, "d1", SMALL)["frames"]
+    assert not view.flags.writeable
+    shared.remove()
+    assert not shared.path.exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# live: real processes
+
+D1_CAPACITY = 400
+
+
+def table_files(run: str) -> list[Path]:
+    return sorted(SHM_DIRECTORY.glob(f"hdqn-{run}-0-*"))
+
+
+def start_replay(router_endpoint: str, run: str, run_dir: Path, *overrides: str,
+                 ) -> subprocess.Popen:
+    command = [HDQN, "replay", "--connect", router_endpoint, "--run", run, "--profile", "test",
+               "--set", f"run.run_dir={run_dir}", "--set", f"replay.d1_capacity={D1_CAPACITY}",
+               "--set", "replay.d2_capacity=16", "--set", "replay.d2_min_size=1",
+               "--set", "replay.d1_min_size=1",
+               "--set", "replay.pacing=off", "--set", "replay.snapshot_interval_s=0"]
+    for item in overrides:
+        command += ["--set", item]
+    log = open(run_dir / f"replay.{uuid.uuid4().hex[:6]}.log", "wb")  # noqa: SIM115
+    return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+
+
+def publish_episode(session, keys: Keys, rng: np.random.Generator, episode: int) -> None:
+    publisher = declare_data_publisher(session, keys.d1("a0"))
+    try:
+        assert wait_for_subscribers(publisher, 10), "no replay subscriber"
+        publisher.put(codec.encode(segment(rng, 60, 0, MONTEZUMA, Sender(keys.run, "actor", "a0"),
+                                           episode, True)))
+    finally:
+        publisher.undeclare()
+
+
+def fetcher(session, keys: Keys, shared: SharedTables, stop: threading.Event) -> Fetcher:
+    return Fetcher(session, keys, Sender(keys.run, "learner", "0"), "d1", 32, 2,
+                   codec.WireLimits(MONTEZUMA), stop, process_logger("learner", "test"),
+                   lambda server, progress: None, shared=shared)
+
+
+def test_a_learner_keeps_sampling_across_kill_9_and_restart_and_nothing_is_left(router,
+                                                                                 tmp_path):
+    run = f"s{uuid.uuid4().hex[:10]}"
+    keys = Keys(run)
+    rng = np.random.default_rng(6)
+    stop = threading.Event()
+    server = start_replay(router, run, tmp_path)
+    with open_session(ZenohSettings(run=run, connect=(router,))) as session:
+        try:
+            files = wait_until(lambda: len(table_files(run)) == 2 and table_files(run),
+                               START_TIMEOUT_S, "the replay server's table files")
+            for path in files:  # the server's user alone may read or write them
+                info = path.lstat()
+                assert stat.S_IMODE(info.st_mode) == 0o600 and info.st_uid == os.getuid()
+                assert f"-{server.pid}-" in path.name
+            publish_episode(session, keys, rng, 0)
+            same_host = SharedTables(SHM_DIRECTORY, run, MONTEZUMA)
+            elsewhere = SharedTables(tmp_path, run, MONTEZUMA)  # the files are not there
+            mapped, remote = fetcher(session, keys, same_host, stop), \
+                fetcher(session, keys, elsewhere, stop)
+            # Nobody takes a batch: each fetcher gathers ahead until its queue is full.
+            wait_until(lambda: mapped.batches.full() and mapped.gathered >= 2, 20,
+                       "batches gathered from the shared table ahead of the update")
+            batch = mapped.take()
+            assert batch.frames.shape[1:] == MONTEZUMA.frame and len(batch) == 32
+            wait_until(lambda: remote.fell_back and remote.batches.full(), 20,
+                       "the learner without the files to fall back to whole frames")
+            assert remote.gathered == 0 and remote.host == ""
+
+            server.send_signal(signal.SIGKILL)
+            server.wait(10)
+            assert table_files(run) == files, "kill -9 leaves the files to the next start"
+            server = start_replay(router, run, tmp_path)
+            wait_until(lambda: (now := table_files(run)) and len(now) == 2
+                       and not set(now) & set(files), START_TIMEOUT_S,
+                       "the next start to reclaim them and make its own")
+            publish_episode(session, keys, rng, 1)
+            while mapped.take() is not None:  # what was gathered from the old server
+                pass
+            before = mapped.gathered
+            wait_until(lambda: mapped.gathered > before + 1 and same_host.remaps == 2, 30,
+                       "the learner to map the restarted server's table and gather from it")
+            assert all(thread.is_alive() for thread in mapped.threads)
+            assert not mapped.fell_back
+        finally:
+            stop.set()
+            code = stop_process(server)
+    assert code == 0
+    assert table_files(run) == [], "a stopped server removes its table files"
+
+
+def test_tables_beyond_the_bound_are_one_line_naming_the_key(router, tmp_path):
+    run = f"s{uuid.uuid4().hex[:10]}"
+    server = start_replay(router, run, tmp_path, "replay.shared_tables=shm",
+                          "replay.shared_tables_max_mib=1")
+    assert server.wait(START_TIMEOUT_S) == 2
+    log = next(tmp_path.glob("replay.*.log")).read_text()
+    assert "Traceback" not in log
+    assert "replay.shared_tables_max_mib" in log.strip().splitlines()[-1]
+    assert table_files(run) == []
+
+
+def test_a_remote_learners_request_gets_whole_frames(tmp_path):
+    """The service answers frames to a request from another host (or none named)."""
+    config = load_config(overrides=[f"run.run_dir={tmp_path}", f"run.name={RUN}",
+                                    "replay.d1_capacity=64", "replay.d2_capacity=16",
+                                    "replay.d1_min_size=1", "replay.d2_min_size=1",
+                                    "replay.pacing=off"])
+    service = ReplayService(config, SMALL, REPLAY, process_logger("replay", "test"))
+    rng = np.random.default_rng(7)
+    service.insert(segment(rng, 30, 0, SMALL, Sender(RUN, "actor", "a0")))
+    learner = Sender(RUN, "learner", "0")
+    here = service.sample(SampleRequest(learner, "d1", 8, 1, service.host))
+    there = service.sample(SampleRequest(learner, "d1", 8, 2, "another-host"))
+    nowhere = service.sample(SampleRequest(learner, "d1", 8, 3))
+    assert isinstance(here, SharedSampleReply) and here.file == service.shared_files["d1"].name
+    assert isinstance(there, SampleReply) and isinstance(nowhere, SampleReply)
+    service.release_tables()
+    assert not service.shared_files["d1"].path.exists()
