@@ -129,7 +129,7 @@ class LearnerProcess:
                    optimizer=self.config.learner.optimizer)
         self.core.resume(state)
         self.resumed_from = {"checkpoint": path.name, "fallbacks": len(damaged),
-                             "damaged": [bad.name for bad, _ in damaged],
+                             "damaged": ", ".join(bad.name for bad, _ in damaged),
                              "param_version": self.core.version,
                              "env_steps": self.core.env_steps,
                              **{f"{name}_updates": learner.updates
