@@ -282,11 +282,14 @@ _TORCH_DTYPES = {np.dtype(np.uint8): torch.uint8, np.dtype(np.int32): torch.int3
                  np.dtype(np.bool_): torch.bool}
 
 
-def to_device(array: np.ndarray, device: torch.device,
+def to_device(array: np.ndarray | torch.Tensor, device: torch.device,
               dtype: torch.dtype | None = None) -> torch.Tensor:
     """A tensor on device (optionally converted there); through pinned memory with a
-    non-blocking copy on CUDA."""
-    if device.type == "cuda":
+    non-blocking copy on CUDA. A tensor already there (frames the fetcher moved ahead) is used
+    as it is."""
+    if isinstance(array, torch.Tensor):
+        tensor = array.to(device, non_blocking=True)
+    elif device.type == "cuda":
         pinned = torch.empty(array.shape, dtype=_TORCH_DTYPES[array.dtype], pin_memory=True)
         pinned.numpy()[...] = array
         tensor = pinned.to(device, non_blocking=True)

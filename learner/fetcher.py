@@ -17,12 +17,15 @@ server names new ones), gathers the frames itself, and checks after the gather t
 overwritten meanwhile; a batch that raced the ring's writer is counted (`raced`) and asked for
 again, never queued. A file it cannot or must not map makes it ask for whole frames from then
 on (`fell_back`), as a learner on another host does. The gathering happens in these threads,
-so the next batches are ready while the learner updates on the current one.
+so the next batches are ready while the learner updates on the current one; a CUDA learner
+gathers into pinned memory and these threads move the frames to the device too
+(`DeviceMover`), so the device does not wait for the host.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import itertools
 import queue
 import threading
@@ -31,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 import zenoh
 
 from hdqn.common.runtime import worth_logging
@@ -59,6 +63,24 @@ NOT_READY_BACKOFF_S = 0.2  # before a table first answers a batch: it is filling
 PACED_BACKOFF_S = 0.02  # after: it waits for experience the paced actors are making now
 QUERY_TIMEOUT_S = 10.0
 MAPPED_FILES = 2  # per table: the current server's, and a restarted one's before it
+
+
+class DeviceMover:
+    """Moves a gathered batch's frames (in pinned memory) to a CUDA device on a stream of its
+    own, so the copy overlaps the update running on the default stream; the fetcher thread
+    waits for its copy, so a queued batch is ready to use."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = device
+        self.stream = torch.cuda.Stream(device)
+        self.compute = torch.cuda.default_stream(device)
+
+    def __call__(self, batch: Batch) -> Batch:
+        with torch.cuda.stream(self.stream):
+            frames = torch.from_numpy(batch.frames).to(self.device, non_blocking=True)
+        frames.record_stream(self.compute)  # freed only once the update that reads it is done
+        self.stream.synchronize()
+        return dataclasses.replace(batch, frames=frames)
 
 
 class SharedTables:
@@ -117,11 +139,12 @@ class Fetcher:
                  stop: threading.Event, log: Any,
                  on_progress: Callable[[str, ReplayProgress], None],
                  wanted: Callable[[], bool] = lambda: True,
-                 shared: SharedTables | None = None) -> None:
+                 shared: SharedTables | None = None,
+                 move: Callable[[Batch], Batch] | None = None) -> None:
         self.session, self.keys, self.sender, self.table = session, keys, sender, table
         self.batch_size, self.limits, self.stop, self.log = batch_size, limits, stop, log
         self.on_progress, self.wanted = on_progress, wanted
-        self.shared = shared
+        self.shared, self.move = shared, move  # move: frames gathered to the device ahead
         self.host = shared.host if shared is not None else ""  # "" asks for whole frames
         self.batches: queue.Queue[Batch] = queue.Queue(maxsize=in_flight)
         self.not_ready = ""
@@ -192,7 +215,7 @@ class Fetcher:
                               self.table, self.raced)
             return None
         self.gathered += 1
-        return batch
+        return batch if self.move is None else self.move(batch)
 
     def _answer(self, replies: Any) -> SampleReply | SharedSampleReply | NotReady | None:
         """A batch of this table from the answers if one decodes, else the first `not_ready`

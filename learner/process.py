@@ -54,7 +54,7 @@ from hdqn.common.transport.session import (
 )
 from hdqn.common.transport.shared_tables import shared_directory
 from hdqn.learner.core import EpisodeStats, Figures, Learner
-from hdqn.learner.fetcher import Fetcher, SharedTables
+from hdqn.learner.fetcher import DeviceMover, Fetcher, SharedTables
 from hdqn.learner.metrics import Metrics, PaceWatch
 
 ROLE = "learner"
@@ -99,10 +99,11 @@ class LearnerProcess:
         self._progress: dict[str, ReplayProgress] = {}
         lc = config.learner
         shared = shared_tables(config, self.domain.shapes, device)
+        move = DeviceMover(device) if shared is not None and device.type == "cuda" else None
         self.fetchers = {learner.table: Fetcher(
             session, keys, self.sender, learner.table, lc.batch_size, lc.prefetch, self.limits,
             stop, self.log, self._on_progress, wanted=lambda name=name: self.core.wants(name),
-            shared=shared)
+            shared=shared, move=move)
             for name, learner in self.core.update_steps.items()}
         self.pace = PaceWatch()
         self._pace_thread = threading.Thread(target=self._watch_pace, name="pace-watch",

@@ -9,6 +9,7 @@ while mapped, the size bound, the files' permissions, and the fallback to whole 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import os
 import signal
 import stat
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from hdqn.common.config import load_config
 from hdqn.common.harness.synthetic_messages import MONTEZUMA, REPLAY, segment, transitions
@@ -46,6 +48,7 @@ from hdqn.common.transport.shared_tables import (
     file_name,
     map_table_file,
 )
+from hdqn.learner.dqn import to_device
 from hdqn.learner.fetcher import Fetcher, SharedTables
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
@@ -229,10 +232,16 @@ def publish_episode(session, keys: Keys, rng: np.random.Generator, episode: int)
         publisher.undeclare()
 
 
-def fetcher(session, keys: Keys, shared: SharedTables, stop: threading.Event) -> Fetcher:
+def fetcher(session, keys: Keys, shared: SharedTables, stop: threading.Event,
+            move=None) -> Fetcher:
     return Fetcher(session, keys, Sender(keys.run, "learner", "0"), "d1", 32, 2,
                    codec.WireLimits(MONTEZUMA), stop, process_logger("learner", "test"),
-                   lambda server, progress: None, shared=shared)
+                   lambda server, progress: None, shared=shared, move=move)
+
+
+def to_tensor(batch):
+    """What DeviceMover does for CUDA, on the CPU: the frames become the update's tensor."""
+    return dataclasses.replace(batch, frames=torch.from_numpy(batch.frames))
 
 
 def test_a_learner_keeps_sampling_across_kill_9_and_restart_and_nothing_is_left(router,
@@ -253,13 +262,16 @@ def test_a_learner_keeps_sampling_across_kill_9_and_restart_and_nothing_is_left(
             publish_episode(session, keys, rng, 0)
             same_host = SharedTables(SHM_DIRECTORY, run, MONTEZUMA)
             elsewhere = SharedTables(tmp_path, run, MONTEZUMA)  # the files are not there
-            mapped, remote = fetcher(session, keys, same_host, stop), \
+            mapped, remote = fetcher(session, keys, same_host, stop, to_tensor), \
                 fetcher(session, keys, elsewhere, stop)
-            # Nobody takes a batch: each fetcher gathers ahead until its queue is full.
+            # Nobody takes a batch: each fetcher gathers (and moves) ahead until its queue is
+            # full, as it does while the learner updates on the batch before.
             wait_until(lambda: mapped.batches.full() and mapped.gathered >= 2, 20,
                        "batches gathered from the shared table ahead of the update")
             batch = mapped.take()
-            assert batch.frames.shape[1:] == MONTEZUMA.frame and len(batch) == 32
+            assert isinstance(batch.frames, torch.Tensor) and len(batch) == 32
+            assert to_device(batch.frames, torch.device("cpu")) is batch.frames
+            assert batch.frames.shape[1:] == MONTEZUMA.frame
             wait_until(lambda: remote.fell_back and remote.batches.full(), 20,
                        "the learner without the files to fall back to whole frames")
             assert remote.gathered == 0 and remote.host == ""

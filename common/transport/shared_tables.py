@@ -209,16 +209,22 @@ def _alive(pid: int) -> bool:
 def gather(table: str, arrays: dict[str, np.ndarray], slots: np.ndarray,
            out: np.ndarray | None = None) -> np.ndarray:
     """A batch's `frames` from a table's arrays: D1's distinct frames at `slots`, or D2's
-    start stacks then end stacks of the items at `slots`; into `out` (e.g. pinned) if given."""
+    start stacks then end stacks of the items at `slots`; into `out` (e.g. pinned) if given.
+
+    The slots must lie in the table (the caller checks): numpy's bounds-checking take buffers
+    its output, three times slower here.
+    """
     if table == "d1":
-        return np.take(arrays["frames"], slots, axis=0, out=out)
+        if out is None:
+            out = np.empty((len(slots), *arrays["frames"].shape[1:]), np.uint8)
+        return np.take(arrays["frames"], slots, axis=0, out=out, mode="clip")
     start = arrays["start_state"]
     n, stack = len(slots), start.shape[1]
     if out is None:
         out = np.empty((2 * n * stack, *start.shape[2:]), start.dtype)
     halves = out.reshape(2, n, *start.shape[1:])
-    np.take(start, slots, axis=0, out=halves[0])
-    np.take(arrays["end_state"], slots, axis=0, out=halves[1])
+    np.take(start, slots, axis=0, out=halves[0], mode="clip")
+    np.take(arrays["end_state"], slots, axis=0, out=halves[1], mode="clip")
     return out
 
 
