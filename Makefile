@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test test-compose lint mdp bench clean
+.PHONY: setup run test test-compose lint mdp bench soak clean
 
 setup: $(STAMP)
 
@@ -32,6 +32,11 @@ test-compose: setup
 	# starts the engine if none answers, builds the images, runs a stack and removes it.
 	# TEST_COMPOSE_ARGS=--cold: both images rebuilt from nothing.
 	$(BIN)/python -m scripts.compose_run $(TEST_COMPOSE_ARGS)
+
+soak: setup
+	# A run under a fault schedule drawn from --seed, its invariants checked, one table printed
+	# (docs/operations.md, Soak); e.g. SOAK_ARGS="--domain montezuma --minutes 120 --seed 7".
+	$(BIN)/python -m bench.soak $(SOAK_ARGS)
 
 lint: setup
 	$(BIN)/ruff check .
