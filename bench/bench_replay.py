@@ -8,15 +8,19 @@ alike, and prints the median of each:
   interleaved actors through RELIABLE + BLOCK publishers as fast as it can; the rate is the
   transitions the server has inserted (its status) over the time since the first put.
   In process: `D1Table.add` of the same segments, no codec, no Zenoh.
-- D1 batches/s of 32 and of 256: sample queries with several in flight, each reply decoded as
-  the learner decodes it, from a session with Zenoh's shared memory (as a learner on the
-  replay server's host has it) and from one without (as a learner elsewhere). In process:
-  `D1Table.sample` of the same size. Bare Zenoh: a queryable answering a ready payload of the
-  reply's size (from shared memory, or not, in the same way): the transport's own limit here.
+- D1 batches/s of 32 and of 256 on the replay server's host: sample queries naming this host
+  with several in flight, each answered with indices (`SharedSampleReply`) and its frames
+  gathered from the server's mapped table file as the learner's fetcher gathers them, beside
+  `D1Table.sample` of the same size in process, and the bytes each answer moved between the
+  processes against a full reply's.
+- The full-reply path as before (what a learner on another host gets): each reply decoded as
+  the learner decodes it, from a session with Zenoh's shared memory and from one without.
+  Bare Zenoh: a queryable answering a ready payload of the reply's size (from shared memory,
+  or not, in the same way): the transport's own limit here.
 - Bytes of memory per stored D1 transition over one 84x84 frame (7056 bytes).
 
-Targets: >= 20,000 D1 transitions/s; batches over Zenoh (shared memory) / in process >= 0.6
-for both sizes, and >= 200 batches/s of 256; <= 1.05 bytes ratio.
+Targets: >= 20,000 D1 transitions/s; same-host batches / in process >= 0.8 for both sizes,
+and >= 600 batches/s of 256; <= 1.02 bytes ratio.
 
 Run: .venv/bin/python -m bench.bench_replay [--rounds 3] [--mode client|peer]
 """
@@ -51,6 +55,7 @@ from hdqn.common.transport.messages import (
     SampleReply,
     SampleRequest,
     Sender,
+    SharedSampleReply,
     Status,
 )
 from hdqn.common.transport.session import (
@@ -61,6 +66,8 @@ from hdqn.common.transport.session import (
     session_config,
     wait_for_subscribers,
 )
+from hdqn.common.transport.shared_tables import SHM_DIRECTORY, host_identity
+from hdqn.learner.fetcher import Fetcher, SharedTables
 from hdqn.replay_server.d1 import D1Table
 
 FRAME = (84, 84)
@@ -70,9 +77,9 @@ EPISODE = 400
 SIZES = (32, 256)
 RUN = "bench"
 TARGET_INSERTS = 20_000.0
-TARGET_RATIO = 0.6
-TARGET_BATCHES_256 = 200.0
-TARGET_BYTES_RATIO = 1.05
+TARGET_RATIO = 0.8
+TARGET_BATCHES_256 = 600.0
+TARGET_BYTES_RATIO = 1.02
 HDQN = str(Path(sys.executable).with_name("hdqn"))
 SELF = [sys.executable, "-m", "bench.bench_replay"]  # this script's helper processes
 
@@ -237,11 +244,15 @@ def zenoh_inserts(endpoint: str, mode: str, prefix: str, transitions: int) -> di
 
 
 def query_rate(session: zenoh.Session, selector: str, payloads: list[bytes] | None,
-               seconds: float, in_flight: int) -> float:
-    """Replies per second with `in_flight` queries outstanding (one thread each); sample
-    replies are decoded and checked as the learner's fetcher does."""
+               seconds: float, in_flight: int, shared: SharedTables | None = None,
+               moved: list[int] | None = None) -> float:
+    """Replies (batches) per second with `in_flight` queries outstanding (one thread each);
+    sample replies are decoded and checked as the learner's fetcher does, and with `shared`
+    their batches' frames gathered from the server's table files as it does (a raced batch is
+    not counted); `moved` gets each reply's size per batch."""
     counts = [0] * in_flight
     deadline = time.perf_counter() + seconds
+    kind = SharedSampleReply if shared is not None else SampleReply
 
     def loop(slot: int) -> None:
         request = slot
@@ -250,9 +261,16 @@ def query_rate(session: zenoh.Session, selector: str, payloads: list[bytes] | No
             for reply in session.get(selector, payload=payload, timeout=10):
                 data = reply.ok.payload.to_bytes()
                 if payloads:
-                    answer = codec.decode(data, LIMITS, SampleReply)
+                    answer = codec.decode(data, LIMITS, kind)
                     assert answer.request_id == request % len(payloads)
-                counts[slot] += 1
+                if shared is not None:
+                    batches = shared.gather(answer)
+                    got = sum(batch is not None for batch in batches)
+                else:
+                    got = 1
+                if moved is not None and slot == 0:
+                    moved.append(len(data) / got if got else len(data))
+                counts[slot] += got
             request += in_flight
 
     threads = [threading.Thread(target=loop, args=(slot,)) for slot in range(in_flight)]
@@ -299,7 +317,8 @@ def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
             [HDQN, "replay", "--connect", endpoint, "--run", RUN, "--mode", args.mode,
              "--set", f"run.run_dir={workdir}", "--set", f"replay.d1_capacity={args.capacity}",
              "--set", "replay.d1_min_size=1", "--set", "replay.pacing=off",
-             "--set", "replay.snapshot_interval_s=0"],
+             "--set", "replay.d2_capacity=16", "--set", "replay.d2_min_size=1",
+             "--set", "replay.shared_tables=shm", "--set", "replay.snapshot_interval_s=0"],
             stdout=logs["replay"], stderr=subprocess.STDOUT))
         bare = subprocess.Popen(
             [*SELF, "--role", "bare", "--endpoint", endpoint, "--mode", args.mode, "--bytes",
@@ -316,6 +335,12 @@ def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
         learner = Sender(RUN, "learner", "bench")
         requests = {size: [codec.encode(SampleRequest(learner, "d1", size, i))
                            for i in range(1024)] for size in SIZES}
+        host = host_identity()
+        same_host = {size: [codec.encode(SampleRequest(
+            learner, "d1", size, i, host, Fetcher.batches_per_query(size)))
+            for i in range(1024)] for size in SIZES}
+        shared = SharedTables(SHM_DIRECTORY, RUN, LIMITS.shapes)
+        moved: dict[int, list[int]] = {size: [] for size in SIZES}
         for round_index in range(args.rounds):
             prefix = f"r{round_index}"
             record("local_inserts", local_inserts(table, prefix, args.transitions))
@@ -324,6 +349,9 @@ def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
             record("put_s", report["put_s"])
             for size in SIZES:
                 record(f"local_{size}", local_batches(table, size, args.seconds))
+                record(f"mapped_{size}", query_rate(session, Keys(RUN).sample, same_host[size],
+                                                    args.seconds, args.in_flight, shared,
+                                                    moved[size]))
                 for way, through in sessions.items():
                     record(f"zenoh_{size}_{way}", query_rate(
                         through, Keys(RUN).sample, requests[size], args.seconds,
@@ -338,8 +366,11 @@ def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
     results["waits"] = [served["ingest"]["waits"]]
     results["shm_replies"] = [served["replies"]["shared_memory"]]
     results["byte_replies"] = [served["replies"]["bytes"]]
+    results["gathered"] = [served["d1"]["shared_answers"]]
+    results["remaps"] = [shared.remaps]
     for size in SIZES:
         results[f"mib_{size}"] = [nbytes[size] / 2**20]
+        results[f"moved_{size}"] = [statistics.median(moved[size])]
     return results
 
 
@@ -381,7 +412,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{m['put_s']:.2f} s, ingest queue waits {m['waits']:.0f}, rejected "
           f"{m['rejected']:.0f})")
     for size in SIZES:
-        local = m[f"local_{size}"]
+        local, mapped = m[f"local_{size}"], m[f"mapped_{size}"]
+        print(f"  batches/s of {size:>3}, same host (indices; frames gathered from the mapped "
+              f"table)  {mapped:7.0f}   in process {local:7.0f}   same host/in-process "
+              f"{mapped / local:.2f}   bytes moved per batch: {m[f'moved_{size}'] / 1024:.1f} KiB"
+              f" (full reply {m[f'mib_{size}'] * 1024:.0f} KiB)")
         for way in ("shm", "socket"):
             zenoh_rate, bare_rate = m[f"zenoh_{size}_{way}"], m[f"bare_{size}_{way}"]
             print(f"  batches/s of {size:>3} ({m[f'mib_{size}']:.1f} MiB), "
@@ -390,15 +425,16 @@ def main(argv: list[str] | None = None) -> int:
                   f"   zenoh/in-process {zenoh_rate / local:.2f}   zenoh/bare "
                   f"{zenoh_rate / bare_rate:.2f}")
     print(f"  replies the server put in shared memory: {m['shm_replies']:.0f}, as bytes "
-          f"{m['byte_replies']:.0f}")
+          f"{m['byte_replies']:.0f}; answered with indices: {m['gathered']:.0f} (table files "
+          f"mapped: {m['remaps']:.0f})")
     print(f"  bytes per stored D1 transition / 7056: {m['server_bytes_ratio']:.4f} (server), "
           f"{m['local_bytes_ratio']:.4f} (in process)")
     verdicts = [
         (f"D1 inserts over Zenoh >= {TARGET_INSERTS:,.0f}/s", m["zenoh_inserts"] >= TARGET_INSERTS),
-        *[(f"batches of {size} over Zenoh (shared memory) / in process >= {TARGET_RATIO}",
-           m[f"zenoh_{size}_shm"] / m[f"local_{size}"] >= TARGET_RATIO) for size in SIZES],
-        (f"batches of 256 over Zenoh (shared memory) >= {TARGET_BATCHES_256:.0f}/s",
-         m["zenoh_256_shm"] >= TARGET_BATCHES_256),
+        *[(f"batches of {size}, same host / in process >= {TARGET_RATIO}",
+           m[f"mapped_{size}"] / m[f"local_{size}"] >= TARGET_RATIO) for size in SIZES],
+        (f"batches of 256, same host >= {TARGET_BATCHES_256:.0f}/s",
+         m["mapped_256"] >= TARGET_BATCHES_256),
         (f"bytes per D1 transition / 7056 <= {TARGET_BYTES_RATIO}",
          m["server_bytes_ratio"] <= TARGET_BYTES_RATIO),
     ]

@@ -55,7 +55,6 @@ from hdqn.common.transport.shared_tables import (
     frame_rows,
     gather,
     host_identity,
-    intact,
     map_table_file,
 )
 
@@ -63,6 +62,7 @@ NOT_READY_BACKOFF_S = 0.2  # before a table first answers a batch: it is filling
 PACED_BACKOFF_S = 0.02  # after: it waits for experience the paced actors are making now
 QUERY_TIMEOUT_S = 10.0
 MAPPED_FILES = 2  # per table: the current server's, and a restarted one's before it
+SHARED_QUERY_TRANSITIONS = 256  # a same-host query asks for this many, in up to 8 batches
 
 
 class DeviceMover:
@@ -113,22 +113,31 @@ class SharedTables:
                     mapped.popitem(last=False)  # unmapped once no gather uses it
             return arrays
 
-    def gather(self, reply: SharedSampleReply) -> Batch | None:
-        """The batch the reply describes, its frames gathered from the mapped table; None when
-        a slot was overwritten while it was gathered. Unmappable when the file cannot be used
-        or the reply names slots beyond it."""
+    def gather(self, reply: SharedSampleReply) -> list[Batch | None]:
+        """The reply's batches, their frames gathered from the mapped table; None for a batch
+        a slot of which was overwritten while it was gathered. Unmappable when the file cannot
+        be used or the reply names slots beyond it."""
         arrays = self._arrays(reply)
-        slots = reply.refs.slots
-        if slots.size and int(slots.max()) >= len(arrays["generation"]):
+        slots, counts = reply.refs.slots, reply.frame_counts
+        if int(slots.max()) >= len(arrays["generation"]):
             raise Unmappable(f"{reply.file}: the answer names slots beyond the table")
-        out = None
-        if self.allocate is not None:
-            out = self.allocate((frame_rows(reply.table, self.shapes, len(slots)),
-                                 *self.shapes.frame))
-        frames = gather(reply.table, arrays, slots, out)
-        if not intact(arrays, slots, reply.refs.generations):
+        ends = np.cumsum(counts)
+        starts = ends - counts
+        if reply.table == "d1":  # one gather for every batch: each takes its own slice
+            frames = gather("d1", arrays, slots, self._output(reply.table, len(slots)))
+            parts = [frames[start:end] for start, end in zip(starts, ends, strict=True)]
+        else:
+            parts = [gather("d2", arrays, slots[start:end],
+                            self._output(reply.table, int(end - start)))
+                     for start, end in zip(starts, ends, strict=True)]
+        stale = arrays["generation"][slots] != reply.refs.generations  # after the gather
+        raced = np.add.reduceat(stale, starts) > 0
+        return [None if raced[i] else reply.batch(i, frames) for i, frames in enumerate(parts)]
+
+    def _output(self, table: str, n_slots: int) -> np.ndarray | None:
+        if self.allocate is None:
             return None
-        return reply.batch(frames)
+        return self.allocate((frame_rows(table, self.shapes, n_slots), *self.shapes.frame))
 
 
 class Fetcher:
@@ -146,6 +155,7 @@ class Fetcher:
         self.on_progress, self.wanted = on_progress, wanted
         self.shared, self.move = shared, move  # move: frames gathered to the device ahead
         self.host = shared.host if shared is not None else ""  # "" asks for whole frames
+        self.count = self.batches_per_query(batch_size)
         self.batches: queue.Queue[Batch] = queue.Queue(maxsize=in_flight)
         self.not_ready = ""
         self.failures = 0
@@ -160,13 +170,18 @@ class Fetcher:
         for thread in self.threads:
             thread.start()
 
+    @staticmethod
+    def batches_per_query(batch_size: int) -> int:
+        """How many batches a same-host query asks for: small ones share a query's cost."""
+        return min(8, max(1, SHARED_QUERY_TRANSITIONS // batch_size))
+
     def _fetch(self) -> None:
         while not self.stop.is_set():
             if not self.wanted():  # a batch taken is a sample counted against the cadence
                 self.stop.wait(NOT_READY_BACKOFF_S)
                 continue
             request = SampleRequest(self.sender, self.table, self.batch_size, next(self._ids),
-                                    self.host)
+                                    self.host, self.count if self.host else 1)
             try:
                 got = self._answer(self.session.get(
                     self.keys.sample, timeout=QUERY_TIMEOUT_S, payload=codec.encode(request),
@@ -186,36 +201,43 @@ class Fetcher:
                 self.stop.wait(PACED_BACKOFF_S if self.received else NOT_READY_BACKOFF_S)
                 continue
             self.not_ready = ""
-            batch = self._gathered(got) if isinstance(got, SharedSampleReply) else got.batch
-            if batch is None:
+            if isinstance(got, SampleReply):
+                self._queue(got.batch)
                 continue
-            self.received += 1
-            while not self.stop.is_set():
-                try:
-                    self.batches.put(batch, timeout=0.5)
-                    break
-                except queue.Full:
-                    continue
+            for batch in self._gathered(got):
+                if batch is not None:
+                    self._queue(batch)
 
-    def _gathered(self, reply: SharedSampleReply) -> Batch | None:
-        """The batch gathered from the shared table, or None (raced, or unusable: then every
-        later request asks for whole frames)."""
+    def _queue(self, batch: Batch) -> None:
+        self.received += 1
+        while not self.stop.is_set():
+            try:
+                self.batches.put(batch, timeout=0.5)
+                return
+            except queue.Full:
+                continue
+
+    def _gathered(self, reply: SharedSampleReply) -> list[Batch | None]:
+        """The reply's batches gathered from the shared table (moved, if so asked), None for
+        one that raced the writer; none at all when the table is unusable: then every later
+        request asks for whole frames."""
         try:
-            batch = self.shared.gather(reply) if self.shared is not None else None
+            batches = self.shared.gather(reply) if self.shared is not None else []
         except Unmappable as error:
             if not self.fell_back:
                 self.log.warning("%s: cannot use the replay server's shared table (%s); asking "
                                  "for whole frames from now on", self.table, error)
             self.fell_back, self.host = str(error), ""
-            return None
-        if batch is None:
-            self.raced += 1
+            return []
+        raced = sum(batch is None for batch in batches)
+        if raced:
+            self.raced += raced
             if worth_logging(self.raced):
                 self.log.info("%s: %d batches raced the replay ring's writer, asked again",
                               self.table, self.raced)
-            return None
-        self.gathered += 1
-        return batch if self.move is None else self.move(batch)
+        self.gathered += len(batches) - raced
+        return [batch if batch is None or self.move is None else self.move(batch)
+                for batch in batches]
 
     def _answer(self, replies: Any) -> SampleReply | SharedSampleReply | NotReady | None:
         """A batch of this table from the answers if one decodes, else the first `not_ready`

@@ -30,6 +30,7 @@ from hdqn.common.transport.messages import (
     HOLD_INSERTS,
     D1Segment,
     D2Transitions,
+    FrameRefs,
     NotReady,
     PriorityUpdate,
     ReplayProgress,
@@ -307,8 +308,9 @@ class ReplayService:
     def sample(self, request: SampleRequest) -> SampleReply | SharedSampleReply | NotReady:
         """A batch, or why there is none yet; WireError for a request too big to answer.
 
-        A learner on this host (its request names this host) is answered where the batch's
-        frames lie in the shared table files instead of the frames."""
+        A learner on this host (its request names this host) is answered where the batches'
+        frames lie in the shared table files instead of the frames: up to `request.count`
+        batches, as many as the rate limiter allows."""
         if codec.batch_nbytes(self.shapes, request.table, request.batch_size) \
                 > self.limits.max_payload - 4096:
             raise codec.WireError("too_large", f"a {request.table} batch of "
@@ -321,16 +323,28 @@ class ReplayService:
             if reason is None:
                 if shared is None:
                     batch = table.storage.sample(request.batch_size, table.rng)
+                    table.sampled += request.batch_size
                 else:
-                    refs, items = table.storage.sample_refs(request.batch_size, table.rng)
-                    table.shared_answers += 1
-                table.sampled += request.batch_size
+                    parts = []
+                    while True:
+                        parts.append(table.storage.sample_refs(request.batch_size, table.rng))
+                        table.sampled += request.batch_size
+                        if len(parts) == request.count or table.limiter.try_sample(
+                                len(table.storage), request.batch_size) is not None:
+                            break
+                    table.shared_answers += len(parts)
         if reason is not None:
             return NotReady(self.sender, request.table, request.request_id, self.progress,
                             reason[:self.limits.max_text])
         if shared is not None:
-            return SharedSampleReply(self.sender, request.request_id, self.progress,
-                                     request.table, shared.name, shared.token, refs, items)
+            refs = [part[0] for part in parts]
+            return SharedSampleReply(
+                self.sender, request.request_id, self.progress, request.table, shared.name,
+                shared.token, FrameRefs(**{name: np.concatenate([getattr(r, name) for r in refs])
+                                           for name in ("slots", "generations")}),
+                {name: np.concatenate([items[name] for _, items in parts])
+                 for name in parts[0][1]},
+                np.array([len(r.slots) for r in refs], np.int64))
         return SampleReply(self.sender, request.request_id, self.progress, batch)
 
     # -- presence and status ---------------------------------------------------------------

@@ -28,6 +28,7 @@ from hdqn.common.runtime import process_logger
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.messages import (
+    FrameRefs,
     ReplayProgress,
     SampleReply,
     SampleRequest,
@@ -65,11 +66,19 @@ RUN = "shared"
 TOKEN = 0x1234_5678_9ABC_DEF0
 
 
-def answer(table: str, refs, items, shared) -> SharedSampleReply:
-    """The server's answer as the learner receives it: encoded and decoded by the codec."""
-    reply = SharedSampleReply(REPLAY, 7, ReplayProgress(1, 2), table, shared.name, TOKEN,
-                              refs, items)
+def answer(table: str, shared, *drawn) -> SharedSampleReply:
+    """The server's answer of these draws (refs, items) of one size as the learner receives
+    it: joined as the service joins them, encoded and decoded by the codec."""
+    refs = FrameRefs(slots=np.concatenate([r.slots for r, _ in drawn]),
+                     generations=np.concatenate([r.generations for r, _ in drawn]))
+    items = {name: np.concatenate([i[name] for _, i in drawn]) for name in drawn[0][1]}
+    reply = SharedSampleReply(REPLAY, 7, ReplayProgress(1, 2), table, shared.name, TOKEN, refs,
+                              items, np.array([len(r.slots) for r, _ in drawn], np.int64))
     return codec.decode(codec.encode(reply, SMALL_LIMITS), SMALL_LIMITS, SharedSampleReply)
+
+
+def gathered(learner: SharedTables, reply: SharedSampleReply) -> list:
+    return learner.gather(reply)
 
 
 class Actors:
@@ -114,23 +123,25 @@ def test_gathered_d1_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path, sam
     table.place(shared.arrays)
     learner = SharedTables(tmp_path, RUN, SMALL)
     repeated_first_frame = 0
+    weights = set()
     for round_index in range(12):
         actors.fill(table, 15)
         if sampler == "prioritized":
             probe = table.sample(16, rng)
             table.update_priorities(probe.indices, rng.random(16).astype(np.float32) * 5)
-        twin = copy.deepcopy(table)  # the same draw, from the table's own arrays
-        expected = twin.sample(64, np.random.default_rng(round_index))
-        refs, items = table.sample_refs(64, np.random.default_rng(round_index))
-        got = learner.gather(answer("d1", refs, items, shared))
-        assert got is not None
-        assert_same_batch(got, expected)
-        assert np.array_equal(got.frames[got.state], expected.frames[expected.state])
-        repeated_first_frame += int((got.state[:, 0] == got.state[:, 1]).sum())
+        twin = copy.deepcopy(table)  # the same draws, from the table's own arrays
+        twin_rng, rng_here = (np.random.default_rng(round_index) for _ in range(2))
+        expected = [twin.sample(64, twin_rng) for _ in range(3)]
+        reply = answer("d1", shared, *(table.sample_refs(64, rng_here) for _ in range(3)))
+        for got, wanted in zip(gathered(learner, reply), expected, strict=True):
+            assert got is not None
+            assert_same_batch(got, wanted)
+            assert np.array_equal(got.frames[got.state], wanted.frames[wanted.state])
+            repeated_first_frame += int((got.state[:, 0] == got.state[:, 1]).sum())
+            weights.update(got.weights.tolist())
     assert table._written > 3 * capacity, "the ring must wrap"
     assert repeated_first_frame, "some stacks must start inside their episode"
-    if sampler == "prioritized":
-        assert len(np.unique(got.weights)) > 1
+    assert len(weights) > 1 if sampler == "prioritized" else weights == {1.0}
 
 
 def test_gathered_d2_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path):
@@ -145,9 +156,12 @@ def test_gathered_d2_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path):
         table.add(transitions(rng, 9, SMALL))
         probe = table.sample(8, rng)
         table.update_priorities(probe.indices, rng.random(8).astype(np.float32))
-        expected = copy.deepcopy(table).sample(16, np.random.default_rng(round_index))
-        refs, items = table.sample_refs(16, np.random.default_rng(round_index))
-        assert_same_batch(learner.gather(answer("d2", refs, items, shared)), expected)
+        twin_rng, rng_here = (np.random.default_rng(round_index) for _ in range(2))
+        twin = copy.deepcopy(table)
+        expected = [twin.sample(16, twin_rng) for _ in range(2)]
+        reply = answer("d2", shared, *(table.sample_refs(16, rng_here) for _ in range(2)))
+        for got, wanted in zip(gathered(learner, reply), expected, strict=True):
+            assert_same_batch(got, wanted)
 
 
 def test_a_batch_overtaken_by_the_writer_is_detected_and_not_returned(tmp_path):
@@ -161,11 +175,11 @@ def test_a_batch_overtaken_by_the_writer_is_detected_and_not_returned(tmp_path):
     learner = SharedTables(tmp_path, RUN, SMALL)
     actors.fill(table, 12)
     refs, items = table.sample_refs(32, rng)
-    reply = answer("d1", refs, items, shared)
-    assert learner.gather(reply) is not None
+    reply = answer("d1", shared, (refs, items))
+    assert gathered(learner, reply)[0] is not None
     actors.fill(table, 6)  # the answer was issued; then the ring moves on over some slots
     overwritten = shared.arrays["generation"][refs.slots] != refs.generations
-    assert overwritten.any() and learner.gather(reply) is None
+    assert overwritten.any() and gathered(learner, reply) == [None]
 
 
 def test_only_this_runs_own_file_written_by_this_user_alone_is_mapped(tmp_path):
@@ -284,10 +298,14 @@ def test_a_learner_keeps_sampling_across_kill_9_and_restart_and_nothing_is_left(
                        and not set(now) & set(files), START_TIMEOUT_S,
                        "the next start to reclaim them and make its own")
             publish_episode(session, keys, rng, 1)
-            while mapped.take() is not None:  # what was gathered from the old server
-                pass
             before = mapped.gathered
-            wait_until(lambda: mapped.gathered > before + 1 and same_host.remaps == 2, 30,
+
+            def updating() -> bool:  # the learner takes every batch, old server's or new
+                while mapped.take() is not None:
+                    pass
+                return same_host.remaps == 2 and mapped.gathered > before + 1
+
+            wait_until(updating, 30,
                        "the learner to map the restarted server's table and gather from it")
             assert all(thread.is_alive() for thread in mapped.threads)
             assert not mapped.fell_back
@@ -319,10 +337,11 @@ def test_a_remote_learners_request_gets_whole_frames(tmp_path):
     rng = np.random.default_rng(7)
     service.insert(segment(rng, 30, 0, SMALL, Sender(RUN, "actor", "a0")))
     learner = Sender(RUN, "learner", "0")
-    here = service.sample(SampleRequest(learner, "d1", 8, 1, service.host))
-    there = service.sample(SampleRequest(learner, "d1", 8, 2, "another-host"))
+    here = service.sample(SampleRequest(learner, "d1", 8, 1, service.host, count=4))
+    there = service.sample(SampleRequest(learner, "d1", 8, 2, "another-host", count=4))
     nowhere = service.sample(SampleRequest(learner, "d1", 8, 3))
     assert isinstance(here, SharedSampleReply) and here.file == service.shared_files["d1"].name
+    assert len(here.frame_counts) == 4 and service.tables["d1"].sampled == 4 * 8 + 2 * 8
     assert isinstance(there, SampleReply) and isinstance(nowhere, SampleReply)
     service.release_tables()
     assert not service.shared_files["d1"].path.exists()

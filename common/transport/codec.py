@@ -80,6 +80,7 @@ class WireLimits:
     max_payload: int = 64 * 2**20
     max_segment_steps: int = 1000  # the bound of actor.segment_steps
     max_batch: int = 4096
+    max_batches: int = 64  # batches one same-host sample answer may hold
     max_text: int = 256
     max_entries: int = 1024
 
@@ -347,20 +348,27 @@ def _shared_sample_reply(m: Mapping[str, Any], sender: Sender,
                          limits: WireLimits) -> SharedSampleReply:
     table = _table(m)
     shapes = limits.need_shapes(f"{table} batch")
-    batch = _get(m, "batch")
-    if not isinstance(batch, dict):
-        raise WireError("bad_type", f"batch: expected a map, got {type(batch).__name__}")
     record = BATCH_TYPES[table]
-    n = _items(batch, record, shapes, f"batch of {table}", limits.max_batch)
-    slots = _array(batch, "slots", "int64", (None,)).shape[0]
-    if table == "d2" and slots != n:
-        raise WireError("bad_shape", f"slots: a d2 batch has one per item ({n}), got {slots}")
-    _count(slots, "slots", (shapes.stack + 1) * limits.max_batch)
-    rows = slots if table == "d1" else 2 * slots * shapes.stack
+    counts = _array(m, "frame_counts", "int64", (None,))
+    parts = _count(len(counts), "frame_counts (batches)", limits.max_batches)
+    n = _items(m, record, shapes, f"batches of {table}", limits.max_batch * parts)
+    if n % parts:
+        raise WireError("bad_shape", f"{n} items do not make {parts} batches of one size")
+    slots = _array(m, "slots", "int64", (None,)).shape[0]
+    per_batch = (1, (shapes.stack + 1) * limits.max_batch) if table == "d1" else (n // parts,) * 2
+    if int(counts.min()) < per_batch[0] or int(counts.max()) > per_batch[1] \
+            or int(counts.sum()) != slots:
+        raise WireError("out_of_range", f"frame_counts: expected {parts} counts in "
+                                        f"{per_batch[0]}..{per_batch[1]} summing to {slots}")
+    rows = int(counts.max()) if table == "d1" else 2 * (n // parts) * shapes.stack
+    items = _columns(m, record, n, shapes, rows)
+    if table == "d1":  # each batch's rows index its own frames
+        limit = np.repeat(counts, n // parts)[:, None]
+        if not all((items[name] < limit).all() for name in ("state", "next_state")):
+            raise WireError("out_of_range", "state rows beyond their batch's frames")
     return SharedSampleReply(
         sender, _int(m, "request_id"), _progress(m), table, _text(_get(m, "file"), "file", limits),
-        _int(m, "token"), FrameRefs(**_columns(batch, FrameRefs, slots)),
-        _columns(batch, record, n, shapes, rows))
+        _int(m, "token"), FrameRefs(**_columns(m, FrameRefs, slots)), items, counts)
 
 
 def _params(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> Params:
@@ -396,10 +404,12 @@ _KINDS: tuple[_Kind, ...] = (
           _d2_transitions),
     _Kind("sample_request", SampleRequest,
           lambda m: {"table": m.table, "batch_size": m.batch_size, "request_id": m.request_id,
-                     "host": m.host},
+                     "host": m.host, "count": m.count},
           lambda m, s, lim: SampleRequest(s, _table(m), _int(m, "batch_size", 1, lim.max_batch),
                                           _int(m, "request_id"),
-                                          _text(m.get("host", ""), "host", lim))),
+                                          _text(m.get("host", ""), "host", lim),
+                                          _int({"count": m.get("count", 1)}, "count", 1,
+                                               lim.max_batches))),
     _Kind("sample_reply", SampleReply,
           lambda m: {"table": m.table, "request_id": m.request_id,
                      "progress": {"incarnation": m.progress.incarnation,
@@ -410,8 +420,9 @@ _KINDS: tuple[_Kind, ...] = (
           lambda m: {"table": m.table, "request_id": m.request_id, "file": m.file,
                      "token": m.token, "progress": {"incarnation": m.progress.incarnation,
                                                     "env_steps": m.progress.env_steps},
-                     "batch": {**_fields(m.refs, _REFS_FIELDS),
-                               **{k: _pack_array(v) for k, v in m.items.items()}}},
+                     "frame_counts": _pack_array(m.frame_counts),
+                     **_fields(m.refs, _REFS_FIELDS),
+                     **{k: _pack_array(v) for k, v in m.items.items()}},
           _shared_sample_reply),
     _Kind("not_ready", NotReady,
           lambda m: {"table": m.table, "request_id": m.request_id, "reason": m.reason,

@@ -238,7 +238,9 @@ class SampleRequest:
     """A learner asks for a minibatch of one table; `request_id` comes back in the answer.
 
     `host` says where the learner runs (`shared_tables.host_identity`; "" for nowhere in
-    particular): a replay server on the same host answers with a `SharedSampleReply`.
+    particular): a replay server on the same host answers with a `SharedSampleReply` of up to
+    `count` batches (as many as its rate limiter allows, at least one), so that small batches
+    share a query's cost; any other answer holds one batch.
     """
 
     sender: Sender
@@ -246,6 +248,7 @@ class SampleRequest:
     batch_size: int
     request_id: int
     host: str = ""
+    count: int = 1
 
 
 @dataclass(frozen=True)
@@ -285,9 +288,10 @@ class FrameRefs:
 
 @dataclass(frozen=True, eq=False)
 class SharedSampleReply:
-    """A sampled batch whose frames stay in the replay server's shared table file: its columns
-    (`items`, every column of the table's Batch) and `refs`; the learner gathers the frames
-    itself and builds the Batch (`batch`)."""
+    """Sampled batches of one table whose frames stay in the replay server's shared table
+    file, one after another: every batch's frame refs (`frame_counts` of them each), and every
+    batch's columns (`items`, the same number of items each; a batch's state rows index its
+    own frames). The learner gathers the frames itself and builds each Batch (`batch`)."""
 
     sender: Sender
     request_id: int
@@ -297,9 +301,18 @@ class SharedSampleReply:
     token: int  # the one the file's header holds
     refs: FrameRefs
     items: dict[str, np.ndarray]
+    frame_counts: np.ndarray  # int64, per batch: how many of `refs` are its
 
-    def batch(self, frames: np.ndarray) -> D1Batch | D2Batch:
-        return BATCH_TYPES[self.table](frames=frames, **self.items)
+    @property
+    def batch_size(self) -> int:
+        return len(self.items["indices"]) // len(self.frame_counts)
+
+    def batch(self, part: int, frames: np.ndarray) -> D1Batch | D2Batch:
+        """Batch number `part` with these frames."""
+        size = self.batch_size
+        rows = slice(part * size, (part + 1) * size)
+        return BATCH_TYPES[self.table](frames=frames,
+                                       **{name: v[rows] for name, v in self.items.items()})
 
 
 @dataclass(frozen=True)

@@ -8,9 +8,9 @@ batch's frames lie (`FrameRefs`), and the learner gathers them itself (`gather`)
 A file holds a header (magic, the server's token, the capacity) and, per slot, its generation
 (the write count of the item it holds; -1 while the writer rewrites it) and the table's frame
 arrays. The writer marks slots -1 before it rewrites them and sets their new write counts after,
-so a reader that checks the generations after its gather (`intact`) sees any overwrite that
-raced it. The file's name says whose it is: `hdqn-<run>-<server id>-<pid>-<token>-<table>`;
-the pid lets a later server of the run reclaim what a killed one left (`reclaim`).
+so a reader that checks the generations after its gather sees any overwrite that raced it.
+The file's name says whose it is: `hdqn-<run>-<server id>-<pid>-<token>-<table>`; the pid
+lets a later server of the run reclaim what a killed one left (`reclaim`).
 """
 
 from __future__ import annotations
@@ -231,9 +231,3 @@ def gather(table: str, arrays: dict[str, np.ndarray], slots: np.ndarray,
 def frame_rows(table: str, shapes: Shapes, n_slots: int) -> int:
     """How many rows of frames a batch gathered from `n_slots` slots has."""
     return n_slots if table == "d1" else 2 * n_slots * shapes.stack
-
-
-def intact(arrays: dict[str, np.ndarray], slots: np.ndarray, generations: np.ndarray) -> bool:
-    """Whether every slot still holds the item it held when the batch was sampled: checked
-    after the gather, so an overwrite that raced it shows."""
-    return bool(np.array_equal(arrays["generation"][slots], generations))
