@@ -5,9 +5,10 @@ see one writer and a segment's steps arrive in the order its actor sent them. Th
 queue is bounded in messages and bytes; when it is full the callback waits, which with
 RELIABLE + BLOCK publishers slows the senders instead of dropping their data. Sample queries
 are taken from a bounded channel by `replay.reply_workers` threads, so sampling, encoding and
-replying overlap; the rate limiter stays exact under each table's lock. Replies go in Zenoh's
-shared memory (`replay.shm_pool_mib`), so a learner on the same host reads them without a
-socket; Zenoh sends them over the network to one elsewhere. Snapshots go to
+replying overlap; the rate limiter stays exact under each table's lock. A learner on this
+host is answered indices into the table files it maps (`shared.py`); full replies go in
+Zenoh's shared memory (`replay.shm_pool_mib`), and Zenoh sends them over the network to a
+learner elsewhere. The table files are removed on every exit path but kill -9. Snapshots go to
 <run_dir>/replay/snapshot.npz every `replay.snapshot_interval_s` and on SIGTERM/SIGINT, and
 are restored on start. The Zenoh session is closed on every exit path.
 """
