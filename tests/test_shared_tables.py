@@ -55,6 +55,7 @@ from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
 from hdqn.replay_server.service import ReplayService
 from tests.conftest import wait_until
+from tests.test_cli_failures import namespaces_work
 from tests.test_replay_server import HDQN, START_TIMEOUT_S, stop_process
 from tests.test_replay_server import router as router  # the module's router fixture
 
@@ -223,8 +224,8 @@ def table_files(run: str) -> list[Path]:
     return sorted(SHM_DIRECTORY.glob(f"hdqn-{run}-0-*"))
 
 
-def start_replay(router_endpoint: str, run: str, run_dir: Path, *overrides: str,
-                 ) -> subprocess.Popen:
+def replay_command(router_endpoint: str, run: str, run_dir: Path, *overrides: str,
+                   ) -> list[str]:
     command = [HDQN, "replay", "--connect", router_endpoint, "--run", run, "--profile", "test",
                "--set", f"run.run_dir={run_dir}", "--set", f"replay.d1_capacity={D1_CAPACITY}",
                "--set", "replay.d2_capacity=16", "--set", "replay.d2_min_size=1",
@@ -232,8 +233,14 @@ def start_replay(router_endpoint: str, run: str, run_dir: Path, *overrides: str,
                "--set", "replay.pacing=off", "--set", "replay.snapshot_interval_s=0"]
     for item in overrides:
         command += ["--set", item]
+    return command
+
+
+def start_replay(router_endpoint: str, run: str, run_dir: Path, *overrides: str,
+                 ) -> subprocess.Popen:
     log = open(run_dir / f"replay.{uuid.uuid4().hex[:6]}.log", "wb")  # noqa: SIM115
-    return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+    return subprocess.Popen(replay_command(router_endpoint, run, run_dir, *overrides),
+                            stdout=log, stderr=subprocess.STDOUT)
 
 
 def publish_episode(session, keys: Keys, rng: np.random.Generator, episode: int) -> None:
@@ -316,15 +323,34 @@ def test_a_learner_keeps_sampling_across_kill_9_and_restart_and_nothing_is_left(
     assert table_files(run) == [], "a stopped server removes its table files"
 
 
-def test_tables_beyond_the_bound_are_one_line_naming_the_key(router, tmp_path):
+def test_tables_that_do_not_fit_are_one_line_naming_the_key(router, tmp_path):
+    """Beyond replay.shared_tables_max_mib, or beyond a directory's free space (a 1 MiB tmpfs
+    in the command's own mount namespace, where about 4 MiB are needed): exit 2, one line."""
     run = f"s{uuid.uuid4().hex[:10]}"
-    server = start_replay(router, run, tmp_path, "replay.shared_tables=shm",
-                          "replay.shared_tables_max_mib=1")
-    assert server.wait(START_TIMEOUT_S) == 2
-    log = next(tmp_path.glob("replay.*.log")).read_text()
-    assert "Traceback" not in log
-    assert "replay.shared_tables_max_mib" in log.strip().splitlines()[-1]
-    assert table_files(run) == []
+    bounded = start_replay(router, run, tmp_path, "replay.shared_tables=shm",
+                           "replay.shared_tables_max_mib=1")
+    small_dir = tmp_path / "small"
+    tables = small_dir / "replay" / "tables"
+    tables.mkdir(parents=True)
+    small = None
+    if namespaces_work():
+        mount = f"mount -t tmpfs -o size=1m tmpfs {tables} && exec \"$@\""
+        with open(small_dir / "replay.log", "wb") as out:
+            small = subprocess.Popen(
+                ["unshare", "-rm", "sh", "-c", mount, "sh",
+                 *replay_command(router, run, small_dir, "replay.shared_tables=run_dir")],
+                stdout=out, stderr=subprocess.STDOUT)
+    logs = {"replay.shared_tables_max_mib: the tables need": next(tmp_path.glob("replay.*.log"))}
+    assert bounded.wait(START_TIMEOUT_S) == 2
+    if small is not None:
+        assert small.wait(START_TIMEOUT_S) == 2
+        logs["MiB free"] = small_dir / "replay.log"
+    for expected, log in logs.items():
+        text = log.read_text()
+        assert "Traceback" not in text and expected in text.strip().splitlines()[-1], text
+    assert table_files(run) == [] and not list(tables.iterdir())
+    if small is None:
+        pytest.skip("the full directory needs a mount namespace of its own (unshare -rm)")
 
 
 def test_a_remote_learners_request_gets_whole_frames(tmp_path):
