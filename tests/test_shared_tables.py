@@ -218,10 +218,11 @@ def test_only_this_runs_own_file_written_by_this_user_alone_is_mapped(tmp_path):
 # live: real processes
 
 D1_CAPACITY = 400
+EXIT_TIMEOUT_S = 90.0  # a refused start under load: it returns as soon as the process ends
 
 
 def table_files(run: str) -> list[Path]:
-    return sorted(SHM_DIRECTORY.glob(f"hdqn-{run}-0-*"))
+    return sorted(SHM_DIRECTORY.glob(f"hdqn+{run}+0+*"))
 
 
 def replay_command(router_endpoint: str, run: str, run_dir: Path, *overrides: str,
@@ -279,7 +280,7 @@ def test_a_learner_keeps_sampling_across_kill_9_and_restart_and_nothing_is_left(
             for path in files:  # the server's user alone may read or write them
                 info = path.lstat()
                 assert stat.S_IMODE(info.st_mode) == 0o600 and info.st_uid == os.getuid()
-                assert f"-{server.pid}-" in path.name
+                assert f"+{server.pid}+" in path.name
             publish_episode(session, keys, rng, 0)
             same_host = SharedTables(SHM_DIRECTORY, run, MONTEZUMA)
             elsewhere = SharedTables(tmp_path, run, MONTEZUMA)  # the files are not there
@@ -341,9 +342,9 @@ def test_tables_that_do_not_fit_are_one_line_naming_the_key(router, tmp_path):
                  *replay_command(router, run, small_dir, "replay.shared_tables=run_dir")],
                 stdout=out, stderr=subprocess.STDOUT)
     logs = {"replay.shared_tables_max_mib: the tables need": next(tmp_path.glob("replay.*.log"))}
-    assert bounded.wait(START_TIMEOUT_S) == 2
+    assert bounded.wait(EXIT_TIMEOUT_S) == 2
     if small is not None:
-        assert small.wait(START_TIMEOUT_S) == 2
+        assert small.wait(EXIT_TIMEOUT_S) == 2
         logs["MiB free"] = small_dir / "replay.log"
     for expected, log in logs.items():
         text = log.read_text()

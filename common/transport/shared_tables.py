@@ -9,8 +9,9 @@ A file holds a header (magic, the server's token, the capacity) and, per slot, i
 (the write count of the item it holds; -1 while the writer rewrites it) and the table's frame
 arrays. The writer marks slots -1 before it rewrites them and sets their new write counts after,
 so a reader that checks the generations after its gather sees any overwrite that raced it.
-The file's name says whose it is: `hdqn-<run>-<server id>-<pid>-<token>-<table>`; the pid
-lets a later server of the run reclaim what a killed one left (`reclaim`).
+The file's name says whose it is: `hdqn+<run>+<server id>+<pid>+<token>+<table>` (`+` is in
+no name, so it parses one way); the pid lets a later server of the run reclaim what a killed
+one left (`reclaim`).
 """
 
 from __future__ import annotations
@@ -34,8 +35,8 @@ SHM_DIRECTORY = Path("/dev/shm")
 MAGIC = b"HDQNTAB1"
 _HEADER = np.dtype([("magic", "S8"), ("token", "<u8"), ("capacity", "<i8")])
 _ALIGN = 4096
-_NAME = re.compile(r"hdqn-(?P<run>[A-Za-z0-9_.\-]{1,64})-(?P<server>[A-Za-z0-9_.\-]{1,64})-"
-                   r"(?P<pid>[0-9]{1,10})-(?P<token>[0-9a-f]{16})-(?P<table>d1|d2)\Z")
+_NAME = re.compile(r"hdqn\+(?P<run>[A-Za-z0-9_.\-]{1,64})\+(?P<server>[A-Za-z0-9_.\-]{1,64})\+"
+                   r"(?P<pid>[0-9]{1,10})\+(?P<token>[0-9a-f]{16})\+(?P<table>d1|d2)\Z")
 
 
 class Unmappable(OSError):
@@ -88,7 +89,7 @@ def table_nbytes(table: str, shapes: Shapes, capacity: int) -> int:
 
 
 def file_name(run: str, server: str, token: int, table: str, pid: int | None = None) -> str:
-    return f"hdqn-{run}-{server}-{os.getpid() if pid is None else pid}-{token:016x}-{table}"
+    return f"hdqn+{run}+{server}+{os.getpid() if pid is None else pid}+{token:016x}+{table}"
 
 
 def _views(buffer: mmap.mmap, table: str, shapes: Shapes, capacity: int,
@@ -185,7 +186,7 @@ def reclaim(directory: Path, run: str, server: str) -> list[Path]:
     directory = Path(directory)
     if not directory.is_dir():
         return removed
-    for path in directory.glob(f"hdqn-{run}-{server}-*"):
+    for path in directory.glob(f"hdqn+{run}+{server}+*"):
         found = _NAME.match(path.name)
         if found is None or found["run"] != run or found["server"] != server:
             continue
