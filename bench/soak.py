@@ -84,7 +84,8 @@ class Incarnation:
     started: float
     last_status: dict[str, Any] = field(default_factory=dict)
     last_answer: float = 0.0
-    rss: list[tuple[float, float, float]] = field(default_factory=list)  # t, MiB, judged MiB
+    # seconds, /proc's memory figures (MiB), and the MiB judged (`Soak._judged_rss`)
+    rss: list[tuple[float, dict[str, float], float]] = field(default_factory=list)
     ended_by: str = ""
     ended_at: float = 0.0
     steps_per_s: float = 0.0  # an actor's D1 steps sent per second, from its last statuses
@@ -122,15 +123,22 @@ class Fault:
         return self.learner_again_s is not None and self.actors_again_s is not None
 
 
-def vm_rss_mib(pid: int) -> float | None:
-    """VmRSS of a live PID in MiB, None once it is gone."""
+MEMORY_FIELDS = ("VmRSS", "RssAnon", "RssFile", "RssShmem")
+
+
+def memory_mib(pid: int) -> dict[str, float] | None:
+    """VmRSS of a live PID and its parts (anonymous, file-backed, shared memory) in MiB, from
+    /proc/PID/status; None once it is gone."""
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
     except OSError:
         return None
-    return None
+    found = {}
+    for line in lines:
+        name, _, value = line.partition(":")
+        if name in MEMORY_FIELDS:
+            found[name] = int(value.split()[0]) / 1024
+    return found if "VmRSS" in found else None
 
 
 def truncate(path: Path) -> None:
@@ -275,10 +283,10 @@ class Soak:
                         counters["d1_steps_sent"] - incarnation.last_status["d1_steps_sent"])
                         / max(now - incarnation.last_answer, 1e-3))
                 incarnation.last_status, incarnation.last_answer = counters, now
-            rss = vm_rss_mib(incarnation.process.pid) if incarnation.alive() else None
-            if rss is not None:
-                incarnation.rss.append((now - self.started, rss, self._judged_rss(
-                    incarnation, rss)))
+            memory = memory_mib(incarnation.process.pid) if incarnation.alive() else None
+            if memory is not None:
+                incarnation.rss.append((now - self.started, memory, self._judged_rss(
+                    incarnation, memory["VmRSS"])))
         replay = status.get("replay/0")
         if replay is not None:
             self.stored_seen.update({k: int(v) for k, v in replay.get("actors", {}).items()})
@@ -601,10 +609,12 @@ class Soak:
     def write_rss(self) -> None:
         with open(self.root / "rss.csv", "w", newline="") as handle:
             writer = csv.writer(handle)
-            writer.writerow(["seconds", "process", "pid", "rss_mib", "judged_mib"])
+            writer.writerow(["seconds", "process", "pid", *(f"{name}_mib" for name in
+                                                           MEMORY_FIELDS), "judged_mib"])
             for i in self.incarnations:
-                for t, rss, judged in i.rss:
-                    writer.writerow([f"{t:.1f}", i.label, i.process.pid, f"{rss:.1f}",
+                for t, memory, judged in i.rss:
+                    writer.writerow([f"{t:.1f}", i.label, i.process.pid,
+                                     *(f"{memory.get(name, 0.0):.1f}" for name in MEMORY_FIELDS),
                                      f"{judged:.1f}"])
         import matplotlib
 
@@ -614,7 +624,8 @@ class Soak:
         figure, axes = plt.subplots(figsize=(10, 5))
         for i in self.incarnations:
             if i.rss:
-                axes.plot([t for t, _, _ in i.rss], [r for _, r, _ in i.rss], label=i.label)
+                axes.plot([t for t, _, _ in i.rss], [m["VmRSS"] for _, m, _ in i.rss],
+                          label=i.label)
         for fault in self.faults:
             axes.axvline(fault.at, color="grey", linewidth=0.5)
         axes.set_xlabel("seconds (grey: faults)")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 import random
 
-from bench.soak import schedule, vm_rss_mib
+from bench.soak import memory_mib, schedule
 
 PROMISED = {"router-restart", "truncated-checkpoint", "truncated-snapshot", "attach", "detach"}
 
@@ -23,6 +23,8 @@ def test_every_promised_fault_is_drawn_in_the_run_and_the_seed_decides_the_rest(
     assert len({tuple(schedule(random.Random(s), 30, 150, 60)) for s in range(20)}) > 1
 
 
-def test_the_rss_read_is_this_process_s_and_none_for_a_gone_pid():
-    assert 1 < vm_rss_mib(os.getpid()) < 64 * 1024
-    assert vm_rss_mib(2**22 + 1) is None
+def test_the_memory_read_is_this_process_s_and_none_for_a_gone_pid():
+    memory = memory_mib(os.getpid())
+    assert 1 < memory["VmRSS"] < 64 * 1024
+    assert memory["RssAnon"] + memory["RssFile"] + memory["RssShmem"] >= memory["VmRSS"] - 1
+    assert memory_mib(2**22 + 1) is None
