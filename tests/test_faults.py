@@ -254,8 +254,10 @@ def test_learner_killed_resumes_from_its_newest_checkpoint(live_run):
 
 
 def resumed_counters(checkpoint: Path, saved: dict) -> dict:
-    """What a learner resumed from `checkpoint` reports in its status (`resumed_from`)."""
-    return {"checkpoint": checkpoint.name, "param_version": saved["param_version"],
+    """What a learner resumed from `checkpoint`, its newest and undamaged, reports in its
+    status (`resumed_from`)."""
+    return {"checkpoint": checkpoint.name, "fallbacks": 0, "damaged": "",
+            "param_version": saved["param_version"],
             "env_steps": saved["env_steps"], "controller_updates": saved["controller_updates"],
             "meta_updates": saved["meta_updates"]}
 
@@ -395,8 +397,13 @@ def test_after_every_fault_the_run_keeps_its_cadence_into_phase_2(live_run):
     replay = status["replay/0"]
     assert replay["pacing"] == "cadence"
     for table in ("d1", "d2"):
-        measured = replay[table]["samples_per_env_step"]
-        assert 0.5 * 8 <= measured <= 8 * 1.05, (table, measured)  # restarts cost some slack
+        counts = replay[table]
+        # never ahead of the cadence by more than the limiter's buffer, even across restarts
+        allowed = 8 * (counts["limiter_env_steps"] - counts["limiter_ready_at"]) \
+            + TEST_PROFILE.replay.error_buffer
+        assert counts["limiter_samples"] <= allowed, (table, counts)
+        # and near it: no fault left the learner starved (restarts cost some slack)
+        assert counts["samples_per_env_step"] >= 0.5 * 8, (table, counts)
 
 
 def test_process_uses_the_zenoh_config_file_it_is_given(live_run, tmp_path):
