@@ -13,7 +13,8 @@
 #      clears);
 #   4. its summary: env steps/s, updates/s per network, per table the samples per inserted
 #      env step measured against the configured 8 and the share of time the actors were held,
-#      parameter lag, per-goal success, extrinsic return (bench/run_summary.py).
+#      parameter lag, per-goal success, extrinsic return (bench/run_summary.py);
+#   5. the run's updates/s per network against the bare learner's at batch 256 (step 2).
 #
 #   bash bench/gpu_box.sh [OUT]
 # HDQN_BOX_SECONDS, HDQN_BOX_ACTORS and HDQN_BOX_ENVS (300, 14, 8) shrink it for a trial on a
@@ -68,4 +69,20 @@ timeout $(( SECONDS_ + 120 )) "$VENV/bin/hdqn" train --actors "$ACTORS" --envs "
 
 "$PY" -m bench.run_summary "$OUT/run" --tail 120 --json "$OUT/summary.json" \
     | tee "$OUT/summary.txt"
+
+# The run's updates/s per network beside the bare learner's at the same batch (256, float32,
+# contiguous): how much of the GPU the sample path and the pace leave to the learner.
+"$PY" - "$OUT/learner_bench.txt" "$OUT/summary.json" <<'PYEOF' | tee "$OUT/learner_vs_bare.txt"
+import json, sys
+bare = {}
+for line in open(sys.argv[1]):
+    cells = line.split()
+    if len(cells) >= 6 and cells[1:4] == ["256", "float32", "contiguous"]:
+        bare[cells[0]] = float(cells[5]) if len(cells) >= 7 else None
+run = json.load(open(sys.argv[2])).get("updates_per_s", {})
+for name, rate in run.items():
+    base = bare.get(name)
+    ratio = f"{rate / base:.2f} of bare" if base else "no bare CUDA figure"
+    print(f"{name}: {rate:.1f} updates/s in the run, bare {base or '-'}: {ratio}")
+PYEOF
 log "done"
