@@ -36,7 +36,9 @@ RUN = "faults"
 CHECKPOINT_EVERY_S = 5  # so that a SIGKILLed learner has a recent checkpoint to resume from
 SNAPSHOT_EVERY_S = 10  # and a SIGKILLed replay server a recent snapshot
 TEST_PROFILE = load_config(None, [], "test")
-SEGMENT_STEPS = TEST_PROFILE.actor.segment_steps
+# Short segments keep the burst an actor holds while the replay server or the router is away
+# (OUTBOX_LIMIT messages) small, so that the paced learner samples it in seconds, not minutes.
+SEGMENT_STEPS = 12
 D1_MIN_SIZE = TEST_PROFILE.replay.d1_min_size
 
 
@@ -160,6 +162,7 @@ def started_run(root: Path, run: str, overrides: tuple[str, ...] = ()) -> Iterat
 @pytest.fixture(scope="module")
 def live_run(tmp_path_factory) -> Iterator[LiveRun]:
     with started_run(tmp_path_factory.mktemp("faults"), RUN, overrides=(
+            f"actor.segment_steps={SEGMENT_STEPS}",
             f"learner.checkpoint_every_s={CHECKPOINT_EVERY_S}",
             f"replay.snapshot_interval_s={SNAPSHOT_EVERY_S}")) as run:
         yield run
