@@ -30,7 +30,6 @@ import contextlib
 import json
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -38,6 +37,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from hdqn.common.harness.local_processes import Processes
 
 CANNOT = 3
 ADDRESS = {"a": "10.231.7.1", "b": "10.231.7.2"}
@@ -166,7 +167,7 @@ def broadcast_bytes(domain: str, profile: str) -> int:
 class TwoHosts:
     def __init__(self, args: argparse.Namespace, hosts: Hosts, root: Path) -> None:
         self.args, self.hosts, self.root = args, hosts, root
-        self.started: list[subprocess.Popen] = []
+        self.processes = Processes()
         self.problems: list[str] = []
         self.results: dict[str, Any] = {}
 
@@ -178,23 +179,10 @@ class TwoHosts:
                 "--set", f"run.run_dir={self.root / 'run'}"]
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        with open(self.root / f"{name}.log", "ab") as log:
-            process = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
-                                       stdin=subprocess.DEVNULL, start_new_session=True,
-                                       env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        self.started.append(process)
-        return process
+        return self.processes.start(argv, self.root / f"{name}.log")
 
     def end_all(self) -> None:
-        for process in self.started:
-            if process.poll() is None:
-                process.send_signal(signal.SIGTERM)
-        for process in self.started:
-            try:
-                process.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=10)
+        self.processes.end_all(timeout_s=60)
 
     def status(self, host: str) -> dict[str, dict]:
         """`hdqn status --json` run on a host, through that host's router."""

@@ -76,13 +76,14 @@ class Processes:
         self.started.append(process)
         return process
 
-    def end_all(self) -> None:
+    def end_all(self, timeout_s: float = 30) -> None:
+        """SIGTERM to every one still running, then SIGKILL to any not gone in timeout_s."""
         for process in self.started:
             if process.poll() is None:
                 process.send_signal(signal.SIGTERM)
         for process in self.started:
             try:
-                process.wait(timeout=30)
+                process.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait(timeout=10)
