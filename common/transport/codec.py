@@ -301,6 +301,7 @@ _D1_SEGMENT = _wire_fields(D1Segment, "episode", "first_step", "frames", "episod
 _D2_TRANSITIONS = _wire_fields(D2Transitions)
 _BATCH_FIELDS = {"d1": _wire_fields(D1Batch, "frames"), "d2": _wire_fields(D2Batch, "frames")}
 _REFS_FIELDS = _wire_fields(FrameRefs)
+_PRIORITY_FIELDS = _wire_fields(PriorityUpdate)
 
 
 def _d1_segment(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> D1Segment:
@@ -326,6 +327,10 @@ def _batch(m: Mapping[str, Any], table: str, limits: WireLimits) -> D1Batch | D2
     frames = _array(m, "frames", "uint8", (None, *shapes.frame))
     rows = _count(frames.shape[0], "frames", 2 * shapes.stack * limits.max_batch)
     return record(frames=frames, **_columns(m, record, n, shapes, rows))
+
+
+def _packed_progress(progress: ReplayProgress) -> dict[str, int]:
+    return {"incarnation": progress.incarnation, "env_steps": progress.env_steps}
 
 
 def _progress(m: Mapping[str, Any]) -> ReplayProgress:
@@ -412,26 +417,24 @@ _KINDS: tuple[_Kind, ...] = (
                                                lim.max_batches))),
     _Kind("sample_reply", SampleReply,
           lambda m: {"table": m.table, "request_id": m.request_id,
-                     "progress": {"incarnation": m.progress.incarnation,
-                                  "env_steps": m.progress.env_steps},
+                     "progress": _packed_progress(m.progress),
                      "batch": _fields(m.batch, _BATCH_FIELDS[m.table])},
           _sample_reply),
     _Kind("shared_sample_reply", SharedSampleReply,
           lambda m: {"table": m.table, "request_id": m.request_id, "file": m.file,
-                     "token": m.token, "progress": {"incarnation": m.progress.incarnation,
-                                                    "env_steps": m.progress.env_steps},
+                     "token": m.token, "progress": _packed_progress(m.progress),
                      "frame_counts": _pack_array(m.frame_counts),
                      **_fields(m.refs, _REFS_FIELDS),
                      **{k: _pack_array(v) for k, v in m.items.items()}},
           _shared_sample_reply),
     _Kind("not_ready", NotReady,
           lambda m: {"table": m.table, "request_id": m.request_id, "reason": m.reason,
-                     "progress": {"incarnation": m.progress.incarnation,
-                                  "env_steps": m.progress.env_steps}},
+                     "progress": _packed_progress(m.progress)},
           lambda m, s, lim: NotReady(s, _table(m), _int(m, "request_id"), _progress(m),
                                      _text(_get(m, "reason"), "reason", lim))),
-    _Kind("priority_update", PriorityUpdate, lambda m: {"table": m.table, **_fields(
-        m, ("indices", "priorities"))}, lambda m, s, lim: _priority_update(m, s, lim)),
+    _Kind("priority_update", PriorityUpdate,
+          lambda m: {"table": m.table, **_fields(m, _PRIORITY_FIELDS)},
+          lambda m, s, lim: _priority_update(m, s, lim)),
     _Kind("params", Params,
           lambda m: {"version": m.version, "epsilon": m.epsilon, "phase": m.phase,
                      "env_steps": m.env_steps, "updates": m.updates,
