@@ -114,16 +114,20 @@ def exit_codes_text() -> str:
                       subsequent_indent=" " * 7) for item in EXIT_CODES)
 
 
+_FAILURE_SAID = threading.Event()  # the main thread has printed the command's one line
+
+
 def _thread_failure_hook(command: str) -> None:
     """A thread that dies of a user's failure (a library's writer thread on a full disk) logs
-    one line, not a traceback; the main thread meets the same failure and exits with it."""
+    one line, not a traceback; the main thread meets the same failure and exits with it, so a
+    thread that dies after that line was printed says nothing more."""
     default = threading.excepthook
 
     def hook(args: threading.ExceptHookArgs) -> None:
         failure = failure_exit(args.exc_value) if args.exc_value is not None else None
         if failure is None:
             default(args)
-        else:
+        elif not _FAILURE_SAID.is_set():
             logging.getLogger("hdqn").warning("hdqn %s: thread %s stopped: %s", command,
                                               getattr(args.thread, "name", "?"), failure[1])
 
@@ -192,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         if failure is None:
             raise  # not the user's mistake: the traceback says where
         code, text = failure
+        _FAILURE_SAID.set()
         print(f"hdqn {args.command}: {text}", file=sys.stderr)
         return code
 
