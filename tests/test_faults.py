@@ -319,10 +319,12 @@ def test_replay_server_restarted_restores_its_snapshot_while_actors_hold_data(li
     assert replay["restored"]["d1"] > 0 and replay["rejected_total"] == 0, replay["rejected"]
     capacity = TEST_PROFILE.replay.d1_capacity
     assert d1(status)["size"] == min(capacity, replay["restored"]["d1"] + d1(status)["inserted"])
-    # Per actor, the server's count (carried by the snapshot) is what the actor sent, but for
-    # what is in flight: a held segment dropped or refused would show here.
-    sent, stored = status["actor/actor-0"]["d1_steps_sent"], replay["actors"]["actor-0"]
-    assert 0 <= sent - stored <= 3 * SEGMENT_STEPS, (sent, stored)
+    # Per actor, the server's count (carried by the snapshot) reaches what the actor had sent:
+    # a held segment dropped or refused would leave it short for good.
+    sent = status["actor/actor-0"]["d1_steps_sent"]
+    live_run.wait_status(f"the replay server storing the {sent} steps actor-0 had sent",
+                         lambda s: replay_counters(s).get("actors", {}).get("actor-0", 0) >= sent,
+                         timeout_s=60)
     updates = learner_updates(status)
     live_run.wait_status("the learner sampling the restarted server", lambda s: (
         learner_updates(s) > updates + 5), timeout_s=60)
