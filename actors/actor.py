@@ -3,10 +3,11 @@
 It runs the one hierarchical loop (Algorithm 1) over `--envs N` environments with batched
 inference. "Store transition" means: append to the outgoing D1 segment (each frame sent once)
 or D2 batch, published RELIABLE + BLOCK through the `Outbox`, which holds data (bounded) while
-no replay server is alive. "updateParams" happens in the learner: the actor asks for the latest
-parameters on start and applies newer broadcasts between steps as its `ParameterFollower`
-decides, along with the learner's exploration schedule; epsilon1 per goal adapts to the
-actor's own success rates.
+no replay server is reachable: none alive, or those alive silent to its status queries for
+`actor.replay_silence_s` (a partition between hosts, which the far router's tokens hide).
+"updateParams" happens in the learner: the actor asks for the latest parameters on start and
+applies newer broadcasts between steps as its `ParameterFollower` decides, along with the
+learner's exploration schedule; epsilon1 per goal adapts to the actor's own success rates.
 
 A broadcast's version can lie (anyone may put on `params` in a run without access control):
 every few seconds, and whenever a broadcast looks old, the actor compares its version with the
@@ -56,6 +57,8 @@ ROLE = "actor"
 PARAMS_WAIT_S = 10.0
 LINGER_S = 5.0
 PACE_EVERY_S = 0.05  # how often a paced actor asks the replay server whether to hold
+REACH_EVERY_S = 0.5  # how often an unpaced one asks whether it still answers
+PROBE_TIMEOUT_S = 1.0  # a round of status queries waits this long for the replay servers
 LIVE_CHECK_S = 5.0  # how often the actor compares its version with the live learner's
 LIVE_CHECK_GAP_S = 1.0  # at most one check a second, however many broadcasts look old
 QUERY_TIMEOUT_S = 2.0
@@ -102,7 +105,9 @@ class Actor:
         self.presence = {role: {"joined": 0, "left": 0} for role in ("learner", "replay")}
         publishers = {"d1": declare_data_publisher(session, keys.d1(ident)),
                       "d2": declare_data_publisher(session, keys.d2(ident))}
-        self.outbox = Outbox(lambda table, payload: publishers[table].put(payload), stop)
+        self.paced = config.replay.pacing == "cadence"
+        self.outbox = Outbox(lambda table, payload: publishers[table].put(payload), stop,
+                             silence_s=config.actor.replay_silence_s, paced=self.paced)
         self.stats_publisher = session.declare_publisher(keys.stats(ROLE, ident))
         self.writer = ExperienceWriter(self.sender, config.actor.envs,
                                        config.actor.segment_steps, self.outbox.publish,
@@ -119,6 +124,9 @@ class Actor:
         ]
         self._check_now = threading.Event()
         self._closing = threading.Event()
+        self._closed = threading.Event()  # the prober asks until close has flushed
+        self._prober = threading.Thread(target=self._probe_replays, name="replay-probe",
+                                        daemon=True)
         self._live_checker = threading.Thread(target=self._follow_live_learner,
                                               name="live-learner-check", daemon=True)
 
@@ -273,34 +281,46 @@ class Actor:
                     "d2_transitions_sent": writer.transitions_sent,
                     "held": self.outbox.held, "holding": self.outbox.holding,
                     "held_s": round(self.outbox.held_s, 3),
+                    "silent_s": round(self.outbox.silent_s, 3),
                     "no_replay_s": round(self.outbox.no_replay_s, 3),
                     "params_rejected": self.params_rejected,
                     "resyncs": self.follower.resyncs,
                     "learners": {"alive": len(self.learners.ids()),
                                  **self.presence["learner"]},
-                    "replays": {"alive": len(self.outbox.replays), **self.presence["replay"]}}
+                    "replays": {"alive": len(self.outbox.replays),
+                                "unreachable": len(self.outbox.unreachable),
+                                "went_unreachable": self.outbox.went_unreachable,
+                                **self.presence["replay"]}}
         if self.first_param_version is not None:
             counters["first_param_version"] = self.first_param_version
         counters.update({f"{event}s": writer.events.get(event, 0)
                          for event in self.domain.events})
         return counters
 
-    def _follow_pace(self) -> None:
-        """Hold data while a replay server says experience runs ahead of the learner
-        (`replay.pacing = cadence`), asking it many times a second."""
-        while not self.stop.wait(PACE_EVERY_S):
+    def _probe_replays(self) -> None:
+        """Ask every replay server's status, many times a second when paced (whether to hold:
+        `replay.pacing = cadence`), else twice a second, so that a server alive by its token
+        but cut off is found unreachable by its silence (`actor.replay_silence_s`)."""
+        every = PACE_EVERY_S if self.paced else REACH_EVERY_S
+        while not self._closed.wait(every):
             try:
-                self.outbox.hold(any(
-                    counters.get(HOLD_INSERTS) is True for (_, ident), counters
-                    in status_replies(self.session, self.keys, "replay", 1.0)
-                    if ident in self.outbox.replays))
-            except zenoh.ZError as error:  # the router is away: no server can ask to hold
-                self.log.debug("pace check failed: %s", error)
-                self.outbox.hold(False)
+                answers = {ident: counters.get(HOLD_INSERTS) is True for (_, ident), counters
+                           in status_replies(self.session, self.keys, "replay",
+                                             PROBE_TIMEOUT_S)}
+            except zenoh.ZError as error:  # the router is away: no server answers
+                self.log.debug("replay probe failed: %s", error)
+                answers = {}
+            back, silent = self.outbox.probed(answers)
+            for ident in silent:
+                self.log.warning("replay server %s is alive but has not answered for %.1f s: "
+                                 "unreachable; holding data (at most %d messages)", ident,
+                                 self.outbox.silence_s, OUTBOX_LIMIT)
+            for ident in back:
+                self.log.info("replay server %s answers again; sending the %d messages held",
+                              ident, self.outbox.held)
 
     def run(self, max_steps: int | None) -> None:
-        if self.config.replay.pacing == "cadence":
-            threading.Thread(target=self._follow_pace, name="pace", daemon=True).start()
+        self._prober.start()
         self.fetch_latest(PARAMS_WAIT_S)
         if not self.outbox.replays:
             self.log.warning("no replay server alive in run %s: holding data (at most %d "
@@ -341,6 +361,9 @@ class Actor:
         left = self.outbox.flush(timeout_s=5.0)
         if not left:
             self._linger(timeout_s=LINGER_S)
+        self._closed.set()
+        if self._prober.is_alive():
+            self._prober.join(timeout=2 * PROBE_TIMEOUT_S)
         self.loop.close()
         return left
 

@@ -220,6 +220,12 @@ class ActorConfig:
                           "one half steps while the other's actions are inferred; 1 fits two "
                           "cores; 0: the envs step in the actor's process")
     segment_steps: int = _f(100, lo=1, hi=1000, doc="D1 segment length")
+    replay_silence_s: float = _f(3.0, lo=0.1, hi=3600.0, doc="a replay server alive by its "
+                                 "token that answers no status query for this long is "
+                                 "unreachable (a partition: the far router keeps its token) "
+                                 "and the actor holds its data as if it had left; what a "
+                                 "partition loses grows with it, a false alarm under load "
+                                 "only queues")
     device: str = _f("cpu", choices=("cpu", "cuda", "auto"), doc="where the actor's "
                      "networks act (cuda: a GPU on the actor's host)")
     torch_threads: int = _f(1, lo=1, hi=256)

@@ -4,6 +4,7 @@ parameters it applies."""
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 
@@ -53,16 +54,77 @@ def test_a_full_outbox_blocks_acting_until_a_replay_server_returns():
 
 def test_a_replay_server_asking_to_hold_pauses_acting_at_once_and_counts_the_time():
     sent, stop = [], threading.Event()
-    outbox = Outbox(lambda table, payload: sent.append(payload), stop, 64)
+    outbox = Outbox(lambda table, payload: sent.append(payload), stop, 64, paced=True)
     outbox.replay_changed("0", True)
-    outbox.hold(True)  # experience runs ahead of the learner: Algorithm 1's cadence
+    outbox.probed({"0": True})  # experience runs ahead of the learner: Algorithm 1's cadence
     done = threading.Event()
     threading.Thread(target=lambda: (outbox.publish("d1", b"1"), done.set()), daemon=True).start()
     assert not done.wait(0.3)  # the first message waits: no queue of 64 runs ahead
     assert sent == []
-    outbox.hold(False)
+    outbox.probed({"0": False})
     assert done.wait(5.0) and sent == [b"1"]
-    assert outbox.held_s >= 0.25 and outbox.no_replay_s == 0
+    assert outbox.held_s >= 0.25 and outbox.no_replay_s == 0 and outbox.silent_s == 0
+
+
+def test_a_replay_server_alive_but_silent_is_unreachable_and_data_waits_for_its_answer():
+    """A partition between hosts: the far router keeps the server's token, puts go nowhere."""
+    sent, stop = [], threading.Event()
+    outbox = Outbox(lambda table, payload: sent.append(payload), stop, 2, silence_s=0.2)
+    outbox.replay_changed("0", True)
+    outbox.publish("d1", b"1")
+    assert outbox.probed({}) == ([], [])  # one round unanswered, not yet silent for 0.2 s
+    outbox.publish("d1", b"2")  # unpaced: a missed round holds nothing
+    time.sleep(0.25)
+    assert outbox.probed({}) == ([], ["0"])
+    assert outbox.probed({}) == ([], [])  # one transition, however many rounds
+    assert outbox.went_unreachable == 1 and outbox.unreachable == {"0"}
+    outbox.publish("d1", b"3")
+    outbox.publish("d2", b"4")
+    assert sent == [b"1", b"2"] and outbox.held == 2
+    done = threading.Event()
+    threading.Thread(target=lambda: (outbox.publish("d1", b"5"), done.set()), daemon=True).start()
+    assert not done.wait(0.3)  # the queue is full: acting waits, dropping nothing
+    assert outbox.probed({"0": False}) == (["0"], [])
+    assert done.wait(5.0) and sent == [b"1", b"2", b"3", b"4", b"5"] and outbox.held == 0
+    assert outbox.silent_s >= 0.25 and outbox.no_replay_s == 0 and outbox.held_s == 0
+    assert outbox.sent == {"d1": 4, "d2": 1}
+
+
+def test_a_paced_actor_waits_on_a_server_that_missed_a_round_and_queues_once_it_is_silent():
+    """No answer, no permission to run ahead: what a partition costs a paced actor is what it
+    sent before the first unanswered round, not the whole silence."""
+    sent, stop = [], threading.Event()
+    outbox = Outbox(lambda table, payload: sent.append(payload), stop, 8, silence_s=0.3,
+                    paced=True)
+    outbox.replay_changed("0", True)
+    outbox.probed({"0": False})
+    outbox.publish("d1", b"1")
+    outbox.probed({})
+    done = threading.Event()
+    threading.Thread(target=lambda: (outbox.publish("d1", b"2"), done.set()), daemon=True).start()
+    assert not done.wait(0.2) and sent == [b"1"]  # waiting for an answer
+    time.sleep(0.15)
+    assert outbox.probed({}) == ([], ["0"])
+    assert done.wait(5.0) and sent == [b"1"] and outbox.held == 1  # queued, acting goes on
+    assert outbox.probed({"0": True}) == (["0"], [])  # back, and asking to hold: still held
+    assert outbox.held == 1 and outbox.holding
+    outbox.probed({"0": False})
+    outbox.publish("d1", b"3")
+    assert sent == [b"1", b"2", b"3"] and outbox.silent_s >= 0.15
+
+
+def test_a_server_that_left_while_silent_and_rejoins_is_reachable_at_once():
+    sent, stop = [], threading.Event()
+    outbox = Outbox(lambda table, payload: sent.append(payload), stop, 4, silence_s=0.1)
+    outbox.replay_changed("0", True)
+    time.sleep(0.15)
+    outbox.probed({})
+    outbox.publish("d1", b"1")
+    outbox.replay_changed("0", False)  # its token went at last (the far router noticed)
+    outbox.replay_changed("0", True)  # restarted, or the link mended: a token is an answer
+    assert outbox.reachable == {"0"} and outbox.unreachable == set()
+    outbox.publish("d1", b"2")
+    assert sent == [b"1", b"2"]
 
 
 def test_a_stop_unblocks_a_full_outbox_and_keeps_the_message_for_flush():
