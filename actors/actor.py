@@ -277,6 +277,8 @@ class Actor:
                     "phase": self.phase, "envs": len(self.loop.envs),
                     "mean_return": writer.mean_return, "goal_success": writer.goal_success,
                     "d1_sent": self.outbox.sent["d1"], "d2_sent": self.outbox.sent["d2"],
+                    "d1_sent_into_silence": self.outbox.sent_into_silence["d1"],
+                    "d2_sent_into_silence": self.outbox.sent_into_silence["d2"],
                     "d1_steps_sent": writer.steps_sent,
                     "d2_transitions_sent": writer.transitions_sent,
                     "held": self.outbox.held, "holding": self.outbox.holding,

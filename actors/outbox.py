@@ -40,6 +40,10 @@ class Outbox:
         self._unanswered: set[str] = set()  # missed the latest round of queries
         self._flushing = False  # stopping: no more experience follows, nothing holds
         self.sent = {"d1": 0, "d2": 0}
+        # Messages sent after the last answer of a server then found unreachable: at most what
+        # a partition lost (what it delivered after the link mended is in there too).
+        self.sent_into_silence = {"d1": 0, "d2": 0}
+        self._sent_at_answer: dict[str, dict[str, int]] = {}
         self.held_s = 0.0  # time publish waited because a replay server asked to hold
         self.silent_s = 0.0  # time it waited on alive servers that did not answer
         self.no_replay_s = 0.0  # time it waited with its queue full and no server alive
@@ -49,10 +53,11 @@ class Outbox:
         with self._changed:
             if alive:
                 self.replays.add(ident)
-                self._answered_at[ident] = time.monotonic()
+                self._answered(ident, time.monotonic())
             else:
                 self.replays.discard(ident)
                 self._answered_at.pop(ident, None)
+                self._sent_at_answer.pop(ident, None)
             for members in (self.unreachable, self._asks_hold, self._unanswered):
                 members.discard(ident)
             self._changed.notify_all()
@@ -66,7 +71,7 @@ class Outbox:
         with self._changed:
             for ident in self.replays:
                 if ident in answers:
-                    self._answered_at[ident] = now
+                    self._answered(ident, now)
                     self._unanswered.discard(ident)
                     if answers[ident]:
                         self._asks_hold.add(ident)
@@ -81,9 +86,15 @@ class Outbox:
                             and now - self._answered_at[ident] >= self.silence_s):
                         self.unreachable.add(ident)
                         self.went_unreachable += 1
+                        for table, count in self._sent_at_answer[ident].items():
+                            self.sent_into_silence[table] += self.sent[table] - count
                         silent.append(ident)
             self._changed.notify_all()
         return back, silent
+
+    def _answered(self, ident: str, now: float) -> None:
+        self._answered_at[ident] = now
+        self._sent_at_answer[ident] = dict(self.sent)
 
     @property
     def reachable(self) -> set[str]:

@@ -72,6 +72,7 @@ def test_a_replay_server_alive_but_silent_is_unreachable_and_data_waits_for_its_
     outbox = Outbox(lambda table, payload: sent.append(payload), stop, 2, silence_s=0.2)
     outbox.replay_changed("0", True)
     outbox.publish("d1", b"1")
+    assert outbox.probed({"0": False}) == ([], [])  # its last answer
     assert outbox.probed({}) == ([], [])  # one round unanswered, not yet silent for 0.2 s
     outbox.publish("d1", b"2")  # unpaced: a missed round holds nothing
     time.sleep(0.25)
@@ -88,6 +89,7 @@ def test_a_replay_server_alive_but_silent_is_unreachable_and_data_waits_for_its_
     assert done.wait(5.0) and sent == [b"1", b"2", b"3", b"4", b"5"] and outbox.held == 0
     assert outbox.silent_s >= 0.25 and outbox.no_replay_s == 0 and outbox.held_s == 0
     assert outbox.sent == {"d1": 4, "d2": 1}
+    assert outbox.sent_into_silence == {"d1": 1, "d2": 0}  # b"2", after its last word
 
 
 def test_a_paced_actor_waits_on_a_server_that_missed_a_round_and_queues_once_it_is_silent():
