@@ -15,11 +15,17 @@ Checks (exit 1 when one fails):
   both actors), not one per actor: bytes sent by A's veth per parameter version, against the
   size of one encoded broadcast;
 - `hdqn status` on A lists B's actors;
-- during the partition B's actors hold their data; after it they deliver it (held back to 0,
-  the replay server's per-actor counts catching up with what they report sent, within two
-  segments each) and the learner updates again.
+- during the partition B's actors find the replay server unreachable (alive by the token B's
+  router keeps, silent to their status queries for `actor.replay_silence_s`) and hold their
+  data; after it they deliver it (held back to 0) and the learner updates again;
+- per B actor, what the replay server lacks of the steps it reports sent is at most what it
+  published after the server's last answer before the detection (its `d1_sent_into_silence`
+  segments of at most `actor.segment_steps` steps), plus the later segments of episodes cut
+  there (refused as `d1.inconsistent`) and two segments in flight as the status is read: the
+  bound docs/operations.md gives.
 
 Run (as root): .venv/bin/python -m bench.two_hosts [--domain minigrid] [--partition-s 20]
+[--pacing cadence|off]
 Exit 0: all held; 1: a check failed; 3: namespaces cannot be made here (the reason is said).
 """
 
@@ -27,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import datetime
 import json
 import os
 import shutil
@@ -45,6 +52,8 @@ ADDRESS = {"a": "10.231.7.1", "b": "10.231.7.2"}
 PORT = 7447
 ACTORS = ("b-0", "b-1")
 STATUS_TIMEOUT_S = 3.0
+IN_FLIGHT_SEGMENTS = 2  # an actor's segments on their way as a status is read
+SETTLE_READS = 10
 
 
 class Hosts:
@@ -176,7 +185,8 @@ class TwoHosts:
 
     def shared(self) -> list[str]:
         return ["--profile", self.args.profile, "--domain", self.args.domain, "--run", "two",
-                "--set", f"run.run_dir={self.root / 'run'}"]
+                "--set", f"run.run_dir={self.root / 'run'}",
+                "--set", f"replay.pacing={self.args.pacing}"]
 
     def start(self, name: str, argv: list[str]) -> subprocess.Popen:
         return self.processes.start(argv, self.root / f"{name}.log")
@@ -229,6 +239,10 @@ class TwoHosts:
         time.sleep(self.args.window_s)
         later = self.status("a")
         tx1, v1 = self.hosts.tx_bytes("a"), later.get("learner/0", {}).get("param_version", v0)
+        elapsed = time.monotonic() - t0
+        self.results["actor_steps_per_s"] = {
+            i: round((later.get(f"actor/{i}", {}).get("d1_steps_sent", 0)
+                      - learning[f"actor/{i}"]["d1_steps_sent"]) / elapsed, 1) for i in ACTORS}
         self.results["actor_param_versions"] = {
             i: [learning[f"actor/{i}"]["param_version"],
                 later.get(f"actor/{i}", {}).get("param_version")] for i in ACTORS}
@@ -236,7 +250,7 @@ class TwoHosts:
         payload = broadcast_bytes(self.args.domain, self.args.profile)
         per_broadcast = (tx1 - tx0) / broadcasts if broadcasts > 0 else float("nan")
         self.results.update(broadcast_payload_bytes=payload, broadcasts=broadcasts,
-                            window_s=round(time.monotonic() - t0, 1),
+                            window_s=round(elapsed, 1),
                             veth_bytes_per_broadcast=round(per_broadcast),
                             copies_per_broadcast=round(per_broadcast / payload, 2))
         if not broadcasts or per_broadcast > 1.5 * payload:
@@ -246,16 +260,25 @@ class TwoHosts:
         # The partition: what B's actors hold meanwhile, seen through B's own router.
         self.hosts.partition(True)
         cut = time.monotonic()
+        self.results["partition_at"] = datetime.datetime.now().isoformat(" ", "milliseconds")
         held = dict.fromkeys(ACTORS, 0)
+        detected: dict[str, float | None] = dict.fromkeys(ACTORS)
         for _ in range(int(self.args.partition_s) + 1):  # each round takes a second or more
             if time.monotonic() - cut >= self.args.partition_s:
                 break
             seen = self.status("b")
             for ident in ACTORS:
-                held[ident] = max(held[ident], seen.get(f"actor/{ident}", {}).get("held", 0))
+                actor = seen.get(f"actor/{ident}", {})
+                held[ident] = max(held[ident], actor.get("held", 0))
+                if detected[ident] is None and actor.get("replays", {}).get("unreachable"):
+                    detected[ident] = round(time.monotonic() - cut, 1)
         self.hosts.partition(False)
         healed = time.monotonic()
         self.results["most_held_during_partition"] = held
+        self.results["unreachable_seen_after_s"] = detected  # by status rounds of ~3 s
+        for ident in ACTORS:
+            if not held[ident]:
+                self.problems.append(f"{ident} held nothing during the partition")
         updates = self.status("a").get("learner/0", {}).get("updates", 0)
         delivered = self.wait("a", "B's held data delivered and the learner updating", lambda s: (
             all(s.get(f"actor/{i}", {}).get("held", 1) == 0 for i in ACTORS)
@@ -265,18 +288,47 @@ class TwoHosts:
         self.check_delivered(delivered)
 
     def check_delivered(self, status: dict) -> None:
-        """What each of B's actors reports sent against what the replay server holds of it."""
-        stored = status.get("replay/0", {}).get("actors", {})
-        segment = 2 * 50  # two segments of the test profile's actor.segment_steps
-        gaps = {}
+        """What each of B's actors reports sent against what the replay server holds of it,
+        and the loss against its bound: the segments sent into the server's silence, the
+        later segments of the episodes they cut (which the server refuses), and the segments
+        still in flight as the status is read (a few reads are allowed for those to land)."""
+        from hdqn.common.config import load_config
+
+        segment_steps = load_config(None, [f"run.domain={self.args.domain}"],
+                                    self.args.profile).actor.segment_steps
+        for _ in range(SETTLE_READS):
+            losses = self.losses(status, segment_steps)
+            if all(loss["lost"] <= loss["bound_steps"] for loss in losses.values()):
+                break
+            time.sleep(1.0)
+            status = self.status("a") or status
+        self.results["loss_per_actor"] = losses
+        self.results["replay_rejected"] = status.get("replay/0", {}).get("rejected", {})
+        for ident, loss in losses.items():
+            if not loss["went_unreachable"]:
+                self.problems.append(f"{ident} never found the replay server unreachable")
+            if not 0 <= loss["lost"] <= loss["bound_steps"]:
+                self.problems.append(f"{ident}: lost {loss['lost']} steps, outside its bound "
+                                     f"of {loss['bound_steps']}")
+
+    def losses(self, status: dict, segment_steps: int) -> dict[str, dict[str, Any]]:
+        replay = status.get("replay/0", {})
+        stored = replay.get("actors", {})
+        refused = int(replay.get("rejected", {}).get("d1.inconsistent", 0))
+        losses = {}
         for ident in ACTORS:
-            sent = status[f"actor/{ident}"]["d1_steps_sent"]
-            gaps[ident] = sent - int(stored.get(ident, 0))
-            if not 0 <= gaps[ident] <= segment + 200:
-                self.problems.append(f"{ident}: sent {sent}, stored {stored.get(ident)}")
-        self.results["unstored_after_partition"] = gaps
-        rejected = status.get("replay/0", {}).get("rejected_total", 0)
-        self.results["replay_rejected"] = rejected
+            actor = status.get(f"actor/{ident}", {})
+            sent, into_silence = actor.get("d1_steps_sent", 0), actor.get(
+                "d1_sent_into_silence", 0)
+            losses[ident] = {
+                "sent": sent, "stored": stored.get(ident), "lost": sent - int(
+                    stored.get(ident, 0)),
+                "segments_sent_into_silence": into_silence, "refused_segments": refused,
+                "bound_steps": (into_silence + refused + IN_FLIGHT_SEGMENTS) * segment_steps,
+                "went_unreachable": actor.get("replays", {}).get("went_unreachable", 0),
+                "silent_s": actor.get("silent_s"),
+                "steps_per_s_before": self.results["actor_steps_per_s"].get(ident)}
+        return losses
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -284,6 +336,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--domain", choices=("minigrid", "montezuma"), default="minigrid")
     parser.add_argument("--profile", default="test")
     parser.add_argument("--partition-s", type=float, default=20.0)
+    parser.add_argument("--pacing", choices=("cadence", "throughput", "off"), default="cadence",
+                        help="replay.pacing: paced actors stop at the first unanswered status "
+                        "query, unpaced ones send until the silence is found")
     parser.add_argument("--window-s", type=float, default=30.0,
                         help="how long bytes per broadcast are counted")
     parser.add_argument("--start-s", type=float, default=240.0,
