@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from hdqn.common.config import LearnerConfig, load_config
-from hdqn.common.domains import Domain, StaticGoalMasks, make_domain
+from hdqn.common.domains import Domain, GoalTable, make_domain
 from hdqn.common.model.networks import atari_torso
 from hdqn.common.transport.messages import D1Batch, D2Batch, stacks
 from hdqn.learner.dqn import (
@@ -262,7 +262,7 @@ class Corridor(Domain):
         for goal, (end, _, _) in GOALS.items():
             column = 4 + 19 * end
             masks[goal, 36:48, max(column - 2, 0):column + 10] = 1
-        self.masks = StaticGoalMasks(masks)
+        self.masks = GoalTable(masks)
 
     def torso(self, in_channels):
         return atari_torso(in_channels)

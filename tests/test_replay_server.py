@@ -404,6 +404,9 @@ def test_status_names_the_attached_actors_sizes_and_memory(session, filled):
     assert status["d1"]["capacity"] == D1_CAPACITY
     assert status["d1"]["nbytes"] / D1_CAPACITY / (84 * 84) <= 1.05
     assert status["ingest"]["queued"] == 0
+    # It stores bytes: torch (2 CPU-seconds and about 220 MB a start) is never loaded.
+    maps = Path(f"/proc/{filled.server.process.pid}/maps").read_text()
+    assert "libtorch" not in maps
 
 
 def _expected_reason(payload: bytes, kind: type) -> str:

@@ -5,6 +5,10 @@ A `Domain` makes the environment (gymnasium API; observations are uint8 states o
 goal's mask (the controller's extra channel) from a state, and picks the networks that fit its
 frames. Nothing outside a domain's package knows which game is played: `make_domain(config)`
 is the one place that maps `run.domain` to a package, imported only when chosen.
+
+Torch is imported by the methods that need it, not by the modules: the replay server builds a
+domain for its shapes alone and stores bytes, so it never loads torch (2 CPU-seconds and
+about 220 MB a start).
 """
 
 from __future__ import annotations
@@ -12,16 +16,19 @@ from __future__ import annotations
 import abc
 import importlib
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import nn
 
-from hdqn.common.algo.loop import Critic
 from hdqn.common.config import Config
-from hdqn.common.model.networks import ControllerQ, StateQ
 from hdqn.common.transport.messages import Shapes
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
+
+    from hdqn.common.algo.loop import Critic
+    from hdqn.common.model.networks import ControllerQ, StateQ
 
 DOMAINS = {"montezuma": "hdqn.common.domains.montezuma",
            "minigrid": "hdqn.common.domains.minigrid"}
@@ -72,11 +79,15 @@ class Domain(abc.ABC):
 
     def controller_network(self) -> ControllerQ:
         """Q1(s, a; g)."""
+        from hdqn.common.model.networks import ControllerQ
+
         return ControllerQ(self.torso, self._state_channels, self.shapes.n_actions,
                            self.pixel_scale, self.hidden)
 
     def state_network(self, n_outputs: int) -> StateQ:
         """Q2(s, g) with n_goals outputs; flat DQN's Q(s, a) with n_actions."""
+        from hdqn.common.model.networks import StateQ
+
         return StateQ(self.torso, self._state_channels, n_outputs, self.pixel_scale,
                       self.hidden)
 
@@ -109,14 +120,17 @@ class FirstResetSeed:
         return chosen
 
 
-class StaticGoalMasks:
-    """Goal masks that depend on the goal alone, looked up per device."""
+class GoalTable:
+    """An array indexed by goal (each goal's mask, or the planes it selects), looked up as a
+    tensor on the device of the goals asked for."""
 
-    def __init__(self, masks: np.ndarray) -> None:
-        self.array = masks
+    def __init__(self, array: np.ndarray) -> None:
+        self.array = array
         self._on: dict[torch.device, torch.Tensor] = {}
 
     def __call__(self, goals: torch.Tensor) -> torch.Tensor:
+        import torch
+
         table = self._on.get(goals.device)
         if table is None:
             table = self._on[goals.device] = torch.from_numpy(np.array(self.array)).to(
@@ -132,4 +146,6 @@ def make_domain(config: Config) -> Domain:
 
 def stack_states(states: Sequence[np.ndarray]) -> torch.Tensor:
     """A batch of the loop's states as one uint8 tensor (B, stack, *frame)."""
+    import torch
+
     return torch.from_numpy(np.stack(states))

@@ -14,19 +14,20 @@ here every cell is one.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import nn
 
 from hdqn.common.algo.loop import Assessment
 from hdqn.common.config import Config, MinigridConfig
-from hdqn.common.domains import Box, Domain
+from hdqn.common.domains import Box, Domain, GoalTable
 from hdqn.common.domains.minigrid.env import TILE, GridEnv
 from hdqn.common.domains.minigrid.families import Family
-from hdqn.common.model.networks import grid_torso
 from hdqn.common.transport.messages import Shapes
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
 
 
 class GridCritic:
@@ -74,8 +75,7 @@ class MinigridDomain(Domain):
         selection = np.zeros((len(family.goals), len(family.planes)), np.uint8)
         for goal in range(len(family.goals)):
             selection[goal, list(family.goal_planes(goal))] = 1
-        self._selection = torch.from_numpy(selection)
-        self._on: dict[torch.device, torch.Tensor] = {}
+        self._selection = GoalTable(selection)
 
     @property
     def solved_by(self) -> str:
@@ -89,14 +89,13 @@ class MinigridDomain(Domain):
         return GridCritic(self.family, self.cfg.step_cost)
 
     def torso(self, in_channels: int) -> nn.Sequential:
+        from hdqn.common.model.networks import grid_torso
+
         return grid_torso(in_channels, self.height, self.width, self.hidden)
 
     def goal_masks(self, state: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
-        selection = self._on.get(state.device)
-        if selection is None:
-            selection = self._on[state.device] = self._selection.to(state.device)
         planes = state[:, -1]  # (B, planes, H, W) of the newest frame
-        return (planes * selection[goals][:, :, None, None]).amax(dim=1)
+        return (planes * self._selection(goals)[:, :, None, None]).amax(dim=1)
 
     def render(self, env: Any) -> np.ndarray:
         return env.render()

@@ -7,19 +7,20 @@ convolution stack (the paper's Figure 4b).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-from torch import nn
 
 from hdqn.common.config import Config, MontezumaConfig
-from hdqn.common.domains import Box, Domain, StaticGoalMasks
+from hdqn.common.domains import Box, Domain, GoalTable
 from hdqn.common.domains.montezuma.critic import InternalCritic
 from hdqn.common.domains.montezuma.env import FRAME_SIZE, N_ACTIONS, MontezumaEnv
 from hdqn.common.domains.montezuma.goals import goal_mask_array, goal_set
-from hdqn.common.model.networks import atari_torso
 from hdqn.common.transport.messages import Shapes
+
+if TYPE_CHECKING:
+    import torch
+    from torch import nn
 
 
 class MontezumaDomain(Domain):
@@ -36,7 +37,7 @@ class MontezumaDomain(Domain):
                              len(self.goals))
         self.reward_scale = cfg.reward_scale
         self.max_option_steps = cfg.max_option_steps
-        self._masks = StaticGoalMasks(goal_mask_array(self.goals))
+        self._masks = GoalTable(goal_mask_array(self.goals))
 
     def make_env(self, seed: int | None = None) -> MontezumaEnv:
         return MontezumaEnv(self.cfg, seed)
@@ -45,6 +46,8 @@ class MontezumaDomain(Domain):
         return InternalCritic(self.goals, self.cfg)
 
     def torso(self, in_channels: int) -> nn.Sequential:
+        from hdqn.common.model.networks import atari_torso
+
         return atari_torso(in_channels, self.hidden)
 
     def goal_masks(self, state: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
