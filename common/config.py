@@ -56,6 +56,11 @@ class ZenohConfig:
     max_message_mib: int = _f(64, lo=1, hi=1024, doc="larger messages are refused on receipt")
     connect_timeout_s: float = _f(10.0, lo=0.0, hi=3600.0, doc="a client waits this long for "
                                   "its router before giving up")
+    shared_memory: bool = _f(False, doc="Zenoh's shared memory between the processes of one "
+                             "host; Zenoh 1.10 keeps every pool a process received from mapped "
+                             "and locked until that process exits, so each restart of a peer "
+                             "costs each of the others 17 MiB (a replay server's restart: "
+                             "replay.shm_pool_mib) until it exits. Off: sockets")
 
 
 @dataclass
@@ -147,8 +152,8 @@ class ReplayConfig:
     max_actors: int = _f(256, lo=1)
     reply_workers: int = _f(2, lo=1, hi=64, doc="threads sampling and answering queries")
     shm_pool_mib: int = _f(256, lo=0, hi=65536, doc="Zenoh shared memory for sample replies "
-                           "(a learner on the same host reads them in place of a socket); "
-                           "0: plain bytes")
+                           "(a learner on the same host reads them in place of a socket) "
+                           "where zenoh.shared_memory is on; 0: plain bytes")
     shared_tables: str = _f("auto", choices=("auto", "shm", "run_dir", "off"),
                             doc="where D1's frames and D2's stacks live, so that a learner on "
                             "this host maps them and is answered indices instead of frames: "

@@ -7,10 +7,11 @@ RELIABLE + BLOCK publishers slows the senders instead of dropping their data. Sa
 are taken from a bounded channel by `replay.reply_workers` threads, so sampling, encoding and
 replying overlap; the rate limiter stays exact under each table's lock. A learner on this
 host is answered indices into the table files it maps (`shared.py`); full replies go in
-Zenoh's shared memory (`replay.shm_pool_mib`), and Zenoh sends them over the network to a
-learner elsewhere. The table files are removed on every exit path but kill -9. Snapshots go to
-<run_dir>/replay/snapshot.npz every `replay.snapshot_interval_s` and on SIGTERM/SIGINT, and
-are restored on start. The Zenoh session is closed on every exit path.
+Zenoh's shared memory where `zenoh.shared_memory` is on (`replay.shm_pool_mib`), and Zenoh
+sends them over the network to a learner elsewhere. The table files are removed on every exit
+path but kill -9. Snapshots go to <run_dir>/replay/snapshot.npz every
+`replay.snapshot_interval_s` and on SIGTERM/SIGINT, and are restored on start. The Zenoh
+session is closed on every exit path.
 """
 
 from __future__ import annotations
@@ -79,7 +80,8 @@ class ReplayServer:
         self._intake_closed = threading.Event()
         self._worker_done = threading.Event()
         self._declared: list[Any] = []
-        self.replies = SharedMemoryPayloads(config.replay.shm_pool_mib, self.log)
+        self.replies = SharedMemoryPayloads(
+            config.replay.shm_pool_mib if config.zenoh.shared_memory else 0, self.log)
 
     # -- ingestion ------------------------------------------------------------------------
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
+import json
 import signal
 import subprocess
 import sys
@@ -20,7 +22,7 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hdqn.common.config import Config, ConfigError
+from hdqn.common.config import Config, ConfigError, set_value
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.messages import (
@@ -39,6 +41,7 @@ from hdqn.common.transport.session import (
     add_zenoh_arguments,
     declare_data_publisher,
     declare_liveliness,
+    listening_locators,
     open_session,
     session_config,
     wait_for_subscribers,
@@ -651,6 +654,32 @@ def test_command_line_beats_the_zenoh_file_which_beats_the_config(tmp_path):
     plain = session_config(zenoh_settings(parse(["--run", "other"]), config))
     assert plain.get_json("connect/endpoints") == '["tcp/127.0.0.1:7447"]'
     assert config.run.name == "other"
+
+
+def shared_memory_with_clients(config: Config) -> list[bool]:
+    """Whether Zenoh shares memory with each client of a router, as the router's own admin space
+    reports it, for a router and a client opened as hdqn's processes open them."""
+    router_settings = zenoh_settings(parse(["--listen", "tcp/127.0.0.1:0"]), config)
+    with open_session(dataclasses.replace(router_settings, admin_space=True),
+                      mode="router") as router:
+        [endpoint] = listening_locators(router)
+        with open_session(zenoh_settings(parse(["--connect", endpoint]), config)):
+            def clients() -> list[bool]:
+                for reply in router.get(f"@/{router.zid()}/router", timeout=5.0):
+                    if reply.ok is not None:
+                        return [client["shm"] for client in
+                                json.loads(reply.ok.payload.to_bytes())["sessions"]]
+                return []
+            return wait_until(clients, 10.0, "the client in the router's admin space")
+
+
+def test_processes_share_no_zenoh_memory_unless_asked():
+    # Zenoh keeps every pool a process received from mapped until it exits: with shared
+    # memory, each restart of a peer would grow every other process on the host for good.
+    assert shared_memory_with_clients(Config()) == [False]
+    asked = Config()
+    set_value(asked, "zenoh.shared_memory", True)
+    assert shared_memory_with_clients(asked) == [True]
 
 
 def test_bad_zenoh_options_say_what_is_wrong(tmp_path):

@@ -8,11 +8,17 @@ and, for the router, access control: `access.py`). Multicast scouting is off unl
 a peer listens on loopback unless told otherwise, and a client waits a bounded time for its
 router, so that start order does not matter within that time.
 
+Zenoh's shared memory is off unless `zenoh.shared_memory` asks for it (it decides, whatever a
+`--zenoh-config` file says): a process maps and locks every pool it receives from, its
+sender's 16 MiB transport pool or a replay server's reply pool, until it exits itself (Zenoh
+1.10 never unmaps one), so with it each restart of a peer would grow every other process on
+the host by that pool for good.
+
 Client mode (everything through the router) is the default. Peer mode links processes directly
 once the router has introduced them; here it lost the first data messages of a publisher while
 that link came up, so it is an option, not the default. Either way, what a process has put but
-not yet delivered when it closes its session is lost (up to the 16 MiB shared-memory pool on one
-host): a sender that must not lose its last messages keeps its session open until they arrive.
+not yet delivered when it closes its session is lost: a sender that must not lose its last
+messages keeps its session open until they arrive.
 """
 
 from __future__ import annotations
@@ -83,6 +89,7 @@ class ZenohSettings:
     config_file: str = ""
     multicast_scouting: bool = False
     connect_timeout_s: float = 10.0
+    shared_memory: bool = False
     # Set on the command line: win over the file too.
     explicit_connect: bool = False
     explicit_listen: bool = False
@@ -121,7 +128,7 @@ def zenoh_settings(args: argparse.Namespace, config: Config) -> ZenohSettings:
     return ZenohSettings(
         run=config.run.name, mode=getattr(args, "mode", None) or z.mode, connect=connect,
         listen=listen, config_file=config_file, multicast_scouting=z.multicast_scouting,
-        connect_timeout_s=z.connect_timeout_s,
+        connect_timeout_s=z.connect_timeout_s, shared_memory=z.shared_memory,
         explicit_connect=bool(getattr(args, "connect", None)),
         explicit_listen=bool(getattr(args, "listen", None)),
         explicit_mode=bool(getattr(args, "mode", None)))
@@ -171,6 +178,7 @@ def session_config(settings: ZenohSettings, mode: str | None = None) -> zenoh.Co
     if json.loads(zconfig.get_json("scouting/multicast/enabled")) is None:
         _insert(zconfig, "scouting/multicast/enabled", settings.multicast_scouting,
                 "multicast scouting")
+    _insert(zconfig, "transport/shared_memory/enabled", settings.shared_memory, "shared memory")
     return zconfig
 
 
@@ -349,8 +357,9 @@ def collect_status(session: zenoh.Session, keys: Keys, role: str = "*",
 class SharedMemoryPayloads:
     """Large payloads placed in Zenoh's shared memory, so that a process on the same host reads
     them without their bytes crossing a socket; Zenoh itself sends them over the network to a
-    process elsewhere, so nothing needs configuring. Without shared memory (no /dev/shm room,
-    a build without it) payloads stay plain bytes."""
+    process elsewhere, so nothing needs configuring. Without shared memory (`pool_mib` 0, as
+    where the sessions have it off, no /dev/shm room, a build without it) payloads stay plain
+    bytes."""
 
     MIN_BYTES = 64 * 2**10
 
