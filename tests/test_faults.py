@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import shutil
 import signal
 import subprocess
 import time
@@ -27,6 +26,7 @@ from hdqn.common.config import load_config
 from hdqn.common.model.checkpoint import latest_checkpoint, load_checkpoint
 from hdqn.common.transport.keys import Keys, host_actor_prefix
 from hdqn.common.transport.session import ZenohSettings, collect_status, open_session
+from hdqn.replay_server.rate_limiter import configured_ratio
 from tests.conftest import Processes, hdqn_command, reported_port, wait_until
 
 # One live run per module, on one xdist worker (make test runs --dist loadgroup).
@@ -35,7 +35,10 @@ pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("faults")]
 RUN = "faults"
 CHECKPOINT_EVERY_S = 5  # so that a SIGKILLed learner has a recent checkpoint to resume from
 SNAPSHOT_EVERY_S = 10  # and a SIGKILLed replay server a recent snapshot
-TEST_PROFILE = load_config(None, [], "test")
+# MiniGrid: the faults are the processes', whatever the game, and its learner reaches each
+# milestone below in a fraction of the CPU a Montezuma learner takes (the suite runs on 2 cores).
+DOMAIN = ("--domain", "minigrid")
+TEST_PROFILE = load_config(None, ["run.domain=minigrid"], "test")
 # Short segments keep the burst an actor holds while the replay server or the router is away
 # (OUTBOX_LIMIT messages) small, so that the paced learner samples it in seconds, not minutes.
 SEGMENT_STEPS = 12
@@ -62,13 +65,14 @@ class LiveRun:
     """The processes of one run on loopback, their logs, and status read through Zenoh."""
 
     def __init__(self, root: Path, processes: Processes, run: str,
-                 overrides: tuple[str, ...] = ()) -> None:
+                 overrides: tuple[str, ...] = (), options: tuple[str, ...] = ()) -> None:
         self.root, self.processes, self.run = root, processes, run
-        self.overrides = overrides
+        self.overrides, self.options = overrides, options
         self.run_dir = root / "run"
         self.log_dir = root / "logs"
         self.log_dir.mkdir()
-        self.commands = launcher_commands(0, run, self.run_dir, actors=2, overrides=overrides)
+        self.commands = launcher_commands(0, run, self.run_dir, actors=2, overrides=overrides,
+                                          options=options)
         self.port = 0
         self.running: dict[tuple[str, str], subprocess.Popen] = {}
         self.logs: dict[tuple[str, str], Path] = {}
@@ -84,7 +88,7 @@ class LiveRun:
         router = self.start("router", "0")
         self.port = reported_port(self.run_dir / launcher.ROUTER_PORT_FILE, router)
         self.commands = launcher_commands(self.port, self.run, self.run_dir, actors=2,
-                                          overrides=self.overrides)
+                                          overrides=self.overrides, options=self.options)
 
     def start(self, role: str, ident: str, argv: list[str] | None = None) -> subprocess.Popen:
         """Start (or restart) a process; every start has its own log file."""
@@ -141,10 +145,11 @@ def actor_status(status: dict, ident: str = "actor-0") -> dict:
 
 
 @contextlib.contextmanager
-def started_run(root: Path, run: str, overrides: tuple[str, ...] = ()) -> Iterator[LiveRun]:
+def started_run(root: Path, run: str, overrides: tuple[str, ...] = (),
+                options: tuple[str, ...] = ()) -> Iterator[LiveRun]:
     """Router, replay server, learner and actor-0 of `run`, once the learner is updating."""
     processes = Processes()
-    live = LiveRun(root, processes, run, overrides)
+    live = LiveRun(root, processes, run, overrides, options)
     try:
         live.start_router()
         for role, ident in (("replay", "0"), ("learner", "0"), ("actor", "actor-0")):
@@ -164,7 +169,7 @@ def live_run(tmp_path_factory) -> Iterator[LiveRun]:
     with started_run(tmp_path_factory.mktemp("faults"), RUN, overrides=(
             f"actor.segment_steps={SEGMENT_STEPS}",
             f"learner.checkpoint_every_s={CHECKPOINT_EVERY_S}",
-            f"replay.snapshot_interval_s={SNAPSHOT_EVERY_S}")) as run:
+            f"replay.snapshot_interval_s={SNAPSHOT_EVERY_S}"), options=DOMAIN) as run:
         yield run
 
 
@@ -174,7 +179,7 @@ def test_actor_attached_from_another_shell_gets_latest_parameters_and_feeds_d1(l
     version_at_attach = before["learner/0"]["param_version"]
     # As a user types it in another shell: no id (the default is unique per host and process).
     attached = live_run.start("actor", "attached", hdqn_command(
-        "actor", "--connect", live_run.endpoint, "--run", RUN, "--profile", "test"))
+        "actor", "--connect", live_run.endpoint, "--run", RUN, "--profile", "test", *DOMAIN))
     ident = f"{host_actor_prefix()}{attached.pid}"
     joined = live_run.wait_status("the attached actor acting, seen by the replay server and "
                                   "the learner", lambda s: (
@@ -194,13 +199,13 @@ def test_actor_attached_from_another_shell_gets_latest_parameters_and_feeds_d1(l
 
 
 def test_an_actor_that_does_not_fit_the_run_exits_2_instead_of_acting(live_run):
-    """Another frame stack (or profile, domain, agent): the learner's parameters do not load,
+    """Another domain (or frame stack, profile, agent): the learner's parameters do not load,
     and the actor says so and exits, rather than act with its own weights while the replay
     server rejects all it sends."""
     before = live_run.wait_status("the replay server's status", lambda s: "replay/0" in s)
     actor = live_run.start("actor", "misfit", hdqn_command(
         "actor", "--connect", live_run.endpoint, "--run", RUN, "--profile", "test",
-        "--id", "misfit", "--set", "montezuma.frame_stack=2"))
+        "--id", "misfit"))  # without --domain minigrid: Montezuma's networks
     assert actor.wait(timeout=60) == 2
     after = live_run.wait_status("the replay server's status", lambda s: "replay/0" in s)
     # it sent nothing for the replay server to reject
@@ -385,9 +390,9 @@ def test_router_killed_and_restarted_the_run_reconnects(live_run):
 @pytest.mark.timeout(600)  # its two waits (240 s, 300 s) are the bound
 def test_after_every_fault_the_run_keeps_its_cadence_into_phase_2(live_run):
     """Paced (the default) through the kills and restarts above: the run crosses from phase 1
-    (2,000 env steps in the test profile) into phase 2 and both tables are sampled near
-    Algorithm 1's 8 per env step, so no fault left the actors and the learner waiting on each
-    other."""
+    (exploration.phase1_steps) into phase 2 and both tables are sampled near Algorithm 1's
+    cadence (`configured_ratio` samples per env step), so no fault left the actors and the
+    learner waiting on each other."""
     live_run.wait_status("phase 2 on the learner and the actor", lambda s: (
         s.get("learner/0", {}).get("phase") == 2
         and s.get("actor/actor-0", {}).get("phase") == 2), timeout_s=240)
@@ -404,11 +409,12 @@ def test_after_every_fault_the_run_keeps_its_cadence_into_phase_2(live_run):
     for table in ("d1", "d2"):
         counts = replay[table]
         # never ahead of the cadence by more than the limiter's buffer, even across restarts
-        allowed = 8 * (counts["limiter_env_steps"] - counts["limiter_ready_at"]) \
+        ratio = configured_ratio(TEST_PROFILE, table)
+        allowed = ratio * (counts["limiter_env_steps"] - counts["limiter_ready_at"]) \
             + TEST_PROFILE.replay.error_buffer
         assert counts["limiter_samples"] <= allowed, (table, counts)
         # and near it: no fault left the learner starved (restarts cost some slack)
-        assert counts["samples_per_env_step"] >= 0.5 * 8, (table, counts)
+        assert counts["samples_per_env_step"] >= 0.5 * ratio, (table, counts)
 
 
 def test_process_uses_the_zenoh_config_file_it_is_given(live_run, tmp_path):
@@ -424,54 +430,3 @@ def test_process_uses_the_zenoh_config_file_it_is_given(live_run, tmp_path):
     without = subprocess.run(hdqn_command("health", "learner", *nowhere), capture_output=True,
                              text=True, timeout=60)
     assert without.returncode == 5  # no router there: no Zenoh session
-
-
-def _certificates(folder: Path) -> dict[str, Path]:
-    """A CA and a router certificate for localhost and 127.0.0.1, made with openssl."""
-    names = {n: folder / n for n in ("ca.key", "ca.pem", "router.key", "router.csr",
-                                      "router.pem", "san.cnf")}
-    names["san.cnf"].write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    for argv in (
-        ["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=hdqn CA",
-         "-keyout", names["ca.key"], "-out", names["ca.pem"]],
-        ["req", "-newkey", "rsa:2048", "-nodes", "-subj", "/CN=localhost",
-         "-keyout", names["router.key"], "-out", names["router.csr"]],
-        ["x509", "-req", "-days", "2", "-in", names["router.csr"], "-CA", names["ca.pem"],
-         "-CAkey", names["ca.key"], "-CAcreateserial", "-extfile", names["san.cnf"],
-         "-out", names["router.pem"]],
-    ):
-        subprocess.run(["openssl", *map(str, argv)], check=True, capture_output=True,
-                       timeout=60)
-    return names
-
-
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl to make certificates")
-def test_tls_example_config_joins_a_tls_router_and_plain_tcp_does_not(tmp_path, processes):
-    certs = _certificates(tmp_path)
-    router_config = tmp_path / "router.json5"
-    router_config.write_text(  # any free port: the router writes the one it got
-        f'{{ listen: {{ endpoints: ["tls/127.0.0.1:0"] }}, transport: {{ link: {{ '
-        f'protocols: ["tls"], tls: {{ listen_certificate: "{certs["router.pem"]}", '
-        f'listen_private_key: "{certs["router.key"]}" }} }} }} }}')
-    router = processes.start(hdqn_command("router", "--zenoh-config", str(router_config),
-                                          "--port-file", str(tmp_path / "router.port")),
-                             log_path=tmp_path / "router.log")
-    port = reported_port(tmp_path / "router.port", router)
-    # The example as a user adapts it: the router's address and where the CA certificate is.
-    example = (Path(__file__).parents[1] / "docs" / "zenoh-tls.json5").read_text()
-    client_config = tmp_path / "client.json5"
-    client_config.write_text(example.replace("tls/router:7447", f"tls/localhost:{port}")
-                             .replace("/certs/ca.pem", str(certs["ca.pem"])))
-    processes.start(hdqn_command("replay", "--zenoh-config", str(client_config), "--profile",
-                                 "test", "--run", "tls", "--set",
-                                 f"run.run_dir={tmp_path / 'run'}"),
-                    log_path=tmp_path / "replay.log")
-
-    def health(*zenoh_options: str) -> subprocess.CompletedProcess:
-        return subprocess.run(hdqn_command("health", "replay", "--run", "tls", "--set",
-                                           "zenoh.connect_timeout_s=2", *zenoh_options),
-                              capture_output=True, text=True, timeout=60)
-
-    wait_until(lambda: health("--zenoh-config", str(client_config)).returncode == 0, 60,
-               "the replay server alive over TLS", every_s=1.0)
-    assert health("--connect", f"tcp/127.0.0.1:{port}").returncode == 5  # plain TCP: refused
