@@ -41,6 +41,8 @@ import numpy as np
 import pytest
 import zenoh
 
+from hdqn.common.config import load_config
+from hdqn.common.domains import make_domain
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.messages import (
@@ -58,8 +60,8 @@ from hdqn.common.transport.session import (
     declare_data_publisher,
     wait_for_subscribers,
 )
-from tests.conftest import LIMITS, wait_until
-from tests.test_faults import LiveRun, learner_updates, started_run
+from tests.conftest import wait_until
+from tests.test_faults import DOMAIN, LiveRun, learner_updates, started_run
 
 # One live run per module, on one xdist worker (make test runs --dist loadgroup).
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("fuzz-live")]
@@ -68,7 +70,11 @@ RUN = "fuzzed"
 KEYS = Keys(RUN)
 ACTOR = "actor-0"
 SEED = 13
-# Mutations sent per kind (params are 13.5 MB each), every one of them, however long it takes;
+# MiniGrid, as the faults' run: what is checked is the wire, whatever the game, and its
+# broadcasts are small enough to mutate by the hundred.
+CONFIG = load_config(None, [f"run.domain={DOMAIN[1]}"], "test")
+LIMITS = codec.WireLimits.of_run(make_domain(CONFIG).shapes, CONFIG.zenoh.max_message_mib)
+# Mutations sent per kind, every one of them, however long it takes;
 # their rejections are then awaited for ACCOUNTED_S.
 COUNTS = {"d1": 100, "d2": 100, "stats": 100, "sample": 80, "params": 10}
 ACCOUNTED_S = 90.0
@@ -81,10 +87,10 @@ KIND_CLASS = {"d1": D1Segment, "d2": D2Transitions, "stats": Stats, "params": Pa
 
 @pytest.fixture(scope="module")
 def fuzz_run(tmp_path_factory) -> Iterator[LiveRun]:
-    # Unpaced: the point here is a stream of every kind of message to mutate, soon (at the
-    # test profile's cadence a CPU learner lets through a D2 message a minute or so).
+    # replay.pacing=throughput (the one live run in that mode): actors never wait for the
+    # learner, so every kind of message to mutate streams by from the start.
     with started_run(tmp_path_factory.mktemp("fuzz"), RUN,
-                     overrides=("replay.pacing=throughput",)) as run:
+                     overrides=("replay.pacing=throughput",), options=DOMAIN) as run:
         yield run
 
 

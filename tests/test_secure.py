@@ -359,8 +359,9 @@ def test_each_role_announces_only_itself_and_the_status_role_only_reads(sessions
 def test_secure_local_run_trains_and_outsiders_cannot_join(tmp_path, processes):
     run_dir = tmp_path / "run"
     launcher = processes.start(hdqn_command(
-        "train", "--profile", "test", "--run", RUN, "--run-dir", str(run_dir), "--port", "0",
-        "--duration", "300", "--secure"), log_path=tmp_path / "train.log")
+        "train", "--profile", "test", "--domain", "minigrid", "--run", RUN, "--run-dir",
+        str(run_dir), "--port", "0", "--duration", "300", "--secure"),
+        log_path=tmp_path / "train.log")  # MiniGrid: what is checked is the access, not the game
     endpoint = f"tcp/127.0.0.1:{reported_port(run_dir / 'router.port', launcher)}"
     directory = run_dir / "secure"  # the default, made by the launcher before the router
     assert run_of(directory) == RUN
