@@ -596,7 +596,7 @@ class Soak:
             after = [v for t, v in points if t >= start]
             lived = points[-1][0] - start
             if lived < RSS_MIN_JUDGED_S or len(after) < 10:
-                self.rss_rows.append((incarnation.label, points[-1][1], None, "too short"))
+                self.rss_rows.append((incarnation.label, points[-1][1], None, "too short", {}))
                 continue
             tenth = max(3, len(after) // 10)
             first, last = float(np.median(after[:tenth])), float(np.median(after[-tenth:]))
@@ -604,7 +604,12 @@ class Soak:
             verdict = "ok" if growth <= RSS_GROWTH else "GREW"
             if growth > RSS_GROWTH:
                 self.failures.append(f"{incarnation.label}: RSS grew {growth:.0%} after warm-up")
-            self.rss_rows.append((incarnation.label, last, growth, verdict))
+            # Which memory grew: private (RssAnon), mapped files, or shared memory.
+            parts = [memory for t, memory, _ in incarnation.rss if t >= start]
+            change = {name: float(np.median([m.get(name, 0.0) for m in parts[-tenth:]])
+                                  - np.median([m.get(name, 0.0) for m in parts[:tenth]]))
+                      for name in MEMORY_FIELDS[1:]}
+            self.rss_rows.append((incarnation.label, last, growth, verdict, change))
 
     def write_rss(self) -> None:
         with open(self.root / "rss.csv", "w", newline="") as handle:
@@ -658,9 +663,12 @@ class Soak:
             rows.append("D1 accounting (steps): " + ", ".join(
                 f"{k} {v}" for k, v in accounting.items()) + "; per actor (sent, stored): "
                 + ", ".join(f"{k} {v}" for k, v in self.per_actor.items()))
-        rows.append("RSS after warm-up (MiB, growth): " + ", ".join(
-            f"{label} {mib:.0f} ({'-' if growth is None else f'{growth:+.1%}'} {verdict})"
-            for label, mib, growth, verdict in self.rss_rows))
+        rows.append("RSS after warm-up (MiB, growth; change of RssAnon/RssFile/RssShmem, MiB): "
+                    + ", ".join(
+                        f"{label} {mib:.0f} ({'-' if growth is None else f'{growth:+.1%}'} "
+                        f"{verdict}" + ("; " + "/".join(f"{v:+.0f}" for v in change.values())
+                                        if change else "") + ")"
+                        for label, mib, growth, verdict, change in self.rss_rows))
         survived = sum(1 for f in self.faults if f.recovered and not f.problems)
         rows.append(f"faults survived: {survived}/{len(self.faults)}; invariants: "
                     + ("all held" if not self.failures else "FAILED: " + "; ".join(
