@@ -16,20 +16,24 @@ files instead of the frames: the fetcher maps those files read-only (again when 
 server names new ones), gathers the frames itself, and checks after the gather that no slot was
 overwritten meanwhile; a batch that raced the ring's writer is counted (`raced`) and asked for
 again, never queued. A file it cannot or must not map makes it ask for whole frames from then
-on (`fell_back`), as a learner on another host does. The gathering happens in these threads,
-so the next batches are ready while the learner updates on the current one; a CUDA learner
-gathers into pinned memory and these threads move the frames to the device too
-(`DeviceMover`), so the device does not wait for the host.
+on (`fell_back`), as a learner on another host does. One query asks for several batches
+(`learner.query_transitions`), gathered one at a time as the queue has room, into reused
+buffers (`FrameBuffers`). The gathering happens in these threads, so the next batches are
+ready while the learner updates on the current one; a CUDA learner gathers into pinned memory
+and these threads move the frames to the device too (`DeviceMover`), so the device does not
+wait for the host.
 """
 
 from __future__ import annotations
 
 import collections
+import ctypes
 import dataclasses
 import itertools
 import queue
 import threading
-from collections.abc import Callable
+import weakref
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +41,7 @@ import numpy as np
 import torch
 import zenoh
 
+from hdqn.common.config import LearnerConfig
 from hdqn.common.runtime import worth_logging
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
@@ -56,13 +61,14 @@ from hdqn.common.transport.shared_tables import (
     gather,
     host_identity,
     map_table_file,
+    most_frame_rows,
 )
 
 NOT_READY_BACKOFF_S = 0.2  # before a table first answers a batch: it is filling up
 PACED_BACKOFF_S = 0.02  # after: it waits for experience the paced actors are making now
 QUERY_TIMEOUT_S = 10.0
 MAPPED_FILES = 2  # per table: the current server's, and a restarted one's before it
-SHARED_QUERY_TRANSITIONS = 256  # a same-host query asks for this many, in up to 8 batches
+IDLE_BUFFERS = 16  # per shape: more than the batches a learner's fetchers hold at once
 
 
 class DeviceMover:
@@ -83,17 +89,53 @@ class DeviceMover:
         return dataclasses.replace(batch, frames=frames)
 
 
+class FrameBuffers:
+    """Arrays that gathered frames go into, reused: a fresh one per batch (megabytes, zeroed
+    by the kernel, or pinned by CUDA) costs more than the gather into it.
+
+    A lease is a ctypes view of a pooled buffer: every array and tensor made from it keeps it
+    alive, and once the last is gone (the learner is done with the batch) `weakref.finalize`
+    puts the buffer back, so a batch still in use is never written over. At most IDLE_BUFFERS
+    idle buffers of a shape are kept; a lease finding none allocates one.
+    """
+
+    def __init__(self, allocate: Callable[[tuple[int, ...]], np.ndarray] | None) -> None:
+        self.allocate = allocate or (lambda shape: np.empty(shape, np.uint8))
+        self.allocated = 0  # buffers made, not reused
+        self._idle: collections.defaultdict[tuple[int, ...], list[np.ndarray]] = \
+            collections.defaultdict(list)
+        # Reentrant: the garbage collector may end a lease (and give its buffer back) inside.
+        self._lock = threading.RLock()
+
+    def lease(self, shape: tuple[int, ...]) -> np.ndarray:
+        with self._lock:
+            idle = self._idle[shape]
+            buffer = idle.pop() if idle else None
+        if buffer is None:
+            buffer = self.allocate(shape)
+            self.allocated += 1
+        view = (ctypes.c_uint8 * buffer.size).from_buffer(buffer)
+        weakref.finalize(view, self._give_back, shape, buffer).atexit = False
+        return np.frombuffer(view, np.uint8).reshape(shape)
+
+    def _give_back(self, shape: tuple[int, ...], buffer: np.ndarray) -> None:
+        with self._lock:
+            if len(self._idle[shape]) < IDLE_BUFFERS:
+                self._idle[shape].append(buffer)
+
+
 class SharedTables:
     """The replay server's table files as this learner maps them, read-only, by file name.
 
-    `allocate(shape)` gives the array a batch's frames are gathered into (pinned memory for a
-    CUDA learner); the newest MAPPED_FILES files per table stay mapped.
+    `allocate(shape)` makes the arrays batches' frames are gathered into (pinned memory for a
+    CUDA learner), reused through `FrameBuffers`; the newest MAPPED_FILES files per table stay
+    mapped.
     """
 
     def __init__(self, directory: Path, run: str, shapes: Shapes,
                  allocate: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> None:
         self.directory, self.run, self.shapes = directory, run, shapes
-        self.allocate = allocate
+        self.buffers = FrameBuffers(allocate)
         self.host = host_identity()
         self.remaps = 0  # files mapped (a restarted server names new ones)
         self._mapped: dict[str, collections.OrderedDict[str, dict[str, np.ndarray]]] = {
@@ -113,31 +155,35 @@ class SharedTables:
                     mapped.popitem(last=False)  # unmapped once no gather uses it
             return arrays
 
-    def gather(self, reply: SharedSampleReply) -> list[Batch | None]:
-        """The reply's batches, their frames gathered from the mapped table; None for a batch
-        a slot of which was overwritten while it was gathered. Unmappable when the file cannot
-        be used or the reply names slots beyond it."""
+    def batches(self, reply: SharedSampleReply) -> Iterator[Batch | None]:
+        """The reply's batches, each gathered from the mapped table into a leased buffer when
+        it is asked for (so a fetcher waiting for room in its queue holds indices, not
+        frames), then checked: None for a batch a slot of which was overwritten meanwhile.
+        Unmappable, at once, when the file cannot be used or the reply names slots beyond it."""
         arrays = self._arrays(reply)
-        slots, counts = reply.refs.slots, reply.frame_counts
-        if int(slots.max()) >= len(arrays["generation"]):
+        if int(reply.refs.slots.max()) >= len(arrays["generation"]):
             raise Unmappable(f"{reply.file}: the answer names slots beyond the table")
-        ends = np.cumsum(counts)
-        starts = ends - counts
-        if reply.table == "d1":  # one gather for every batch: each takes its own slice
-            frames = gather("d1", arrays, slots, self._output(reply.table, len(slots)))
-            parts = [frames[start:end] for start, end in zip(starts, ends, strict=True)]
-        else:
-            parts = [gather("d2", arrays, slots[start:end],
-                            self._output(reply.table, int(end - start)))
-                     for start, end in zip(starts, ends, strict=True)]
-        stale = arrays["generation"][slots] != reply.refs.generations  # after the gather
-        raced = np.add.reduceat(stale, starts) > 0
-        return [None if raced[i] else reply.batch(i, frames) for i, frames in enumerate(parts)]
+        return self._gathered(reply, arrays)
 
-    def _output(self, table: str, n_slots: int) -> np.ndarray | None:
-        if self.allocate is None:
-            return None
-        return self.allocate((frame_rows(table, self.shapes, n_slots), *self.shapes.frame))
+    def _gathered(self, reply: SharedSampleReply,
+                  arrays: dict[str, np.ndarray]) -> Iterator[Batch | None]:
+        refs, ends = reply.refs, np.cumsum(reply.frame_counts).tolist()
+        # Every buffer of a table and batch size has one shape, so each is reused.
+        shape = (most_frame_rows(reply.table, self.shapes, reply.batch_size), *self.shapes.frame)
+        for part, (start, end) in enumerate(zip([0, *ends[:-1]], ends, strict=True)):
+            slots = refs.slots[start:end]
+            frames = gather(reply.table, arrays, slots,
+                            self.buffers.lease(shape)[:frame_rows(reply.table, self.shapes,
+                                                                  end - start)])
+            raced = not np.array_equal(arrays["generation"][slots],  # after the gather
+                                       refs.generations[start:end])
+            yield None if raced else reply.batch(part, frames)
+
+
+def batches_per_query(batch_size: int, transitions: int, most: int) -> int:
+    """How many batches a same-host query asks for (`learner.query_transitions`): one query
+    (its round trip, its decoding, the server's draw) serves many small batches."""
+    return min(most, max(1, transitions // batch_size))
 
 
 class Fetcher:
@@ -149,13 +195,14 @@ class Fetcher:
                  on_progress: Callable[[str, ReplayProgress], None],
                  wanted: Callable[[], bool] = lambda: True,
                  shared: SharedTables | None = None,
-                 move: Callable[[Batch], Batch] | None = None) -> None:
+                 move: Callable[[Batch], Batch] | None = None,
+                 query_transitions: int = LearnerConfig.query_transitions) -> None:
         self.session, self.keys, self.sender, self.table = session, keys, sender, table
         self.batch_size, self.limits, self.stop, self.log = batch_size, limits, stop, log
         self.on_progress, self.wanted = on_progress, wanted
         self.shared, self.move = shared, move  # move: frames gathered to the device ahead
         self.host = shared.host if shared is not None else ""  # "" asks for whole frames
-        self.count = self.batches_per_query(batch_size)
+        self.count = batches_per_query(batch_size, query_transitions, limits.max_batches)
         self.batches: queue.Queue[Batch] = queue.Queue(maxsize=in_flight)
         self.not_ready = ""
         self.failures = 0
@@ -169,11 +216,6 @@ class Fetcher:
                                          daemon=True) for i in range(in_flight)]
         for thread in self.threads:
             thread.start()
-
-    @staticmethod
-    def batches_per_query(batch_size: int) -> int:
-        """How many batches a same-host query asks for: small ones share a query's cost."""
-        return min(8, max(1, SHARED_QUERY_TRANSITIONS // batch_size))
 
     def _fetch(self) -> None:
         while not self.stop.is_set():
@@ -203,10 +245,8 @@ class Fetcher:
             self.not_ready = ""
             if isinstance(got, SampleReply):
                 self._queue(got.batch)
-                continue
-            for batch in self._gathered(got):
-                if batch is not None:
-                    self._queue(batch)
+            else:
+                self._queue_gathered(got)
 
     def _queue(self, batch: Batch) -> None:
         self.received += 1
@@ -217,27 +257,30 @@ class Fetcher:
             except queue.Full:
                 continue
 
-    def _gathered(self, reply: SharedSampleReply) -> list[Batch | None]:
-        """The reply's batches gathered from the shared table (moved, if so asked), None for
-        one that raced the writer; none at all when the table is unusable: then every later
-        request asks for whole frames."""
+    def _queue_gathered(self, reply: SharedSampleReply) -> None:
+        """Queue the reply's batches, each gathered from the shared table (and moved, if so
+        asked) once the one before is queued; one that raced the writer is counted and
+        dropped, and the next query asks again. A table this fetcher cannot use makes every
+        later request ask for whole frames."""
         try:
-            batches = self.shared.gather(reply) if self.shared is not None else []
+            batches = self.shared.batches(reply) if self.shared is not None else iter(())
         except Unmappable as error:
             if not self.fell_back:
                 self.log.warning("%s: cannot use the replay server's shared table (%s); asking "
                                  "for whole frames from now on", self.table, error)
             self.fell_back, self.host = str(error), ""
-            return []
-        raced = sum(batch is None for batch in batches)
-        if raced:
-            self.raced += raced
-            if worth_logging(self.raced):
-                self.log.info("%s: %d batches raced the replay ring's writer, asked again",
-                              self.table, self.raced)
-        self.gathered += len(batches) - raced
-        return [batch if batch is None or self.move is None else self.move(batch)
-                for batch in batches]
+            return
+        for batch in batches:
+            if self.stop.is_set():
+                return
+            if batch is None:
+                self.raced += 1
+                if worth_logging(self.raced):
+                    self.log.info("%s: %d batches raced the replay ring's writer, asked again",
+                                  self.table, self.raced)
+                continue
+            self.gathered += 1
+            self._queue(batch if self.move is None else self.move(batch))
 
     def _answer(self, replies: Any) -> SampleReply | SharedSampleReply | NotReady | None:
         """A batch of this table from the answers if one decodes, else the first `not_ready`

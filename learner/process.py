@@ -103,7 +103,7 @@ class LearnerProcess:
         self.fetchers = {learner.table: Fetcher(
             session, keys, self.sender, learner.table, lc.batch_size, lc.prefetch, self.limits,
             stop, self.log, self._on_progress, wanted=lambda name=name: self.core.wants(name),
-            shared=shared, move=move)
+            shared=shared, move=move, query_transitions=lc.query_transitions)
             for name, learner in self.core.update_steps.items()}
         self.pace = PaceWatch()
         self._pace_thread = threading.Thread(target=self._watch_pace, name="pace-watch",

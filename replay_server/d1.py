@@ -217,30 +217,37 @@ class D1Table:
         """A minibatch: each frame its stacks need once, and per transition the frames of s and
         s' (oldest first), the step's data, `indices` for `update_priorities` and importance
         `weights`."""
-        refs, items = self.sample_refs(batch_size, rng)
+        refs, items, _ = self.sample_refs(batch_size, rng)
         return D1Batch(frames=gather("d1", {"frames": self._frames}, refs.slots), **items)
 
-    def sample_refs(self, batch_size: int,
-                    rng: np.random.Generator) -> tuple[FrameRefs, dict[str, np.ndarray]]:
-        """What `sample` draws, its frames left where they are: the slots of the distinct
-        frames with their generations, and every other column of the D1Batch."""
+    def sample_refs(self, batch_size: int, rng: np.random.Generator, count: int = 1,
+                    ) -> tuple[FrameRefs, dict[str, np.ndarray], np.ndarray]:
+        """What `count` calls of `sample` draw, one after another, their frames left where they
+        are: the slots of each batch's distinct frames with their generations, every other
+        column of the batches joined, and how many of the slots are each batch's.
+
+        The draws are those of `count` separate calls; the stacks, frames and columns of all
+        batches are found at once, which is most of the cost of a small batch.
+        """
         if self._valid == 0:
             raise ValueError("d1 holds no sampleable transition yet")
-        slots, weights = self._sampler.draw(batch_size, rng, self._filled, self._valid,
-                                            self._is_valid)
+        drawn = [self._sampler.draw(batch_size, rng, self._filled, self._valid, self._is_valid)
+                 for _ in range(count)]
+        slots, weights = drawn[0] if count == 1 else (
+            np.concatenate(column) for column in zip(*drawn, strict=True))
         columns = [slots]
         for _ in range(self.stack):
             columns.append(self._prev[columns[-1]])
         chain = np.stack(columns[::-1], axis=1)
-        unique, rows = np.unique(chain, return_inverse=True)
-        rows = rows.reshape(chain.shape).astype(np.int32)
+        unique, rows, counts = _distinct_per_batch(chain, count, self.capacity)
         flags = self._flags[slots]
-        refs = FrameRefs(slots=unique.astype(np.int64), generations=self._generation[unique])
+        refs = FrameRefs(slots=unique, generations=self._generation[unique])
         return refs, {
             "state": rows[:, :-1], "next_state": rows[:, 1:],
             **{name: column[slots] for name, column in self._values.items()},
             **{name: (flags & bit) != 0 for name, bit in _BITS.items()},
-            "indices": ring_counters(slots, self._written, self.capacity), "weights": weights}
+            "indices": ring_counters(slots, self._written, self.capacity), "weights": weights,
+        }, counts
 
     def place(self, arrays: dict[str, np.ndarray]) -> None:
         """Keep the frames and generations in these arrays from now on (a shared table file's,
@@ -354,3 +361,23 @@ class D1Table:
         ended_episodes = state_array(state, "ended_episode", np.int64, (ended,))
         for actor, episode in zip(ended_actors, ended_episodes, strict=True):
             self._ended[(str(actor), int(episode))] = None
+
+
+def _distinct_per_batch(chain: np.ndarray, count: int, capacity: int,
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each batch's distinct slots (sorted, batch after batch), the rows of `chain` (transitions
+    by stack slots, `count` batches one after another) as indices into its batch's own slots,
+    and how many distinct slots each batch has: one sort for all batches, each slot keyed by
+    its batch."""
+    if count == 1:
+        unique, rows = np.unique(chain, return_inverse=True)
+        return unique.astype(np.int64), rows.reshape(chain.shape).astype(np.int32), \
+            np.array([len(unique)], np.int64)
+    per_batch = len(chain) // count
+    batch_of = np.arange(count, dtype=np.int64).repeat(per_batch)[:, None]
+    unique, rows = np.unique(chain + batch_of * capacity, return_inverse=True)
+    owner = unique // capacity
+    counts = np.bincount(owner, minlength=count).astype(np.int64)
+    first = np.cumsum(counts) - counts  # where each batch's slots start
+    rows = rows.reshape(chain.shape) - first[batch_of]
+    return unique - owner * capacity, rows.astype(np.int32), counts

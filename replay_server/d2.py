@@ -87,26 +87,31 @@ class D2Table:
     def sample(self, batch_size: int, rng: np.random.Generator) -> D2Batch:
         """A minibatch of stored transitions with `indices` and importance `weights`; its
         frames are the start stacks, then the end stacks."""
-        refs, items = self.sample_refs(batch_size, rng)
+        refs, items, _ = self.sample_refs(batch_size, rng)
         return D2Batch(frames=gather("d2", self._columns, refs.slots), **items)
 
-    def sample_refs(self, batch_size: int,
-                    rng: np.random.Generator) -> tuple[FrameRefs, dict[str, np.ndarray]]:
-        """What `sample` draws, its stacks left where they are: the items' slots with their
-        generations, and every other column of the D2Batch."""
+    def sample_refs(self, batch_size: int, rng: np.random.Generator, count: int = 1,
+                    ) -> tuple[FrameRefs, dict[str, np.ndarray], np.ndarray]:
+        """What `count` calls of `sample` draw, one after another, their stacks left where
+        they are: the items' slots with their generations, every other column of the batches
+        joined (each batch's state rows index its own frames), and each batch's slot count."""
         if self._written == 0:
             raise ValueError("d2 holds no transition yet")
-        slots, weights = self._sampler.draw(batch_size, rng, len(self), len(self),
-                                            self._is_valid)
+        drawn = [self._sampler.draw(batch_size, rng, len(self), len(self), self._is_valid)
+                 for _ in range(count)]
+        slots, weights = drawn[0] if count == 1 else (
+            np.concatenate(column) for column in zip(*drawn, strict=True))
         stack = self.stack_shape[0]
         per_table = np.arange(batch_size * stack, dtype=np.int32).reshape(batch_size, stack)
+        per_table = np.tile(per_table, (count, 1)) if count > 1 else per_table
         slots = slots.astype(np.int64)
         refs = FrameRefs(slots=slots, generations=self._generation[slots])
         return refs, {
             "start_state": per_table, "end_state": per_table + batch_size * stack,
             **{name: column[slots] for name, column in self._columns.items()
                if name not in ("start_state", "end_state")},
-            "indices": ring_counters(slots, self._written, self.capacity), "weights": weights}
+            "indices": ring_counters(slots, self._written, self.capacity), "weights": weights,
+        }, np.full(count, batch_size, np.int64)
 
     def place(self, arrays: dict[str, np.ndarray]) -> None:
         """Keep the stacks and generations in these arrays from now on (a shared table file's,

@@ -30,7 +30,6 @@ from hdqn.common.transport.messages import (
     HOLD_INSERTS,
     D1Segment,
     D2Transitions,
-    FrameRefs,
     NotReady,
     PriorityUpdate,
     ReplayProgress,
@@ -324,27 +323,22 @@ class ReplayService:
                 if shared is None:
                     batch = table.storage.sample(request.batch_size, table.rng)
                     table.sampled += request.batch_size
-                else:
-                    parts = []
-                    while True:
-                        parts.append(table.storage.sample_refs(request.batch_size, table.rng))
-                        table.sampled += request.batch_size
-                        if len(parts) == request.count or table.limiter.try_sample(
-                                len(table.storage), request.batch_size) is not None:
-                            break
-                    table.shared_answers += len(parts)
+                else:  # as many more batches as the learner asked for and the limiter allows
+                    count = 1
+                    while count < request.count and table.limiter.try_sample(
+                            len(table.storage), request.batch_size) is None:
+                        count += 1
+                    refs, items, frame_counts = table.storage.sample_refs(
+                        request.batch_size, table.rng, count)
+                    table.sampled += count * request.batch_size
+                    table.shared_answers += count
         if reason is not None:
             return NotReady(self.sender, request.table, request.request_id, self.progress,
                             reason[:self.limits.max_text])
         if shared is not None:
-            refs = [part[0] for part in parts]
-            return SharedSampleReply(
-                self.sender, request.request_id, self.progress, request.table, shared.name,
-                shared.token, FrameRefs(**{name: np.concatenate([getattr(r, name) for r in refs])
-                                           for name in ("slots", "generations")}),
-                {name: np.concatenate([items[name] for _, items in parts])
-                 for name in parts[0][1]},
-                np.array([len(r.slots) for r in refs], np.int64))
+            return SharedSampleReply(self.sender, request.request_id, self.progress,
+                                     request.table, shared.name, shared.token, refs, items,
+                                     frame_counts)
         return SampleReply(self.sender, request.request_id, self.progress, batch)
 
     # -- presence and status ---------------------------------------------------------------

@@ -25,6 +25,7 @@ from hdqn.common.transport.messages import (
     ReplayProgress,
     SampleReply,
     SampleRequest,
+    SharedSampleReply,
     Stats,
     Status,
     columns,
@@ -46,6 +47,16 @@ RNG = np.random.default_rng(7)
 PROGRESS = ReplayProgress(incarnation=2**62 + 5, env_steps=123_456)
 
 
+def shared_reply(table: str, count: int) -> SharedSampleReply:
+    """A same-host answer: `count` batches of 4 drawn from a real table, frames left there."""
+    rng = np.random.default_rng(8)
+    store = D1Table(64) if table == "d1" else D2Table(16)
+    store.add(segment(rng, 30) if table == "d1" else transitions(rng, 9))
+    refs, items, counts = store.sample_refs(4, rng, count)
+    return SharedSampleReply(REPLAY, 3, PROGRESS, table, f"hdqn+r+0+1+00000000000000ff+{table}",
+                             255, refs, items, counts)
+
+
 def every_kind() -> list:
     return [
         segment(RNG),
@@ -54,6 +65,8 @@ def every_kind() -> list:
         SampleRequest(ACTOR, "d2", 32, 12),
         SampleReply(REPLAY, 12, PROGRESS, d1_batch(RNG)),
         SampleReply(REPLAY, 14, PROGRESS, d2_batch(RNG)),
+        shared_reply("d1", 3),
+        shared_reply("d2", 2),
         NotReady(REPLAY, "d1", 15, PROGRESS, "d1 holds 10 of the 500 transitions needed"),
         PriorityUpdate(ACTOR, "d1", np.array([4, 9], np.int64), np.array([0.5, 2.0], np.float32)),
         Params(ACTOR, 7, {"controller.conv1.weight": RNG.standard_normal((32, 5, 8, 8)).astype(
@@ -217,6 +230,43 @@ def test_sample_replies_must_hold_the_whole_batch_and_index_only_its_frames():
     body = raw(NotReady(REPLAY, "d1", 1, PROGRESS, "wait"))
     body["progress"] = {"incarnation": 1}
     assert reason_of(pack(body)) == "missing_field"
+
+
+def test_same_host_answers_hold_whole_batches_that_index_only_their_own_frames():
+    def refused(body: dict, reason: str, says: str, limits: WireLimits = LIMITS) -> None:
+        with pytest.raises(WireError, match=says) as caught:
+            codec.decode(pack(body), limits)
+        assert caught.value.reason == reason
+
+    counts = shared_reply("d1", 3).frame_counts
+    body = raw(shared_reply("d1", 3))
+    with_array(body, "frame_counts", counts + np.array([1, 0, 0]))  # one slot more than sent
+    refused(body, "out_of_range", "frame_counts: expected 3 counts in 1..20 summing to")
+    body = raw(shared_reply("d1", 3))
+    assert counts.sum() - 2 > 20
+    with_array(body, "frame_counts", np.array([counts.sum() - 2, 1, 1]))
+    refused(body, "out_of_range", "frame_counts")  # a batch of 4 needs at most 20 frames
+    body = raw(shared_reply("d1", 3))
+    with_array(body, "frame_counts", np.array([1, counts[0] + counts[1] - 1, counts[2]]))
+    refused(body, "out_of_range", "state rows beyond their batch's frames")
+    body = raw(shared_reply("d1", 3))
+    with_array(body, "frame_counts", np.array([counts.sum() - 4, 1, 1, 1, 1]))
+    refused(body, "bad_shape", "12 items do not make 5 batches")
+    refused(raw(shared_reply("d1", 3)), "out_of_range", "frame_counts \\(batches\\)",
+            dataclasses.replace(LIMITS, max_batches=2))
+    body = raw(shared_reply("d2", 2))
+    with_array(body, "frame_counts", np.array([3, 5], np.int64))  # d2: one slot per item
+    refused(body, "out_of_range", "frame_counts: expected 2 counts in 4..4")
+    for name in ("slots", "generations"):
+        body = raw(shared_reply("d2", 2))
+        with_array(body, name, np.arange(-1, 7, dtype=np.int64))
+        refused(body, "out_of_range", f"{name}: every value must be >= 0")
+        body = raw(shared_reply("d2", 2))
+        with_array(body, name, np.arange(8, dtype=np.int32))
+        refused(body, "bad_dtype", f"{name}: expected int64")
+    body = raw(shared_reply("d2", 2))
+    del body["file"]
+    refused(body, "missing_field", "file")
 
 
 def _breaking(spec: Column, good: np.ndarray) -> np.ndarray | None:

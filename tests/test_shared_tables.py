@@ -28,7 +28,6 @@ from hdqn.common.runtime import process_logger
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys
 from hdqn.common.transport.messages import (
-    FrameRefs,
     ReplayProgress,
     SampleReply,
     SampleRequest,
@@ -50,7 +49,7 @@ from hdqn.common.transport.shared_tables import (
     map_table_file,
 )
 from hdqn.learner.dqn import to_device
-from hdqn.learner.fetcher import Fetcher, SharedTables
+from hdqn.learner.fetcher import Fetcher, FrameBuffers, SharedTables
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
 from hdqn.replay_server.service import ReplayService
@@ -67,19 +66,17 @@ RUN = "shared"
 TOKEN = 0x1234_5678_9ABC_DEF0
 
 
-def answer(table: str, shared, *drawn) -> SharedSampleReply:
-    """The server's answer of these draws (refs, items) of one size as the learner receives
-    it: joined as the service joins them, encoded and decoded by the codec."""
-    refs = FrameRefs(slots=np.concatenate([r.slots for r, _ in drawn]),
-                     generations=np.concatenate([r.generations for r, _ in drawn]))
-    items = {name: np.concatenate([i[name] for _, i in drawn]) for name in drawn[0][1]}
+def answer(table: str, shared, drawn) -> SharedSampleReply:
+    """The server's answer of one draw (refs, items, frame counts of its batches) as the
+    learner receives it: encoded and decoded by the codec."""
+    refs, items, counts = drawn
     reply = SharedSampleReply(REPLAY, 7, ReplayProgress(1, 2), table, shared.name, TOKEN, refs,
-                              items, np.array([len(r.slots) for r, _ in drawn], np.int64))
+                              items, counts)
     return codec.decode(codec.encode(reply, SMALL_LIMITS), SMALL_LIMITS, SharedSampleReply)
 
 
 def gathered(learner: SharedTables, reply: SharedSampleReply) -> list:
-    return learner.gather(reply)
+    return list(learner.batches(reply))
 
 
 class Actors:
@@ -133,7 +130,7 @@ def test_gathered_d1_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path, sam
         twin = copy.deepcopy(table)  # the same draws, from the table's own arrays
         twin_rng, rng_here = (np.random.default_rng(round_index) for _ in range(2))
         expected = [twin.sample(64, twin_rng) for _ in range(3)]
-        reply = answer("d1", shared, *(table.sample_refs(64, rng_here) for _ in range(3)))
+        reply = answer("d1", shared, table.sample_refs(64, rng_here, count=3))
         for got, wanted in zip(gathered(learner, reply), expected, strict=True):
             assert got is not None
             assert_same_batch(got, wanted)
@@ -141,6 +138,7 @@ def test_gathered_d1_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path, sam
             repeated_first_frame += int((got.state[:, 0] == got.state[:, 1]).sum())
             weights.update(got.weights.tolist())
     assert table._written > 3 * capacity, "the ring must wrap"
+    assert learner.buffers.allocated <= 4, "36 batches gathered into the buffers of 4"
     assert repeated_first_frame, "some stacks must start inside their episode"
     assert len(weights) > 1 if sampler == "prioritized" else weights == {1.0}
 
@@ -160,12 +158,14 @@ def test_gathered_d2_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path):
         twin_rng, rng_here = (np.random.default_rng(round_index) for _ in range(2))
         twin = copy.deepcopy(table)
         expected = [twin.sample(16, twin_rng) for _ in range(2)]
-        reply = answer("d2", shared, *(table.sample_refs(16, rng_here) for _ in range(2)))
+        reply = answer("d2", shared, table.sample_refs(16, rng_here, count=2))
         for got, wanted in zip(gathered(learner, reply), expected, strict=True):
             assert_same_batch(got, wanted)
 
 
-def test_a_batch_overtaken_by_the_writer_is_detected_and_not_returned(tmp_path):
+def test_a_batch_overtaken_by_the_writer_is_dropped_alone(tmp_path):
+    """The ring moving on over an answer's slots drops the batches it overtook; a slot the
+    writer marks while the batches before it are already gathered drops only its batch."""
     rng = np.random.default_rng(5)
     capacity = 40
     table = D1Table(capacity, SMALL.frame, SMALL.stack)
@@ -175,12 +175,42 @@ def test_a_batch_overtaken_by_the_writer_is_detected_and_not_returned(tmp_path):
     table.place(shared.arrays)
     learner = SharedTables(tmp_path, RUN, SMALL)
     actors.fill(table, 12)
-    refs, items = table.sample_refs(32, rng)
-    reply = answer("d1", shared, (refs, items))
+    drawn = table.sample_refs(32, rng)
+    reply = answer("d1", shared, drawn)
     assert gathered(learner, reply)[0] is not None
     actors.fill(table, 6)  # the answer was issued; then the ring moves on over some slots
-    overwritten = shared.arrays["generation"][refs.slots] != refs.generations
+    overwritten = shared.arrays["generation"][drawn[0].slots] != drawn[0].generations
     assert overwritten.any() and gathered(learner, reply) == [None]
+
+    refs, items, counts = table.sample_refs(4, rng, count=3)
+    ends = np.cumsum(counts)
+    own = [set(refs.slots[end - n:end].tolist()) for end, n in zip(ends, counts, strict=True)]
+    batches = learner.batches(answer("d1", shared, (refs, items, counts)))
+    first = next(batches)
+    only_second = sorted(own[1] - own[0] - own[2])
+    assert first is not None and only_second, "batch 1 needs a slot of its own"
+    shared.arrays["generation"][only_second[0]] = -1  # the writer starts rewriting it
+    assert next(batches) is None
+    assert next(batches) is not None and next(batches, "done") == "done"
+
+
+def test_a_frame_buffer_is_reused_only_once_nothing_uses_its_batch():
+    buffers = FrameBuffers(None)
+    shape = (8, *SMALL.frame)
+    first = buffers.lease(shape)
+    first[:] = 1
+    held = torch.from_numpy(first[2:5])  # the update's tensor of a batch's frames
+    del first
+    second = buffers.lease(shape)
+    second[:] = 2
+    assert bool((held == 1).all()) and buffers.allocated == 2
+    del second
+    for _ in range(20):  # batches gathered and dropped, one after another
+        buffers.lease(shape)[:] = 3
+    assert bool((held == 1).all()) and buffers.allocated == 2
+    del held
+    both = buffers.lease(shape), buffers.lease(shape)
+    assert buffers.allocated == 2 and both[0].ctypes.data != both[1].ctypes.data
 
 
 def test_only_this_runs_own_file_written_by_this_user_alone_is_mapped(tmp_path):

@@ -360,15 +360,16 @@ def _shared_sample_reply(m: Mapping[str, Any], sender: Sender,
     if n % parts:
         raise WireError("bad_shape", f"{n} items do not make {parts} batches of one size")
     slots = _array(m, "slots", "int64", (None,)).shape[0]
-    per_batch = (1, (shapes.stack + 1) * limits.max_batch) if table == "d1" else (n // parts,) * 2
+    size = n // parts  # a D1 transition needs at most stack + 1 frames; a D2 item one slot
+    per_batch = (1, (shapes.stack + 1) * size) if table == "d1" else (size, size)
     if int(counts.min()) < per_batch[0] or int(counts.max()) > per_batch[1] \
             or int(counts.sum()) != slots:
         raise WireError("out_of_range", f"frame_counts: expected {parts} counts in "
                                         f"{per_batch[0]}..{per_batch[1]} summing to {slots}")
-    rows = int(counts.max()) if table == "d1" else 2 * (n // parts) * shapes.stack
+    rows = int(counts.max()) if table == "d1" else 2 * size * shapes.stack
     items = _columns(m, record, n, shapes, rows)
     if table == "d1":  # each batch's rows index its own frames
-        limit = np.repeat(counts, n // parts)[:, None]
+        limit = np.repeat(counts, size)[:, None]
         if not all((items[name] < limit).all() for name in ("state", "next_state")):
             raise WireError("out_of_range", "state rows beyond their batch's frames")
     return SharedSampleReply(

@@ -232,3 +232,9 @@ def gather(table: str, arrays: dict[str, np.ndarray], slots: np.ndarray,
 def frame_rows(table: str, shapes: Shapes, n_slots: int) -> int:
     """How many rows of frames a batch gathered from `n_slots` slots has."""
     return n_slots if table == "d1" else 2 * n_slots * shapes.stack
+
+
+def most_frame_rows(table: str, shapes: Shapes, batch_size: int) -> int:
+    """The most rows of frames a batch of `batch_size` gathers: D1's distinct frames (every
+    transition's stack and the next frame), D2's start and end stacks."""
+    return batch_size * (shapes.stack + 1) if table == "d1" else 2 * batch_size * shapes.stack
