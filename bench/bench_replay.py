@@ -9,20 +9,24 @@ alike, and prints the median of each:
   transitions the server has inserted (its status) over the time since the first put.
   In process: `D1Table.add` of the same segments, no codec, no Zenoh.
 - D1 batches/s of 32 and of 256 on the replay server's host: sample queries naming this host
-  with several in flight, each answered with indices (`SharedSampleReply`) and its frames
-  gathered from the server's mapped table file as the learner's fetcher gathers them, beside
-  `D1Table.sample` of the same size in process, and the bytes each answer moved between the
-  processes against a full reply's.
-- The full-reply path as before (what a learner on another host gets): each reply decoded as
-  the learner decodes it, from a session with Zenoh's shared memory and from one without.
-  Bare Zenoh: a queryable answering a ready payload of the reply's size (from shared memory,
-  or not, in the same way): the transport's own limit here.
+  with several in flight, each asking for `--query-transitions` (learner.query_transitions)
+  and answered with indices of that many batches (`SharedSampleReply`), whose frames are
+  gathered from the server's mapped table file by the learner's own code
+  (`SharedTables.batches`), beside `D1Table.sample` of the same size in process, and the
+  bytes each answer moved between the processes per batch against a full reply's.
+- The full-reply path (what a learner on another host gets): each reply decoded as the
+  learner decodes it, over sockets, and with `--shared-memory` also from a session with
+  Zenoh's shared memory. Bare Zenoh: a queryable answering a ready payload of the reply's size
+  in the same way: the transport's own limit here.
 - Bytes of memory per stored D1 transition over one 84x84 frame (7056 bytes).
 
 Targets: >= 20,000 D1 transitions/s; same-host batches / in process >= 0.8 for both sizes,
 and >= 600 batches/s of 256; <= 1.02 bytes ratio.
 
-Run: .venv/bin/python -m bench.bench_replay [--rounds 3] [--mode client|peer]
+Every process runs with `zenoh.shared_memory` off, as a run does by default; `--shared-memory`
+turns it on in all of them (the same-host answers then go through it too).
+
+Run: .venv/bin/python -m bench.bench_replay [--rounds 3] [--mode client|peer] [--shared-memory]
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from hdqn.common.config import LearnerConfig
 from hdqn.common.harness.local_processes import free_port
 from hdqn.common.harness.synthetic_messages import LIMITS
 from hdqn.common.runtime import process_logger
@@ -63,11 +68,10 @@ from hdqn.common.transport.session import (
     ZenohSettings,
     declare_data_publisher,
     open_session,
-    session_config,
     wait_for_subscribers,
 )
 from hdqn.common.transport.shared_tables import SHM_DIRECTORY, host_identity
-from hdqn.learner.fetcher import Fetcher, SharedTables
+from hdqn.learner.fetcher import SharedTables, batches_per_query
 from hdqn.replay_server.d1 import D1Table
 
 FRAME = (84, 84)
@@ -138,7 +142,7 @@ def local_batches(table: D1Table, size: int, seconds: float) -> float:
 # -- helper processes ------------------------------------------------------------------------
 
 
-def publisher(endpoint: str, mode: str, prefix: str, transitions: int) -> int:
+def publisher(endpoint: str, mode: str, prefix: str, transitions: int, shm: bool) -> int:
     """Publish `transitions` steps as 4 actors would, as fast as the server lets it; print the
     transitions per second from the first put until the server's status counts them all.
 
@@ -147,7 +151,8 @@ def publisher(endpoint: str, mode: str, prefix: str, transitions: int) -> int:
     """
     keys = Keys(RUN)
     segments = Segments(prefix, seed=1)
-    with open_session(ZenohSettings(run=RUN, connect=(endpoint,), mode=mode)) as session:
+    with open_session(ZenohSettings(run=RUN, connect=(endpoint,), mode=mode,
+                                    shared_memory=shm)) as session:
         publishers = {actor: declare_data_publisher(session, keys.d1(actor))
                       for actor in segments.actors}
         for pub in publishers.values():
@@ -174,14 +179,15 @@ def bare_key(size: int) -> str:
     return f"{Keys(RUN).prefix}/bare/{size}"
 
 
-def bare_queryable(endpoint: str, mode: str, sizes: list[int]) -> int:
+def bare_queryable(endpoint: str, mode: str, sizes: list[int], shm: bool) -> int:
     """Answer every query on bare/<size> with a ready payload of that many bytes, put in shared
-    memory as the replay server puts its replies, until SIGTERM."""
+    memory as the replay server puts its replies (where `shm`), until SIGTERM."""
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     log = process_logger("bench", "bare")
-    with open_session(ZenohSettings(run=RUN, connect=(endpoint,), mode=mode)) as session:
-        shared = SharedMemoryPayloads(256, log)
+    with open_session(ZenohSettings(run=RUN, connect=(endpoint,), mode=mode,
+                                    shared_memory=shm)) as session:
+        shared = SharedMemoryPayloads(256 if shm else 0, log)
         declared = []
         for nbytes in sizes:
             key = bare_key(nbytes)
@@ -233,10 +239,11 @@ def wait_for(condition: Callable[[], object], timeout: float, what: str,
     raise SystemExit(f"timed out waiting for {what} {explain()}")
 
 
-def zenoh_inserts(endpoint: str, mode: str, prefix: str, transitions: int) -> dict:
+def zenoh_inserts(endpoint: str, mode: str, prefix: str, transitions: int, shm: bool) -> dict:
     published = subprocess.run(
         [*SELF, "--role", "publisher", "--endpoint", endpoint, "--mode", mode,
-         "--prefix", prefix, "--transitions", str(transitions)],
+         "--prefix", prefix, "--transitions", str(transitions),
+         *(["--shared-memory"] if shm else [])],
         capture_output=True, text=True, timeout=600)
     if published.returncode:
         raise SystemExit(f"publisher failed: {published.stderr[-2000:]}")
@@ -264,8 +271,7 @@ def query_rate(session: zenoh.Session, selector: str, payloads: list[bytes] | No
                     answer = codec.decode(data, LIMITS, kind)
                     assert answer.request_id == request % len(payloads)
                 if shared is not None:
-                    batches = shared.gather(answer)
-                    got = sum(batch is not None for batch in batches)
+                    got = sum(batch is not None for batch in shared.batches(answer))
                 else:
                     got = 1
                 if moved is not None and slot == 0:
@@ -289,13 +295,6 @@ def reply_bytes(table: D1Table, size: int) -> int:
     return len(codec.encode(reply))
 
 
-def without_shared_memory(endpoint: str, mode: str) -> zenoh.Session:
-    """A session as a learner on another host has it: every reply over the socket."""
-    zconfig = session_config(ZenohSettings(run=RUN, connect=(endpoint,), mode=mode))
-    zconfig.insert_json5("transport/shared_memory/enabled", "false")
-    return zenoh.open(zconfig)
-
-
 def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     results: dict[str, list[float]] = {}
@@ -307,44 +306,49 @@ def measure(args: argparse.Namespace, workdir: Path) -> dict[str, list[float]]:
     local_inserts(table, "fill", args.capacity + SEGMENT * ACTORS)  # as full as the server's
     nbytes = {size: reply_bytes(table, size) for size in SIZES}
     processes: list[subprocess.Popen] = []
+    shm = args.shared_memory
+    zenoh_sets = ["--set", f"zenoh.shared_memory={str(shm).lower()}"]
     with contextlib.ExitStack() as stack:
         logs = {name: stack.enter_context(open(workdir / f"{name}.log", "wb"))
                 for name in ("router", "replay", "bare")}
         stack.callback(stop_all, processes)
-        processes.append(subprocess.Popen([HDQN, "router", "--listen", endpoint],
+        processes.append(subprocess.Popen([HDQN, "router", "--listen", endpoint, *zenoh_sets],
                                           stdout=logs["router"], stderr=subprocess.STDOUT))
         processes.append(subprocess.Popen(
             [HDQN, "replay", "--connect", endpoint, "--run", RUN, "--mode", args.mode,
              "--set", f"run.run_dir={workdir}", "--set", f"replay.d1_capacity={args.capacity}",
              "--set", "replay.d1_min_size=1", "--set", "replay.pacing=off",
              "--set", "replay.d2_capacity=16", "--set", "replay.d2_min_size=1",
-             "--set", "replay.shared_tables=shm", "--set", "replay.snapshot_interval_s=0"],
+             "--set", "replay.shared_tables=shm", "--set", "replay.snapshot_interval_s=0",
+             *zenoh_sets],
             stdout=logs["replay"], stderr=subprocess.STDOUT))
         bare = subprocess.Popen(
             [*SELF, "--role", "bare", "--endpoint", endpoint, "--mode", args.mode, "--bytes",
-             *[str(nbytes[size]) for size in SIZES]],
+             *[str(nbytes[size]) for size in SIZES], *(["--shared-memory"] if shm else [])],
             stdout=subprocess.PIPE, stderr=logs["bare"], text=True)
         processes.append(bare)
-        sessions = {"shm": stack.enter_context(open_session(ZenohSettings(
-            run=RUN, connect=(endpoint,), mode=args.mode, connect_timeout_s=20))),
-            "socket": stack.enter_context(without_shared_memory(endpoint, args.mode))}
-        session = sessions["shm"]
+        sessions = {way: stack.enter_context(open_session(ZenohSettings(
+            run=RUN, connect=(endpoint,), mode=args.mode, connect_timeout_s=20,
+            shared_memory=way == "shm")))  # the same-host path goes through the first
+            for way in (("shm", "socket") if shm else ("socket",))}
+        session = next(iter(sessions.values()))
         wait_for(lambda: status(session), 30, "the replay server")
         bare.stdout.readline()
-        zenoh_inserts(endpoint, args.mode, "fill", args.capacity + SEGMENT * ACTORS)
+        zenoh_inserts(endpoint, args.mode, "fill", args.capacity + SEGMENT * ACTORS, shm)
         learner = Sender(RUN, "learner", "bench")
         requests = {size: [codec.encode(SampleRequest(learner, "d1", size, i))
                            for i in range(1024)] for size in SIZES}
         host = host_identity()
         same_host = {size: [codec.encode(SampleRequest(
-            learner, "d1", size, i, host, Fetcher.batches_per_query(size)))
+            learner, "d1", size, i, host, batches_per_query(size, args.query_transitions,
+                                                            LIMITS.max_batches)))
             for i in range(1024)] for size in SIZES}
         shared = SharedTables(SHM_DIRECTORY, RUN, LIMITS.shapes)
         moved: dict[int, list[int]] = {size: [] for size in SIZES}
         for round_index in range(args.rounds):
             prefix = f"r{round_index}"
             record("local_inserts", local_inserts(table, prefix, args.transitions))
-            report = zenoh_inserts(endpoint, args.mode, prefix, args.transitions)
+            report = zenoh_inserts(endpoint, args.mode, prefix, args.transitions, shm)
             record("zenoh_inserts", report["rate"])
             record("put_s", report["put_s"])
             for size in SIZES:
@@ -382,7 +386,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=2.0, help="per sampling measurement")
     parser.add_argument("--in-flight", type=int, default=4, help="sample queries outstanding")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--query-transitions", type=int,
+                        default=LearnerConfig.query_transitions,
+                        help="transitions a same-host query asks for (learner.query_transitions)")
     parser.add_argument("--mode", choices=("client", "peer"), default="client")
+    parser.add_argument("--shared-memory", action="store_true",
+                        help="every process with zenoh.shared_memory on (off by default, as in "
+                             "a run): full replies also through Zenoh's shared memory")
     parser.add_argument("--role", choices=("main", "publisher", "bare"), default="main",
                         help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
@@ -390,9 +400,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bytes", type=int, nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.role == "publisher":
-        return publisher(args.endpoint, args.mode, args.prefix, args.transitions)
+        return publisher(args.endpoint, args.mode, args.prefix, args.transitions,
+                         args.shared_memory)
     if args.role == "bare":
-        return bare_queryable(args.endpoint, args.mode, args.bytes)
+        return bare_queryable(args.endpoint, args.mode, args.bytes, args.shared_memory)
     if args.capacity < 10 * SEGMENT or args.transitions < SEGMENT or args.in_flight < 1 \
             or args.rounds < 1 or args.seconds <= 0:
         parser.error(f"--capacity >= {10 * SEGMENT}, --transitions >= {SEGMENT}, and "
@@ -402,10 +413,11 @@ def main(argv: list[str] | None = None) -> int:
         results = measure(args, Path(workdir))
     m = {name: statistics.median(values) for name, values in results.items()}
     n = args.in_flight
-    print(f"D1 replay over Zenoh ({args.mode} mode, through hdqn router) vs in process: "
+    print(f"D1 replay over Zenoh ({args.mode} mode, through hdqn router, shared memory "
+          f"{'on' if args.shared_memory else 'off'}) vs in process: "
           f"capacity {args.capacity}, {args.transitions} transitions a round in segments of "
-          f"{SEGMENT}, median of {args.rounds} rounds, {n} queries in flight, "
-          f"{os.cpu_count()} CPUs")
+          f"{SEGMENT}, median of {args.rounds} rounds, {n} queries in flight (same host: "
+          f"{args.query_transitions} transitions each), {os.cpu_count()} CPUs")
     ratio = m["zenoh_inserts"] / m["local_inserts"]
     print(f"  D1 inserts/s (transitions)   zenoh {m['zenoh_inserts']:9.0f}   in-process "
           f"{m['local_inserts']:9.0f}   zenoh/in-process {ratio:.3f}   (puts done in "
@@ -417,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
               f"table)  {mapped:7.0f}   in process {local:7.0f}   same host/in-process "
               f"{mapped / local:.2f}   bytes moved per batch: {m[f'moved_{size}'] / 1024:.1f} KiB"
               f" (full reply {m[f'mib_{size}'] * 1024:.0f} KiB)")
-        for way in ("shm", "socket"):
+        for way in ("shm", "socket") if args.shared_memory else ("socket",):
             zenoh_rate, bare_rate = m[f"zenoh_{size}_{way}"], m[f"bare_{size}_{way}"]
             print(f"  batches/s of {size:>3} ({m[f'mib_{size}']:.1f} MiB), "
                   f"{'shared memory' if way == 'shm' else 'socket       '}  zenoh "
