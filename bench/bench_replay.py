@@ -12,7 +12,7 @@ alike, and prints the median of each:
   with several in flight, each asking for `--query-transitions` (learner.query_transitions)
   and answered with indices of that many batches (`SharedSampleReply`), whose frames are
   gathered from the server's mapped table file by the learner's own code
-  (`SharedTables.batches`), beside `D1Table.sample` of the same size in process, and the
+  (`SharedTables.gather`), beside `D1Table.sample` of the same size in process, and the
   bytes each answer moved between the processes per batch against a full reply's.
 - The full-reply path (what a learner on another host gets): each reply decoded as the
   learner decodes it, over sockets, and with `--shared-memory` also from a session with
@@ -271,7 +271,7 @@ def query_rate(session: zenoh.Session, selector: str, payloads: list[bytes] | No
                     answer = codec.decode(data, LIMITS, kind)
                     assert answer.request_id == request % len(payloads)
                 if shared is not None:
-                    got = sum(batch is not None for batch in shared.batches(answer))
+                    got = sum(batch is not None for batch in shared.gather(answer))
                 else:
                     got = 1
                 if moved is not None and slot == 0:

@@ -206,10 +206,11 @@ class LearnerConfig:
     checkpoint_every_s: float = _f(300.0, lo=0.0)
     prefetch: int = _f(4, lo=1, hi=64, doc="sample queries in flight, and batches gathered "
                        "ahead of the update that takes them")
-    query_transitions: int = _f(2048, lo=1, hi=2**18, doc="on the replay server's host, the "
-                                "transitions one sample query asks for, in 1 to 64 batches "
-                                "gathered one by one as the prefetch queue has room: the "
-                                "query's round trip, decoding and draw are shared")
+    query_transitions: int = _f(1024, lo=1, hi=2**18, doc="on the replay server's host, the "
+                                "transitions one sample query asks for, in 1 to 64 batches: "
+                                "they share its round trip, decoding and draw, and each "
+                                "prefetch thread holds their frames (at most 35 MiB of D1's, "
+                                "55 MiB of D2's at 1024 Montezuma transitions) until queued")
     shared_tables: bool = _f(True, doc="on the replay server's host, ask for indices and gather "
                              "the frames from its shared tables (replay.shared_tables); false: "
                              "every answer carries its frames")

@@ -17,8 +17,8 @@ server names new ones), gathers the frames itself, and checks after the gather t
 overwritten meanwhile; a batch that raced the ring's writer is counted (`raced`) and asked for
 again, never queued. A file it cannot or must not map makes it ask for whole frames from then
 on (`fell_back`), as a learner on another host does. One query asks for several batches
-(`learner.query_transitions`), gathered one at a time as the queue has room, into reused
-buffers (`FrameBuffers`). The gathering happens in these threads, so the next batches are
+(`learner.query_transitions`), gathered as soon as the answer arrives into reused buffers
+(`FrameBuffers`). The gathering happens in these threads, so the next batches are
 ready while the learner updates on the current one; a CUDA learner gathers into pinned memory
 and these threads move the frames to the device too (`DeviceMover`), so the device does not
 wait for the host.
@@ -33,7 +33,7 @@ import itertools
 import queue
 import threading
 import weakref
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -68,7 +68,6 @@ NOT_READY_BACKOFF_S = 0.2  # before a table first answers a batch: it is filling
 PACED_BACKOFF_S = 0.02  # after: it waits for experience the paced actors are making now
 QUERY_TIMEOUT_S = 10.0
 MAPPED_FILES = 2  # per table: the current server's, and a restarted one's before it
-IDLE_BUFFERS = 16  # per shape: more than the batches a learner's fetchers hold at once
 
 
 class DeviceMover:
@@ -95,8 +94,9 @@ class FrameBuffers:
 
     A lease is a ctypes view of a pooled buffer: every array and tensor made from it keeps it
     alive, and once the last is gone (the learner is done with the batch) `weakref.finalize`
-    puts the buffer back, so a batch still in use is never written over. At most IDLE_BUFFERS
-    idle buffers of a shape are kept; a lease finding none allocates one.
+    puts the buffer back, so a batch still in use is never written over. A lease finding no
+    idle buffer allocates one: there are never more than the batches once in use together (a
+    learner's fetchers hold at most `learner.prefetch` answers and a queue of batches).
     """
 
     def __init__(self, allocate: Callable[[tuple[int, ...]], np.ndarray] | None) -> None:
@@ -120,8 +120,7 @@ class FrameBuffers:
 
     def _give_back(self, shape: tuple[int, ...], buffer: np.ndarray) -> None:
         with self._lock:
-            if len(self._idle[shape]) < IDLE_BUFFERS:
-                self._idle[shape].append(buffer)
+            self._idle[shape].append(buffer)
 
 
 class SharedTables:
@@ -155,29 +154,26 @@ class SharedTables:
                     mapped.popitem(last=False)  # unmapped once no gather uses it
             return arrays
 
-    def batches(self, reply: SharedSampleReply) -> Iterator[Batch | None]:
-        """The reply's batches, each gathered from the mapped table into a leased buffer when
-        it is asked for (so a fetcher waiting for room in its queue holds indices, not
-        frames), then checked: None for a batch a slot of which was overwritten meanwhile.
-        Unmappable, at once, when the file cannot be used or the reply names slots beyond it."""
+    def gather(self, reply: SharedSampleReply) -> list[Batch | None]:
+        """The reply's batches, as soon as it arrives (the longer an answer waits, the more of
+        it the ring's writer overtakes), each gathered from the mapped table into a buffer of
+        its own and checked after: None for a batch a slot of which was overwritten meanwhile.
+        Unmappable when the file cannot be used or the reply names slots beyond it."""
         arrays = self._arrays(reply)
-        if int(reply.refs.slots.max()) >= len(arrays["generation"]):
-            raise Unmappable(f"{reply.file}: the answer names slots beyond the table")
-        return self._gathered(reply, arrays)
-
-    def _gathered(self, reply: SharedSampleReply,
-                  arrays: dict[str, np.ndarray]) -> Iterator[Batch | None]:
         refs, ends = reply.refs, np.cumsum(reply.frame_counts).tolist()
+        if int(refs.slots.max()) >= len(arrays["generation"]):
+            raise Unmappable(f"{reply.file}: the answer names slots beyond the table")
         # Every buffer of a table and batch size has one shape, so each is reused.
         shape = (most_frame_rows(reply.table, self.shapes, reply.batch_size), *self.shapes.frame)
+        batches: list[Batch | None] = []
         for part, (start, end) in enumerate(zip([0, *ends[:-1]], ends, strict=True)):
             slots = refs.slots[start:end]
-            frames = gather(reply.table, arrays, slots,
-                            self.buffers.lease(shape)[:frame_rows(reply.table, self.shapes,
-                                                                  end - start)])
+            rows = frame_rows(reply.table, self.shapes, end - start)
+            frames = gather(reply.table, arrays, slots, self.buffers.lease(shape)[:rows])
             raced = not np.array_equal(arrays["generation"][slots],  # after the gather
                                        refs.generations[start:end])
-            yield None if raced else reply.batch(part, frames)
+            batches.append(None if raced else reply.batch(part, frames))
+        return batches
 
 
 def batches_per_query(batch_size: int, transitions: int, most: int) -> int:
@@ -258,12 +254,11 @@ class Fetcher:
                 continue
 
     def _queue_gathered(self, reply: SharedSampleReply) -> None:
-        """Queue the reply's batches, each gathered from the shared table (and moved, if so
-        asked) once the one before is queued; one that raced the writer is counted and
-        dropped, and the next query asks again. A table this fetcher cannot use makes every
-        later request ask for whole frames."""
+        """Queue the reply's batches gathered from the shared table (and moved, if so asked);
+        one that raced the writer is counted and dropped, and the next query asks again. A
+        table this fetcher cannot use makes every later request ask for whole frames."""
         try:
-            batches = self.shared.batches(reply) if self.shared is not None else iter(())
+            batches = self.shared.gather(reply) if self.shared is not None else []
         except Unmappable as error:
             if not self.fell_back:
                 self.log.warning("%s: cannot use the replay server's shared table (%s); asking "

@@ -76,7 +76,7 @@ def answer(table: str, shared, drawn) -> SharedSampleReply:
 
 
 def gathered(learner: SharedTables, reply: SharedSampleReply) -> list:
-    return list(learner.batches(reply))
+    return learner.gather(reply)
 
 
 class Actors:
@@ -164,8 +164,8 @@ def test_gathered_d2_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path):
 
 
 def test_a_batch_overtaken_by_the_writer_is_dropped_alone(tmp_path):
-    """The ring moving on over an answer's slots drops the batches it overtook; a slot the
-    writer marks while the batches before it are already gathered drops only its batch."""
+    """The ring moving on over an answer's slots drops the batches it overtook, and only
+    those: a slot the writer is rewriting drops the one batch that has it."""
     rng = np.random.default_rng(5)
     capacity = 40
     table = D1Table(capacity, SMALL.frame, SMALL.stack)
@@ -185,13 +185,11 @@ def test_a_batch_overtaken_by_the_writer_is_dropped_alone(tmp_path):
     refs, items, counts = table.sample_refs(4, rng, count=3)
     ends = np.cumsum(counts)
     own = [set(refs.slots[end - n:end].tolist()) for end, n in zip(ends, counts, strict=True)]
-    batches = learner.batches(answer("d1", shared, (refs, items, counts)))
-    first = next(batches)
     only_second = sorted(own[1] - own[0] - own[2])
-    assert first is not None and only_second, "batch 1 needs a slot of its own"
+    assert only_second, "batch 1 needs a slot of its own"
     shared.arrays["generation"][only_second[0]] = -1  # the writer starts rewriting it
-    assert next(batches) is None
-    assert next(batches) is not None and next(batches, "done") == "done"
+    first, second, third = gathered(learner, answer("d1", shared, (refs, items, counts)))
+    assert first is not None and second is None and third is not None
 
 
 def test_a_frame_buffer_is_reused_only_once_nothing_uses_its_batch():
