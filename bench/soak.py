@@ -8,8 +8,9 @@ actors, restarts the router, truncates the learner's newest checkpoint or the re
 newest snapshot before that process's restart, and ends every process it started, by PID, on
 every exit path. At the end it prints one table and exits 1 when an invariant failed:
 
-- every fault survived: the learner updated again and every actor published again within
-  `--recover-s`, and the restarted process answers its status;
+- every fault survived: the learner updated again and every actor went again within
+  `--recover-s` (published, or, paced, waits on the cadence while the learner samples what
+  was held through the fault: marked "paced"), and the restarted process answers its status;
 - a restarted learner resumed from the checkpoint expected (the newest, or the one before a
   truncated newest) with that file's counters, and its updates and parameter version never
   went down within an incarnation nor across restarts beyond that checkpoint;
@@ -22,7 +23,8 @@ every exit path. At the end it prints one table and exits 1 when an invariant fa
   the steps unseen by the last status before each actor ended;
 - no process stuck: each live process answers its status within `STUCK_S`;
 - each process incarnation's RSS (/proc/PID/status VmRSS; the replay server's net of its
-  tables' filled share) grows at most 10% after warm-up; the series go to rss.csv and rss.png.
+  tables' filled share) grows at most 10% after warm-up (a minute after its start, and not
+  before the run's phase 2 has run 30 s); the series go to rss.csv and rss.png.
 
 Run: .venv/bin/python -m bench.soak --domain minigrid --minutes 30 --seed 1 [--profile test]
 (`make soak`). Exit 0: every invariant held; 1: one failed; 2: a bad option.
@@ -63,6 +65,7 @@ STUCK_S = 30.0  # a live process whose status has not answered this long is stuc
 STATUS_GRACE_S = 90.0  # after a start or a router restart, before answering is required
 RSS_GROWTH = 0.10
 RSS_WARMUP_S = 60.0
+PHASE2_WARMUP_S = 30.0
 RSS_MIN_JUDGED_S = 90.0  # an incarnation shorter than this after warm-up is not judged
 CHECKPOINT_EVERY_S = 15
 SNAPSHOT_EVERY_S = 15
@@ -111,6 +114,7 @@ class Fault:
     restarted_at: float = 0.0
     learner_again_s: float | None = None
     actors_again_s: float | None = None
+    actors_paced: bool = False  # some actor went again by waiting on the cadence, not sending
     baseline: dict[str, int] = field(default_factory=dict)  # updates and per-actor sent
     lost: int | None = None  # env steps, or updates for a learner fault (`unit`)
     bound: int | None = None
@@ -190,6 +194,7 @@ class Soak:
         self.rejected_segments = 0  # d1.inconsistent: the rest of an episode open at a loss
         self.stored_rate: list[tuple[float, int]] = []
         self.learner_resumes: list[dict[str, int]] = []
+        self.phase2_at: float | None = None  # when the learner was first seen in phase 2
         self.config = self._config(0)
 
     # --- processes -------------------------------------------------------------------
@@ -287,6 +292,8 @@ class Soak:
             if memory is not None:
                 incarnation.rss.append((now - self.started, memory, self._judged_rss(
                     incarnation, memory["VmRSS"])))
+        if self.phase2_at is None and status.get("learner/0", {}).get("phase") == 2:
+            self.phase2_at = now - self.started
         replay = status.get("replay/0")
         if replay is not None:
             self.stored_seen.update({k: int(v) for k, v in replay.get("actors", {}).items()})
@@ -442,7 +449,10 @@ class Soak:
         return int(status.get("learner/0", {}).get("updates", -1))
 
     def follow(self, fault: Fault, status: dict) -> None:
-        """Mark when the learner updated and every actor published after the fault."""
+        """Mark when the learner updated and every actor went again after the fault: it
+        published, or, once the learner updates again, it waits on the cadence (paced, a
+        burst held through the fault is the learner's to sample first: `held_s` grows while
+        the replay server asks it to hold)."""
         now = time.monotonic() - self.started
         learner = status.get("learner/0")
         if fault.learner_again_s is None and learner is not None:
@@ -452,18 +462,26 @@ class Soak:
                 fault.learner_again_s = now - fault.at
         if fault.actors_again_s is None:
             actors = [i for i in self.current.values() if i.role == "actor" and i.alive()]
-            published = []
+            again, paced = [], False
             for actor in actors:
                 counters = status.get(actor.name)
-                key = f"sent:{actor.label}"
+                sent, held = f"sent:{actor.label}", f"held_s:{actor.label}"
                 if counters is None:
-                    published.append(False)
+                    again.append(False)
                     continue
-                if key not in fault.baseline:
-                    fault.baseline[key] = int(counters["d1_steps_sent"])
-                published.append(int(counters["d1_steps_sent"]) > fault.baseline[key])
-            if published and all(published):
-                fault.actors_again_s = now - fault.at
+                if sent not in fault.baseline:
+                    fault.baseline[sent] = int(counters["d1_steps_sent"])
+                    fault.baseline[held] = int(1000 * float(counters.get("held_s", 0.0)))
+                if int(counters["d1_steps_sent"]) > fault.baseline[sent]:
+                    again.append(True)
+                    continue
+                waits = (fault.learner_again_s is not None and counters.get("holding") is True
+                         and int(1000 * float(counters.get("held_s", 0.0)))
+                         > fault.baseline[held])
+                paced = paced or waits
+                again.append(waits)
+            if again and all(again):
+                fault.actors_again_s, fault.actors_paced = now - fault.at, paced
         self._check_restarts(status)
 
     def _check_restarts(self, status: dict) -> None:
@@ -587,12 +605,16 @@ class Soak:
                                  f"[-{unseen}, {refused + in_flight}]")
 
     def _check_rss(self) -> None:
+        """Growth from the end of each incarnation's warm-up: RSS_WARMUP_S after its start,
+        and not before the run's phase 2 has run PHASE2_WARMUP_S (the meta-controller's first
+        greedy choices load code the actors had not run: +33 MiB of file pages, once)."""
         self.rss_rows = []
+        phase2_done = (self.phase2_at or 0.0) + PHASE2_WARMUP_S
         for incarnation in self.incarnations:
             points = [(t, judged) for t, _, judged in incarnation.rss]
             if not points:
                 continue
-            start = points[0][0] + RSS_WARMUP_S
+            start = max(points[0][0] + RSS_WARMUP_S, phase2_done)
             after = [v for t, v in points if t >= start]
             lived = points[-1][0] - start
             if lived < RSS_MIN_JUDGED_S or len(after) < 10:
@@ -655,8 +677,9 @@ class Soak:
                 f.problems.append(f"lost {f.lost} > bound {f.bound}")
             verdict = "yes" if f.recovered and not f.problems else "NO: " + "; ".join(
                 f.problems or ["not recovered"])
+            actors = seconds(f.actors_again_s) + (" (paced)" if f.actors_paced else "")
             rows.append(f"| {f.at:.0f} | {f.kind} | {f.target} | {seconds(f.learner_again_s)} | "
-                        f"{seconds(f.actors_again_s)} | {lost} | {verdict} |")
+                        f"{actors} | {lost} | {verdict} |")
         rows.append("")
         accounting = getattr(self, "accounting", None)
         if accounting:
