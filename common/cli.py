@@ -115,6 +115,9 @@ def exit_codes_text() -> str:
 
 
 _FAILURE_SAID = threading.Event()  # the main thread has printed the command's one line
+# Held while a thread's failure is logged and while the main thread prints its line, so that
+# the line is the last whatever the threads' timing (a check and a log call are two steps).
+_FAILURE_OUTPUT = threading.Lock()
 
 
 def _thread_failure_hook(command: str) -> None:
@@ -127,9 +130,11 @@ def _thread_failure_hook(command: str) -> None:
         failure = failure_exit(args.exc_value) if args.exc_value is not None else None
         if failure is None:
             default(args)
-        elif not _FAILURE_SAID.is_set():
-            logging.getLogger("hdqn").warning("hdqn %s: thread %s stopped: %s", command,
-                                              getattr(args.thread, "name", "?"), failure[1])
+            return
+        with _FAILURE_OUTPUT:
+            if not _FAILURE_SAID.is_set():
+                logging.getLogger("hdqn").warning("hdqn %s: thread %s stopped: %s", command,
+                                                  getattr(args.thread, "name", "?"), failure[1])
 
     threading.excepthook = hook
 
@@ -196,8 +201,9 @@ def main(argv: list[str] | None = None) -> int:
         if failure is None:
             raise  # not the user's mistake: the traceback says where
         code, text = failure
-        _FAILURE_SAID.set()
-        print(f"hdqn {args.command}: {text}", file=sys.stderr)
+        with _FAILURE_OUTPUT:
+            _FAILURE_SAID.set()
+            print(f"hdqn {args.command}: {text}", file=sys.stderr, flush=True)
         return code
 
 
