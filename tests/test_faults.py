@@ -43,6 +43,9 @@ TEST_PROFILE = load_config(None, ["run.domain=minigrid"], "test")
 # (OUTBOX_LIMIT messages) small, so that the paced learner samples it in seconds, not minutes.
 SEGMENT_STEPS = 12
 D1_MIN_SIZE = TEST_PROFILE.replay.d1_min_size
+# Room for every step of the module (some tens of thousands): a D1 that wraps evicts the
+# transitions whose frames it overwrites, and its size no longer adds up from what came in.
+D1_CAPACITY = 150_000
 
 
 def launcher_commands(port: int, run: str, run_dir: Path | str, *, profile: str = "test",
@@ -169,7 +172,8 @@ def live_run(tmp_path_factory) -> Iterator[LiveRun]:
     with started_run(tmp_path_factory.mktemp("faults"), RUN, overrides=(
             f"actor.segment_steps={SEGMENT_STEPS}",
             f"learner.checkpoint_every_s={CHECKPOINT_EVERY_S}",
-            f"replay.snapshot_interval_s={SNAPSHOT_EVERY_S}"), options=DOMAIN) as run:
+            f"replay.snapshot_interval_s={SNAPSHOT_EVERY_S}",
+            f"replay.d1_capacity={D1_CAPACITY}"), options=DOMAIN) as run:
         yield run
 
 
@@ -322,8 +326,9 @@ def test_replay_server_restarted_restores_its_snapshot_while_actors_hold_data(li
     # Nothing held was lost or refused: D1 is the snapshot written on SIGTERM plus what came
     # since.
     assert replay["restored"]["d1"] > 0 and replay["rejected_total"] == 0, replay["rejected"]
-    capacity = TEST_PROFILE.replay.d1_capacity
-    assert d1(status)["size"] == min(capacity, replay["restored"]["d1"] + d1(status)["inserted"])
+    came_in = replay["restored"]["d1"] + d1(status)["inserted"]
+    assert came_in < D1_CAPACITY, f"D1 filled up ({came_in} steps): raise D1_CAPACITY"
+    assert d1(status)["size"] == came_in
     # Per actor, the server's count (carried by the snapshot) reaches what the actor had sent:
     # a held segment dropped or refused would leave it short for good.
     sent = status["actor/actor-0"]["d1_steps_sent"]

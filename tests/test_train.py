@@ -27,9 +27,12 @@ def pid_alive(pid: int) -> bool:
 def test_local_training_run_end_to_end(tmp_path, processes):
     run = "e2e"
     run_dir = tmp_path / "run"
+    # MiniGrid: the launcher, its children and the run's files are the game's business only
+    # through the domain, and both networks learn within seconds (compose's local run and
+    # test_eval play Montezuma through the same processes and `hdqn eval`).
     launcher = processes.start(hdqn_command(
-        "train", "--profile", "test", "--run", run, "--run-dir", str(run_dir), "--port", "0",
-        "--duration", "400"), log_path=tmp_path / "train.log")
+        "train", "--profile", "test", "--domain", "minigrid", "--run", run, "--run-dir",
+        str(run_dir), "--port", "0", "--duration", "400"), log_path=tmp_path / "train.log")
     port = reported_port(run_dir / "router.port", launcher)
     settings = ZenohSettings(run=run, connect=(f"tcp/127.0.0.1:{port}",), connect_timeout_s=60)
     first_version = {}
@@ -78,8 +81,8 @@ def test_local_training_run_end_to_end(tmp_path, processes):
     # The run's own checkpoint is self-describing: eval and plot need nothing else.
     video = tmp_path / "play.mp4"
     played = subprocess.run(hdqn_command(
-        "eval", str(run_dir), "--episodes", "1", "--set", "montezuma.max_episode_steps=100",
-        "--video", str(video)), capture_output=True, text=True, timeout=120)
+        "eval", str(run_dir), "--episodes", "1", "--max-steps", "100", "--video", str(video)),
+        capture_output=True, text=True, timeout=120)
     assert played.returncode == 0, played.stderr
     assert "return" in played.stdout and video.stat().st_size > 10_000
     plotted = subprocess.run(hdqn_command("plot", str(run_dir)), capture_output=True, text=True,
