@@ -166,8 +166,15 @@ class VideoWriter:
             raise
 
     def close(self) -> None:
-        if self._frames is not None:
-            self._frames.close()
+        """End ffmpeg. A video it did not write is an error: closing never reads ffmpeg's exit
+        code, and a disk that fills before the header is written leaves no file behind."""
+        if self._frames is None:
+            return
+        self._frames.close()
+        if not self.path.is_file() or self.path.stat().st_size == 0:
+            if out_of_space(self.path.parent):
+                raise no_space(str(self.path))
+            raise OSError(f"ffmpeg wrote no video to {self.path}; its own lines above say why")
 
 
 def annotate(screen: np.ndarray, box: Sequence[int] | None, goal_name: str, score: float,
