@@ -233,8 +233,7 @@ class D1Table:
             raise ValueError("d1 holds no sampleable transition yet")
         drawn = [self._sampler.draw(batch_size, rng, self._filled, self._valid, self._is_valid)
                  for _ in range(count)]
-        slots, weights = drawn[0] if count == 1 else (
-            np.concatenate(column) for column in zip(*drawn, strict=True))
+        slots, weights = (np.concatenate(column) for column in zip(*drawn, strict=True))
         columns = [slots]
         for _ in range(self.stack):
             columns.append(self._prev[columns[-1]])
@@ -369,10 +368,6 @@ def _distinct_per_batch(chain: np.ndarray, count: int, capacity: int,
     by stack slots, `count` batches one after another) as indices into its batch's own slots,
     and how many distinct slots each batch has: one sort for all batches, each slot keyed by
     its batch."""
-    if count == 1:
-        unique, rows = np.unique(chain, return_inverse=True)
-        return unique.astype(np.int64), rows.reshape(chain.shape).astype(np.int32), \
-            np.array([len(unique)], np.int64)
     per_batch = len(chain) // count
     batch_of = np.arange(count, dtype=np.int64).repeat(per_batch)[:, None]
     unique, rows = np.unique(chain + batch_of * capacity, return_inverse=True)

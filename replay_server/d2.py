@@ -99,11 +99,10 @@ class D2Table:
             raise ValueError("d2 holds no transition yet")
         drawn = [self._sampler.draw(batch_size, rng, len(self), len(self), self._is_valid)
                  for _ in range(count)]
-        slots, weights = drawn[0] if count == 1 else (
-            np.concatenate(column) for column in zip(*drawn, strict=True))
+        slots, weights = (np.concatenate(column) for column in zip(*drawn, strict=True))
         stack = self.stack_shape[0]
-        per_table = np.arange(batch_size * stack, dtype=np.int32).reshape(batch_size, stack)
-        per_table = np.tile(per_table, (count, 1)) if count > 1 else per_table
+        per_table = np.tile(np.arange(batch_size * stack, dtype=np.int32).reshape(
+            batch_size, stack), (count, 1))
         slots = slots.astype(np.int64)
         refs = FrameRefs(slots=slots, generations=self._generation[slots])
         return refs, {
