@@ -43,6 +43,7 @@ from hdqn.common.transport.messages import (
     Status,
     columns,
 )
+from hdqn.common.transport.shared_tables import most_frame_rows
 
 _INT64_MAX = 2**63 - 1
 _NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}\Z")
@@ -540,7 +541,7 @@ def decode(payload: Payload, limits: WireLimits = DEFAULT_LIMITS,
 
 def batch_nbytes(shapes: Shapes, table: str, batch_size: int) -> int:
     """The most bytes a reply's arrays take, to refuse a request whose reply would be too big."""
-    frames = batch_size * (shapes.stack + 1) if table == "d1" else 2 * batch_size * shapes.stack
+    frames = most_frame_rows(table, shapes, batch_size)
     per_item = sum(np.dtype(_DTYPES[spec.dtype]).itemsize
                    * math.prod(spec.item_shape(shapes.dims))
                    for spec in columns(BATCH_TYPES[table]))
