@@ -165,6 +165,10 @@ class ReplayConfig:
     shared_tables_max_mib: int = _f(65_536, lo=1, hi=2**24, doc="the most shm or run_dir "
                                     "may take for both tables; more is a config error (auto: "
                                     "the tables stay in the process's memory)")
+    shared_tables_margin: float = _f(0.05, lo=0.0, hi=0.5, doc="of a shared table's ring, the "
+                                     "share next to be overwritten that is not sampled, so a "
+                                     "learner that gathers an answer's batches up to that many "
+                                     "writes after the draw finds them intact")
 
 
 @dataclass
@@ -206,11 +210,11 @@ class LearnerConfig:
     checkpoint_every_s: float = _f(300.0, lo=0.0)
     prefetch: int = _f(4, lo=1, hi=64, doc="sample queries in flight, and batches gathered "
                        "ahead of the update that takes them")
-    query_transitions: int = _f(1024, lo=1, hi=2**18, doc="on the replay server's host, the "
+    query_transitions: int = _f(2048, lo=1, hi=2**18, doc="on the replay server's host, the "
                                 "transitions one sample query asks for, in 1 to 64 batches: "
-                                "they share its round trip, decoding and draw, and each "
-                                "prefetch thread holds their frames (at most 35 MiB of D1's, "
-                                "55 MiB of D2's at 1024 Montezuma transitions) until queued")
+                                "they share its round trip, decoding and draw; a prefetch "
+                                "thread gathers the next batch of an answer once it has "
+                                "queued the last, so it holds one batch's frames whatever this is")
     shared_tables: bool = _f(True, doc="on the replay server's host, ask for indices and gather "
                              "the frames from its shared tables (replay.shared_tables); false: "
                              "every answer carries its frames")

@@ -17,8 +17,10 @@ server names new ones), gathers the frames itself, and checks after the gather t
 overwritten meanwhile; a batch that raced the ring's writer is counted (`raced`) and asked for
 again, never queued. A file it cannot or must not map makes it ask for whole frames from then
 on (`fell_back`), as a learner on another host does. One query asks for several batches
-(`learner.query_transitions`), gathered as soon as the answer arrives into reused buffers
-(`FrameBuffers`). The gathering happens in these threads, so the next batches are
+(`learner.query_transitions`), gathered one at a time, each once the last is queued, into
+reused buffers (`FrameBuffers`); the server draws none the ring's writer reaches within
+`replay.shared_tables_margin` writes, so gathering late costs no race. The gathering happens
+in these threads, so the next batches are
 ready while the learner updates on the current one; a CUDA learner gathers into pinned memory
 and these threads move the frames to the device too (`DeviceMover`), so the device does not
 wait for the host.
@@ -33,7 +35,7 @@ import itertools
 import queue
 import threading
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -154,26 +156,26 @@ class SharedTables:
                     mapped.popitem(last=False)  # unmapped once no gather uses it
             return arrays
 
-    def gather(self, reply: SharedSampleReply) -> list[Batch | None]:
-        """The reply's batches, as soon as it arrives (the longer an answer waits, the more of
-        it the ring's writer overtakes), each gathered from the mapped table into a buffer of
-        its own and checked after: None for a batch a slot of which was overwritten meanwhile.
-        Unmappable when the file cannot be used or the reply names slots beyond it."""
+    def gather(self, reply: SharedSampleReply) -> Iterator[Batch | None]:
+        """The reply's batches one at a time, each gathered from the mapped table into a buffer
+        of its own when asked for and checked after: None for a batch a slot of which was
+        overwritten meanwhile. A caller that is done with a batch before it asks for the next
+        lets the next reuse its buffer, still in the cache. Unmappable (at the first) when the
+        file cannot be used or the reply names slots beyond it."""
         arrays = self._arrays(reply)
         refs, ends = reply.refs, np.cumsum(reply.frame_counts).tolist()
         if int(refs.slots.max()) >= len(arrays["generation"]):
             raise Unmappable(f"{reply.file}: the answer names slots beyond the table")
         # Every buffer of a table and batch size has one shape, so each is reused.
         shape = (most_frame_rows(reply.table, self.shapes, reply.batch_size), *self.shapes.frame)
-        batches: list[Batch | None] = []
         for part, (start, end) in enumerate(zip([0, *ends[:-1]], ends, strict=True)):
             slots = refs.slots[start:end]
             rows = frame_rows(reply.table, self.shapes, end - start)
             frames = gather(reply.table, arrays, slots, self.buffers.lease(shape)[:rows])
             raced = not np.array_equal(arrays["generation"][slots],  # after the gather
                                        refs.generations[start:end])
-            batches.append(None if raced else reply.batch(part, frames))
-        return batches
+            yield None if raced else reply.batch(part, frames)
+            del frames  # the caller's batch alone keeps the buffer from the pool
 
 
 def batches_per_query(batch_size: int, transitions: int, most: int) -> int:
@@ -257,25 +259,25 @@ class Fetcher:
         """Queue the reply's batches gathered from the shared table (and moved, if so asked);
         one that raced the writer is counted and dropped, and the next query asks again. A
         table this fetcher cannot use makes every later request ask for whole frames."""
+        if self.shared is None:
+            return
         try:
-            batches = self.shared.gather(reply) if self.shared is not None else []
+            for batch in self.shared.gather(reply):
+                if self.stop.is_set():
+                    return
+                if batch is None:
+                    self.raced += 1
+                    if worth_logging(self.raced):
+                        self.log.info("%s: %d batches raced the replay ring's writer, asked "
+                                      "again", self.table, self.raced)
+                    continue
+                self.gathered += 1
+                self._queue(batch if self.move is None else self.move(batch))
         except Unmappable as error:
             if not self.fell_back:
                 self.log.warning("%s: cannot use the replay server's shared table (%s); asking "
                                  "for whole frames from now on", self.table, error)
             self.fell_back, self.host = str(error), ""
-            return
-        for batch in batches:
-            if self.stop.is_set():
-                return
-            if batch is None:
-                self.raced += 1
-                if worth_logging(self.raced):
-                    self.log.info("%s: %d batches raced the replay ring's writer, asked again",
-                                  self.table, self.raced)
-                continue
-            self.gathered += 1
-            self._queue(batch if self.move is None else self.move(batch))
 
     def _answer(self, replies: Any) -> SampleReply | SharedSampleReply | NotReady | None:
         """A batch of this table from the answers if one decodes, else the first `not_ready`

@@ -27,6 +27,7 @@ fits the ring. It is not thread-safe: the server serialises access.
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -213,6 +214,14 @@ class D1Table:
         floor = self._written - self.capacity
         return ((self._flags[slots] & _HAS_STEP) != 0) & (self._oldest[slots] >= floor)
 
+    def _drawable(self, margin: int) -> Callable[[np.ndarray], np.ndarray]:
+        """Valid, with no frame among the `margin` writes the ring overwrites next."""
+        if margin == 0:
+            return self._is_valid
+        floor = self._written - self.capacity + margin
+        return lambda slots: ((self._flags[slots] & _HAS_STEP) != 0) \
+            & (self._oldest[slots] >= floor)
+
     def sample(self, batch_size: int, rng: np.random.Generator) -> D1Batch:
         """A minibatch: each frame its stacks need once, and per transition the frames of s and
         s' (oldest first), the step's data, `indices` for `update_priorities` and importance
@@ -221,17 +230,22 @@ class D1Table:
         return D1Batch(frames=gather("d1", {"frames": self._frames}, refs.slots), **items)
 
     def sample_refs(self, batch_size: int, rng: np.random.Generator, count: int = 1,
-                    ) -> tuple[FrameRefs, dict[str, np.ndarray], np.ndarray]:
+                    margin: int = 0) -> tuple[FrameRefs, dict[str, np.ndarray], np.ndarray]:
         """What `count` calls of `sample` draw, one after another, their frames left where they
         are: the slots of each batch's distinct frames with their generations, every other
         column of the batches joined, and how many of the slots are each batch's.
 
         The draws are those of `count` separate calls; the stacks, frames and columns of all
-        batches are found at once, which is most of the cost of a small batch.
+        batches are found at once, which is most of the cost of a small batch. With a
+        `margin`, no transition is drawn that has a frame among the next `margin` writes, so
+        a learner that gathers the frames fewer writes later finds them intact.
         """
         if self._valid == 0:
             raise ValueError("d1 holds no sampleable transition yet")
-        drawn = [self._sampler.draw(batch_size, rng, self._filled, self._valid, self._is_valid)
+        if not 0 <= margin <= self.capacity // 2:
+            raise ValueError(f"margin: expected 0..{self.capacity // 2}, got {margin}")
+        drawable = self._drawable(margin)
+        drawn = [self._sampler.draw(batch_size, rng, self._filled, self._valid, drawable)
                  for _ in range(count)]
         slots, weights = (np.concatenate(column) for column in zip(*drawn, strict=True))
         columns = [slots]

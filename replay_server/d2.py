@@ -11,6 +11,8 @@ thread-safe: the server serialises access.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from hdqn.common.transport.messages import D2Batch, D2Transitions, FrameRefs, columns
@@ -80,9 +82,10 @@ class D2Table:
         self._written += n
         return n
 
-    @staticmethod
-    def _is_valid(slots: np.ndarray) -> np.ndarray:
-        return np.ones(len(slots), np.bool_)
+    def _drawable(self, margin: int) -> Callable[[np.ndarray], np.ndarray]:
+        """Not among the `margin` items the ring overwrites next."""
+        floor = self._written - self.capacity + margin
+        return lambda slots: self._generation[slots] >= floor
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> D2Batch:
         """A minibatch of stored transitions with `indices` and importance `weights`; its
@@ -91,13 +94,17 @@ class D2Table:
         return D2Batch(frames=gather("d2", self._columns, refs.slots), **items)
 
     def sample_refs(self, batch_size: int, rng: np.random.Generator, count: int = 1,
-                    ) -> tuple[FrameRefs, dict[str, np.ndarray], np.ndarray]:
+                    margin: int = 0) -> tuple[FrameRefs, dict[str, np.ndarray], np.ndarray]:
         """What `count` calls of `sample` draw, one after another, their stacks left where
         they are: the items' slots with their generations, every other column of the batches
-        joined (each batch's state rows index its own frames), and each batch's slot count."""
+        joined (each batch's state rows index its own frames), and each batch's slot count;
+        none of the next `margin` items to be overwritten (see `D1Table.sample_refs`)."""
         if self._written == 0:
             raise ValueError("d2 holds no transition yet")
-        drawn = [self._sampler.draw(batch_size, rng, len(self), len(self), self._is_valid)
+        if not 0 <= margin <= self.capacity // 2:
+            raise ValueError(f"margin: expected 0..{self.capacity // 2}, got {margin}")
+        drawable = self._drawable(margin)
+        drawn = [self._sampler.draw(batch_size, rng, len(self), len(self), drawable)
                  for _ in range(count)]
         slots, weights = (np.concatenate(column) for column in zip(*drawn, strict=True))
         stack = self.stack_shape[0]

@@ -329,7 +329,8 @@ class ReplayService:
                             len(table.storage), request.batch_size) is None:
                         count += 1
                     refs, items, frame_counts = table.storage.sample_refs(
-                        request.batch_size, table.rng, count)
+                        request.batch_size, table.rng, count, int(
+                            self.config.replay.shared_tables_margin * table.storage.capacity))
                     table.sampled += count * request.batch_size
                     table.shared_answers += count
         if reason is not None:

@@ -76,7 +76,7 @@ def answer(table: str, shared, drawn) -> SharedSampleReply:
 
 
 def gathered(learner: SharedTables, reply: SharedSampleReply) -> list:
-    return learner.gather(reply)
+    return list(learner.gather(reply))
 
 
 class Actors:
@@ -190,6 +190,65 @@ def test_a_batch_overtaken_by_the_writer_is_dropped_alone(tmp_path):
     shared.arrays["generation"][only_second[0]] = -1  # the writer starts rewriting it
     first, second, third = gathered(learner, answer("d1", shared, (refs, items, counts)))
     assert first is not None and second is None and third is not None
+
+
+@pytest.mark.parametrize("table_kind", ["d1", "d2"])
+def test_a_batch_gathered_fewer_writes_after_its_draw_than_the_margin_is_intact(tmp_path,
+                                                                            table_kind):
+    """The ring's next `margin` writes are never drawn: an answer gathered that many writes
+    late is whole, where without the margin most such answers race the writer."""
+    rng = np.random.default_rng(6)
+    capacity, margin, late = 200, 40, 36  # a write is a frame (d1) or an item (d2)
+
+    def table_for(margin_writes: int):
+        if table_kind == "d1":
+            table = D1Table(capacity, SMALL.frame, SMALL.stack)
+            actors = Actors(rng)
+
+            def write(n: int) -> None:
+                target = table._written + n
+                while table._written < target - 6:  # a segment writes at most 7 frames
+                    actors.fill(table, 1)
+        else:
+            table = D2Table(capacity, SMALL.state, SMALL.n_goals)
+
+            def write(n: int) -> None:
+                for _ in range(n // capacity):
+                    table.add(transitions(rng, capacity, SMALL))
+                table.add(transitions(rng, n % capacity, SMALL))
+        shared = create_table_file(tmp_path, file_name(RUN, str(margin_writes), TOKEN,
+                                                       table_kind), TOKEN, table_kind, SMALL,
+                                   capacity)
+        table.place(shared.arrays)
+        write(3 * capacity)  # wrapped
+        return table, shared, write
+
+    for margin_writes, raced_at_most, raced_at_least in ((margin, 0, 0), (0, 60, 20)):
+        table, shared, write = table_for(margin_writes)
+        learner = SharedTables(tmp_path, RUN, SMALL)
+        raced = 0
+        for _ in range(60):
+            reply = answer(table_kind, shared, table.sample_refs(16, rng, 1, margin_writes))
+            write(late)  # the learner gathers this late
+            raced += sum(batch is None for batch in gathered(learner, reply))
+        assert raced_at_least <= raced <= raced_at_most, (margin_writes, raced)
+
+
+def test_an_answers_batches_are_gathered_one_at_a_time_into_one_reused_buffer(tmp_path):
+    """A fetcher done with each batch before it takes the next (it queues it) gathers a whole
+    answer into one buffer, the one still in the cache."""
+    rng = np.random.default_rng(7)
+    table = D1Table(97, SMALL.frame, SMALL.stack)
+    shared = create_table_file(tmp_path, file_name(RUN, "0", TOKEN, "d1"), TOKEN, "d1", SMALL,
+                               97)
+    table.place(shared.arrays)
+    Actors(rng).fill(table, 40)
+    learner = SharedTables(tmp_path, RUN, SMALL)
+    addresses = set()
+    for batch in learner.gather(answer("d1", shared, table.sample_refs(16, rng, count=8))):
+        addresses.add(batch.frames.ctypes.data)
+        del batch
+    assert learner.buffers.allocated == 1 and len(addresses) == 1
 
 
 def test_a_frame_buffer_is_reused_only_once_nothing_uses_its_batch():
@@ -400,3 +459,22 @@ def test_a_remote_learners_request_gets_whole_frames(tmp_path):
     assert isinstance(there, SampleReply) and isinstance(nowhere, SampleReply)
     service.release_tables()
     assert not service.shared_files["d1"].path.exists()
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.25])
+def test_same_host_answers_name_no_frame_among_the_next_margin_writes(tmp_path, margin):
+    config = load_config(overrides=[f"run.run_dir={tmp_path}", f"run.name={RUN}",
+                                    "replay.d1_capacity=64", "replay.d2_capacity=16",
+                                    "replay.d1_min_size=1", "replay.d2_min_size=1",
+                                    "replay.pacing=off",
+                                    f"replay.shared_tables_margin={margin}"])
+    service = ReplayService(config, SMALL, REPLAY, process_logger("replay", "test"))
+    rng = np.random.default_rng(8)
+    for number in range(5):  # 155 frames: the ring of 64 wraps
+        service.insert(segment(rng, 30, 0, SMALL, Sender(RUN, "actor", "a0"), number, True))
+    floor = 5 * 31 - 64 + 16  # the write count of the first frame the next 16 writes spare
+    learner = Sender(RUN, "learner", "0")
+    lowest = min(int(service.sample(SampleRequest(learner, "d1", 8, i, service.host, count=8))
+                     .refs.generations.min()) for i in range(20))
+    service.release_tables()
+    assert (lowest >= floor) == (margin > 0), (lowest, floor)
