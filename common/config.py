@@ -166,9 +166,10 @@ class ReplayConfig:
                                     "may take for both tables; more is a config error (auto: "
                                     "the tables stay in the process's memory)")
     shared_tables_margin: float = _f(0.05, lo=0.0, hi=0.5, doc="of a shared table's ring, the "
-                                     "share next to be overwritten that is not sampled, so a "
-                                     "learner that gathers an answer's batches up to that many "
-                                     "writes after the draw finds them intact")
+                                     "share next to be overwritten that same-host answers do "
+                                     "not draw from (at least twice a paced learner's lead, at "
+                                     "most a quarter), so a learner that gathers an answer's "
+                                     "batches later than the draw finds them intact")
 
 
 @dataclass

@@ -43,7 +43,7 @@ from hdqn.common.transport.shared_tables import host_identity
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
 from hdqn.replay_server.rate_limiter import RateLimiter, configured_ratio, limiter_for
-from hdqn.replay_server.shared import share_tables
+from hdqn.replay_server.shared import share_tables, shared_margin
 from hdqn.replay_server.snapshot import load_newest_sound, save_snapshot
 
 SNAPSHOT_NAME = "snapshot.npz"
@@ -328,9 +328,12 @@ class ReplayService:
                     while count < request.count and table.limiter.try_sample(
                             len(table.storage), request.batch_size) is None:
                         count += 1
+                    writes = 1.0 if request.table == "d1" else \
+                        min(1.0, table.inserted / max(table.env_steps, 1))
+                    margin = shared_margin(self.config, request.table, table.storage.capacity,
+                                           writes)
                     refs, items, frame_counts = table.storage.sample_refs(
-                        request.batch_size, table.rng, count, int(
-                            self.config.replay.shared_tables_margin * table.storage.capacity))
+                        request.batch_size, table.rng, count, margin)
                     table.sampled += count * request.batch_size
                     table.shared_answers += count
         if reason is not None:

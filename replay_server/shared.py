@@ -26,6 +26,7 @@ from hdqn.common.transport.shared_tables import (
 )
 from hdqn.replay_server.d1 import D1Table
 from hdqn.replay_server.d2 import D2Table
+from hdqn.replay_server.rate_limiter import configured_ratio
 
 _MIB = 2**20
 
@@ -86,3 +87,19 @@ def _free_bytes(directory: Path) -> int | None:
     except OSError:
         return None
     return info.f_bavail * info.f_frsize
+
+
+def shared_margin(config: Config, table: str, capacity: int, writes_per_env_step: float) -> int:
+    """The writes ahead of a shared ring's writer that same-host answers draw nothing from, so
+    the batches a learner gathers late are intact: `replay.shared_tables_margin` of the ring,
+    and at least twice what a learner held to the cadence holds ahead (`learner.prefetch`
+    answers of `learner.query_transitions` and a batch, over the samples asked per env step,
+    times the ring's writes per env step: about 1 for D1's frames, 1 / option length for D2),
+    at most a quarter of the ring."""
+    margin = int(config.replay.shared_tables_margin * capacity)
+    ratio = configured_ratio(config, table)
+    if config.replay.pacing != "off" and ratio > 0:
+        learner = config.learner
+        held = learner.prefetch * (learner.query_transitions + learner.batch_size)
+        margin = max(margin, int(2 * held / ratio * writes_per_env_step))
+    return min(margin, capacity // 4)
