@@ -34,6 +34,7 @@ from hdqn.common.failures import (
     RouterUnreachable,
     no_space,
 )
+from hdqn.common.runtime import return_free_memory_periodically
 
 DOMAIN_NAMES, AGENT_NAMES = run_choices("domain"), agents.names()
 
@@ -57,6 +58,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("hdqn.actors.evaluate", "play a checkpoint: scores table, optional gameplay video"),
     "plot": ("hdqn.learner.plots", "the paper's Figure 6 and learner plots from a run's metrics"),
 }
+
+# The processes of a run, alive for hours: their free heap goes back to the system.
+LONG_LIVED = frozenset({"router", "replay", "learner", "actor"})
 
 
 @dataclass(frozen=True)
@@ -192,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=args.log_level,
                         format="%(asctime)s %(levelname)s %(message)s", stream=sys.stderr)
     _thread_failure_hook(args.command)
+    if args.command in LONG_LIVED:
+        return_free_memory_periodically()
     try:
         return int(importlib.import_module(args.module).run(args) or 0)
     except KeyboardInterrupt:

@@ -9,15 +9,19 @@ written with `atomic_write`, so a crash leaves the old file or the new one, neve
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import logging
 import os
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
 TEMPORARY_SUFFIX = ".partial"
+TRIM_EVERY_S = 2.0
 
 
 def process_logger(role: str, ident: str) -> logging.LoggerAdapter:
@@ -94,3 +98,29 @@ def remove_partial_writes(folder: str | Path) -> None:
     """Delete what crashed `atomic_write`s left in `folder`."""
     for leftover in Path(folder).glob(f".*{TEMPORARY_SUFFIX}"):
         leftover.unlink(missing_ok=True)
+
+
+def return_free_memory_periodically(interval_s: float = TRIM_EVERY_S) -> bool:
+    """Hand the memory glibc's malloc holds free back to the system every `interval_s`, from a
+    daemon thread; False where the C library has no `malloc_trim` (not glibc).
+
+    Zenoh reassembles every message in each process it passes through, a broadcast being 13.5 MB;
+    glibc raises its mmap threshold after the first such buffer is freed, so the later ones
+    come from its per-thread arenas, which keep them once freed. A router's RSS so stepped up by
+    a broadcast's worth at a burst (another process's restart) and stayed: +22% and +27% in a
+    30-minute soak. Trimming returns those pages (a router left quiet after bursts and restarts:
+    19 MiB of RssAnon, against 41-58 MiB untrimmed).
+    """
+    name = ctypes.util.find_library("c")
+    trim = getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+    if trim is None:
+        return False
+    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+
+    def loop() -> None:
+        while True:
+            time.sleep(interval_s)
+            trim(0)
+
+    threading.Thread(target=loop, name="malloc-trim", daemon=True).start()
+    return True
