@@ -11,6 +11,10 @@ env steps, with exploration) go to <out>/learn_minigrid.png, every number to
 <out>/learn_minigrid.json. Any task of the supported families runs; one without a budget here
 needs --steps.
 
+`--methods ... sb3-ppo sb3-dqn` adds Stable-Baselines3's PPO and DQN as rows of the same table
+(bench/sb3_minigrid.py: the RL Zoo's settings, the same budget, seeds and greedy evaluation;
+`pip install -e '.[bench]'` first).
+
 Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-6x6-v0] [--seeds 0 1 2]
      .venv/bin/python -m bench.learn_minigrid --env MiniGrid-UnlockPickup-v0 --steps 400000
      .venv/bin/python -m bench.learn_minigrid --quick      # 5x5, one seed each, a few minutes
@@ -35,6 +39,7 @@ from hdqn.common.harness.local_processes import hdqn_command
 from hdqn.common.model.networks import prepare_torch
 
 METHODS = ("hdqn", "dqn")
+SB3_METHODS = ("sb3-ppo", "sb3-dqn")  # pip install -e '.[bench]'; bench/sb3_minigrid.py
 BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000,
            "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000}
 EPISODES = 100
@@ -59,6 +64,20 @@ def train(env_id: str, method: str, seed: int, steps: int, run_dir: Path,
         sys.exit(f"{run_dir}: the run stopped by {result['stopped_by']} at "
                  f"{result['env_steps']:,} of {steps:,} env steps")
     return time.monotonic() - started
+
+
+def sb3_run(env_id: str, method: str, seed: int, steps: int, run_dir: Path) -> dict:
+    """One Stable-Baselines3 baseline, in a process of its own: its sb3.json."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    command = [sys.executable, "-m", "bench.sb3_minigrid", "--method", method.removeprefix(
+        "sb3-"), "--env", env_id, "--seed", str(seed), "--steps", str(steps), "--out",
+        str(run_dir)]
+    with open(run_dir / "train.log", "w") as log:
+        done = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, timeout=7200)
+    if done.returncode:
+        sys.exit(f"{method} exited with {done.returncode}; see {run_dir / 'train.log'} "
+                 f"(it needs pip install -e '.[bench]')")
+    return json.loads((run_dir / "sb3.json").read_text())
 
 
 def greedy(run_dir: Path, seed: int, solved_by: str) -> tuple[float, float, int]:
@@ -90,7 +109,8 @@ def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    colours = {"hdqn": "tab:blue", "dqn": "tab:orange"}
+    colours = {"hdqn": "tab:blue", "dqn": "tab:orange", "sb3-ppo": "tab:green",
+               "sb3-dqn": "tab:red"}
     top = max((max(run["curve"][0], default=0) for run in runs), default=1)
     edges = np.linspace(0, top, bins + 1)
     for run in runs:
@@ -103,7 +123,7 @@ def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
         ax.plot((edges[:-1] + edges[1:]) / 2, means, color=colours[run["method"]], alpha=0.8,
                 label=f"{run['method']} seed {run['seed']}")
     ax.set(xlabel="environment steps", ylabel="training episodes solving the task",
-           title=f"{runs[0]['env']}: h-DQN and flat DQN (with exploration)", ylim=(-0.02, 1.02))
+           title=f"{runs[0]['env']}: training episodes (with exploration)", ylim=(-0.02, 1.02))
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -118,7 +138,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="SEED",
                         help="run.seed of each run, e.g. --seeds 100 101 102 (default 0 1 2)")
     parser.add_argument("--steps", type=int, help="env steps per run (default: per env)")
-    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--methods", nargs="+", default=list(METHODS),
+                        choices=(*METHODS, *SB3_METHODS),
+                        help="hdqn dqn (default); sb3-ppo sb3-dqn need the bench extra")
     parser.add_argument("--out", default="results/learn_minigrid")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.NAME=VALUE", help="passed to every run (repeatable)")
@@ -135,19 +157,26 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     print(f"{env_id}: {', '.join(args.methods)}, seeds {' '.join(map(str, seeds))}, "
           f"{steps:,} env steps each, greedy success over {EPISODES} episodes", flush=True)
-    print(f"{'method':<6} {'env':<26} {'seed':>4} {'env steps':>10} {'greedy success':>15} "
+    print(f"{'method':<7} {'env':<26} {'seed':>4} {'env steps':>10} {'greedy success':>15} "
           f"{'mean return':>12} {'minutes':>8}", flush=True)
     runs = []
     started = time.monotonic()
     for seed in seeds:
         for method in args.methods:
             run_dir = out / f"{method}-{seed}"
-            seconds = train(env_id, method, seed, steps, run_dir, args.overrides)
-            success, ret, trained = greedy(run_dir, seed, solved_by)
+            if method in SB3_METHODS:
+                done = sb3_run(env_id, method, seed, steps, run_dir)
+                seconds, success, ret, trained = (done[k] for k in (
+                    "seconds", "greedy_success", "mean_return", "env_steps"))
+                learned = tuple(done["curve"])
+            else:
+                seconds = train(env_id, method, seed, steps, run_dir, args.overrides)
+                success, ret, trained = greedy(run_dir, seed, solved_by)
+                learned = curve(run_dir, solved_by)
             runs.append({"method": method, "env": env_id, "seed": seed, "env_steps": trained,
                          "greedy_success": success, "mean_return": ret, "seconds": seconds,
-                         "curve": curve(run_dir, solved_by)})
-            print(f"{method:<6} {env_id:<26} {seed:>4} {trained:>10,} {success:>15.2f} "
+                         "curve": learned})
+            print(f"{method:<7} {env_id:<26} {seed:>4} {trained:>10,} {success:>15.2f} "
                   f"{ret:>12.3f} {seconds / 60:>8.1f}", flush=True)
     for method in args.methods:
         mine = [run["greedy_success"] for run in runs if run["method"] == method]
