@@ -80,15 +80,24 @@ def sb3_run(env_id: str, method: str, seed: int, steps: int, run_dir: Path) -> d
     return json.loads((run_dir / "sb3.json").read_text())
 
 
-def greedy(run_dir: Path, seed: int, solved_by: str) -> tuple[float, float, int]:
-    """(greedy success, mean extrinsic return, env steps trained) of the newest checkpoint;
-    an episode succeeds where the event `solved_by` happens."""
+def greedy(run_dir: Path, seed: int, solved_by: str) -> tuple[float, float, int, dict]:
+    """(greedy success, mean extrinsic return, env steps trained, goal use) of the newest
+    checkpoint; an episode succeeds where the event `solved_by` happens. Goal use (h-DQN):
+    the share of the greedy meta-controller's choices per goal, how many options a solved
+    episode took, and the share of solved episodes that took one option (no subgoal)."""
     agent = load_agent(run_dir)
     prepare_torch(1)
     summaries = play(agent, EPISODES, epsilon=0.0, seed=10_000 + seed)
-    success = np.mean([s.events.get(solved_by, 0) > 0 for s in summaries])
+    solved = [s.events.get(solved_by, 0) > 0 for s in summaries]
     ret = np.mean([s.extrinsic_return for s in summaries])
-    return float(success), float(ret), int(agent.counters.get("env_steps", 0))
+    choices = [goal for s in summaries for goal in s.goals_chosen]
+    names = agent.domain.goal_names
+    options = [len(s.goals_chosen) for s, won in zip(summaries, solved, strict=True) if won]
+    use = {"chosen": {names[g]: choices.count(g) / len(choices) for g in sorted(set(choices))},
+           "options_per_solve": float(np.mean(options)) if options else None,
+           "one_option_solves": float(np.mean([n == 1 for n in options])) if options else None
+           } if choices else {}
+    return float(np.mean(solved)), float(ret), int(agent.counters.get("env_steps", 0)), use
 
 
 def curve(run_dir: Path, solved_by: str) -> tuple[list[float], list[float]]:
@@ -171,13 +180,19 @@ def main() -> None:
                 learned = tuple(done["curve"])
             else:
                 seconds = train(env_id, method, seed, steps, run_dir, args.overrides)
-                success, ret, trained = greedy(run_dir, seed, solved_by)
+                success, ret, trained, use = greedy(run_dir, seed, solved_by)
                 learned = curve(run_dir, solved_by)
             runs.append({"method": method, "env": env_id, "seed": seed, "env_steps": trained,
                          "greedy_success": success, "mean_return": ret, "seconds": seconds,
-                         "curve": learned})
+                         "curve": learned, "goal_use": use})
             print(f"{method:<7} {env_id:<26} {seed:>4} {trained:>10,} {success:>15.2f} "
                   f"{ret:>12.3f} {seconds / 60:>8.1f}", flush=True)
+            if use:
+                chosen = ", ".join(f"{goal} {share:.0%}" for goal, share in use["chosen"].items())
+                solves = "" if use["options_per_solve"] is None else (
+                    f"; a solved episode took {use['options_per_solve']:.1f} options, "
+                    f"{use['one_option_solves']:.0%} of them one")
+                print(f"        greedy meta-controller chose: {chosen}{solves}", flush=True)
     for method in args.methods:
         mine = [run["greedy_success"] for run in runs if run["method"] == method]
         print(f"{method}: greedy success {np.mean(mine):.2f} mean, {min(mine):.2f} worst seed")
