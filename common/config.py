@@ -98,6 +98,9 @@ class MinigridConfig:
                                     "times the grid's side in steps; 0: no limit")
     reward_scale: float = _f(1.0, lo=0.0, doc="the extrinsic reward (at most 1) times this")
     hidden: int = _f(256, lo=8, hi=4096, doc="units of each of the network's two hidden layers")
+    view: str = _f("grid", choices=("grid", "egocentric"), doc="grid: the grid from above; "
+                   "egocentric: the whole grid around the agent, turned to its way (a square "
+                   "of side 2 x the grid's side - 1)")
     step_cost: float = _f(0.0, lo=0.0, hi=1.0, doc="intrinsic reward -step_cost for each step "
                           "that does not reach the goal (the authors' -0.1 a step against +50): "
                           "it widens the gap between a step towards the goal and one wasted")

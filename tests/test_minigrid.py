@@ -196,3 +196,36 @@ def test_only_supported_tasks_and_valid_actions_are_taken():
     env.reset()
     with pytest.raises(ValueError, match=r"action must be an integer in \[0, 5\)"):
         env.step(int(Actions.done))
+
+
+def test_the_egocentric_view_is_the_grid_around_the_agent_turned_to_its_way():
+    """Through random play on 8x8: every cell of the grid lies in the view where it lies from
+    the agent (ahead is up, its left is left), the agent at the centre, beyond the grid walls;
+    and the domain's network takes the view's square."""
+    rng = np.random.default_rng(4)
+    env_id = "MiniGrid-DoorKey-8x8-v0"
+    ego, grid = GridEnv(env_id, 3, "egocentric"), GridEnv(env_id, 3, "grid")
+    (seen, _), (above, _) = ego.reset(), grid.reset()
+    side, centre = 2 * 8 - 1, 7
+    assert seen.shape == (1, len(ego.family.planes), side, side)
+    ways = [np.array(v) for v in ((1, 0), (0, 1), (-1, 0), (0, -1))]  # minigrid's 0..3
+    for _ in range(200):
+        facing = int(ego.task.agent_dir)
+        ahead, left = ways[facing], ways[(facing - 1) % 4]
+        agent = np.array(ego.task.agent_pos)
+        for x in range(8):
+            for y in range(8):
+                offset = np.array((x, y)) - agent
+                row, column = centre - offset @ ahead, centre - offset @ left
+                assert np.array_equal(seen[0, :, row, column], above[0, :, y, x])
+        assert seen[0, 0, 0, 0] == 1 or seen[0, 0, -1, -1] == 1  # beyond the grid: walls
+        action = int(rng.integers(len(ego.actions)))
+        (seen, *_, done, cut, _), (above, *_) = ego.step(action), grid.step(action)
+        if done or cut:
+            (seen, _), (above, _) = ego.reset(), grid.reset()
+    config = load_config(None, ["run.domain=minigrid", f"minigrid.env_id={env_id}",
+                                "minigrid.view=egocentric"])
+    domain = make_domain(config)
+    assert domain.shapes.frame == (len(ego.family.planes), side, side)
+    torso = domain.torso(len(ego.family.planes))
+    assert torso(torch.zeros(2, *domain.shapes.frame)).shape == (2, config.minigrid.hidden)

@@ -61,15 +61,15 @@ class MinigridDomain(Domain):
     def __init__(self, cfg: MinigridConfig) -> None:
         self.cfg = cfg
         self.hidden = cfg.hidden
-        probe = GridEnv(cfg.env_id)
+        probe = GridEnv(cfg.env_id, view=cfg.view)
         self.family = probe.family
         self.height, self.width = probe.height, probe.width
+        frame = probe.observation_space.shape[1:]  # (planes, rows, columns) in the view
         probe.close()
         family = self.family
         self.goal_names = tuple(goal.name for goal in family.goals)
         self.events = family.events
-        self.shapes = Shapes((len(family.planes), self.height, self.width), 1,
-                             len(family.actions), len(family.goals))
+        self.shapes = Shapes(frame, 1, len(family.actions), len(family.goals))
         self.reward_scale = cfg.reward_scale
         self.max_option_steps = cfg.option_limit_per_side * max(self.height, self.width)
         selection = np.zeros((len(family.goals), len(family.planes)), np.uint8)
@@ -83,7 +83,7 @@ class MinigridDomain(Domain):
         return self.family.solved_by
 
     def make_env(self, seed: int | None = None) -> GridEnv:
-        return GridEnv(self.cfg.env_id, seed)
+        return GridEnv(self.cfg.env_id, seed, self.cfg.view)
 
     def make_critic(self) -> GridCritic:
         return GridCritic(self.family, self.cfg.step_cost)
@@ -91,7 +91,7 @@ class MinigridDomain(Domain):
     def torso(self, in_channels: int) -> nn.Sequential:
         from hdqn.common.model.networks import grid_torso
 
-        return grid_torso(in_channels, self.height, self.width, self.hidden)
+        return grid_torso(in_channels, *self.shapes.frame[1:], self.hidden)
 
     def goal_masks(self, state: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
         planes = state[:, -1]  # (B, planes, H, W) of the newest frame

@@ -9,7 +9,13 @@ one). It is built from minigrid's own objects, read exactly: a door keeps its pl
 agent stands in the doorway, and a carried object's plane is empty. A layout that holds an
 object the family's vocabulary lacks is an error, never an object left out of the planes.
 
-minigrid computes an egocentric view on every step; nothing here uses it, so it is skipped
+With `view="egocentric"` the same planes are drawn around the agent instead: the whole grid on
+a square of side 2 x max(height, width) - 1 with the agent at its centre, turned so that it
+faces up, and the cells beyond the grid walls. A place is then where it lies from the agent and
+its way, which is what an action changes: the network sees "the key two cells ahead and one to
+the left" the same in every layout.
+
+minigrid computes a partial egocentric view on every step; nothing here uses it, so it is skipped
 (`gen_obs`), which makes a step some forty times cheaper and plays the same game. The actions
 are those the family's task needs. `info` of every reset and step holds: available (per goal,
 whether one of its objects lies on the grid, a door of its kind is not open, its goal square
@@ -49,20 +55,33 @@ def make_task(env_id: str) -> tuple[Any, Family]:
     return task, family
 
 
+VIEWS = ("grid", "egocentric")
+
+
+def view_side(view: str, height: int, width: int) -> tuple[int, int]:
+    """(height, width) of a frame of a grid of this size in this view."""
+    if view not in VIEWS:
+        raise ValueError(f"view: expected one of {', '.join(VIEWS)}, got {view!r}")
+    side = 2 * max(height, width) - 1
+    return (height, width) if view == "grid" else (side, side)
+
+
 class GridEnv(gym.Env):
-    """gymnasium API; observations uint8 (1, planes, height, width) of 0s and 1s."""
+    """gymnasium API; observations uint8 (1, planes, rows, columns) of 0s and 1s: the grid's
+    height and width, or the egocentric square (`view_side`)."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, env_id: str, seed: int | None = None) -> None:
+    def __init__(self, env_id: str, seed: int | None = None, view: str = "grid") -> None:
         self.task, self.family = make_task(env_id)
         self.env_id = env_id
+        self.view = view
         self.actions = self.family.actions
         self.render_mode = "rgb_array"
         self.height, self.width = self.task.height, self.task.width
         planes = len(self.family.planes)
-        self.observation_space = spaces.Box(0, 1, (1, planes, self.height, self.width),
-                                            np.uint8)
+        self.observation_space = spaces.Box(
+            0, 1, (1, planes, *view_side(view, self.height, self.width)), np.uint8)
         self.action_space = spaces.Discrete(len(self.actions))
         self._first_seed = FirstResetSeed(seed)
         self._goal_of = {(goal.type, goal.colour): index
@@ -71,7 +90,7 @@ class GridEnv(gym.Env):
                            for goal in range(len(self.family.goals))]
         self._carried_plane = {index: self.family.plane[f"carrying_{goal.name}"]
                                for index, goal in enumerate(self.family.goals) if goal.carriable}
-        self._static = np.zeros(self.observation_space.shape[1:], np.uint8)  # walls, goal
+        self._static = np.zeros((planes, self.height, self.width), np.uint8)  # walls, goal
         self._objects: list[Any] = []  # the layout's keys, balls, boxes and doors
         self._goals: list[int] = []  # each object's goal
         self._cells: list[Cell | None] = []  # where each lies; None: carried or gone
@@ -144,8 +163,18 @@ class GridEnv(gym.Env):
                 plane = planes[_door_state(obj)] if obj.type == "door" else planes[0]
                 frame[plane, cell[1], cell[0]] = 1
         x, y = self.agent_cell
-        frame[self.family.plane["agent_right"] + int(self.task.agent_dir), y, x] = 1
-        return frame[None]
+        facing = int(self.task.agent_dir)  # minigrid's: 0 right, 1 down, 2 left, 3 up
+        frame[self.family.plane["agent_right"] + facing, y, x] = 1
+        if self.view == "grid":
+            return frame[None]
+        side = self.observation_space.shape[2]
+        centre = side // 2
+        around = np.zeros((frame.shape[0], side, side), np.uint8)
+        around[0] = 1  # beyond the grid: walls
+        top, left = centre - y, centre - x
+        around[:, top:top + self.height, left:left + self.width] = frame
+        # Turned about the centre (odd side) so that the agent's way points up.
+        return np.ascontiguousarray(np.rot90(around, k=(facing + 1) % 4, axes=(1, 2)))[None]
 
     def _available(self) -> tuple[bool, ...]:
         available = [False] * len(self.family.goals)
