@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup run test test-compose lint mdp bench soak clean
+.PHONY: setup run test test-compose lint mdp bench soak soak-short clean
 
 setup: $(STAMP)
 
@@ -37,6 +37,13 @@ soak: setup
 	# A run under a fault schedule drawn from --seed, its invariants checked, one table printed
 	# (docs/operations.md, Soak); e.g. SOAK_ARGS="--domain montezuma --minutes 120 --seed 7".
 	$(BIN)/python -m bench.soak $(SOAK_ARGS)
+
+soak-short: setup
+	# CI's soak: three minutes of MiniGrid under six faults, every kind the soak promises
+	# (router restart, truncated checkpoint and snapshot, attach, detach) and one kill, every
+	# invariant checked; RSS is judged only in longer runs (a process must live 90 s past warm-up).
+	$(BIN)/python -m bench.soak --domain minigrid --minutes 3 --warmup 40 --fault-every 20 \
+		--seed 1 --out runs/soak-short
 
 lint: setup
 	$(BIN)/ruff check .
