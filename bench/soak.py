@@ -23,8 +23,9 @@ every exit path. At the end it prints one table and exits 1 when an invariant fa
   the steps unseen by the last status before each actor ended;
 - no process stuck: each live process answers its status within `STUCK_S`;
 - each process incarnation's RSS (/proc/PID/status VmRSS; the replay server's net of its
-  tables' filled share) grows at most 10% after warm-up (a minute after its start, and not
-  before the run's phase 2 has run 30 s); the series go to rss.csv and rss.png.
+  tables' filled share, a learner's net of the table files it maps) grows at most 10% after
+  warm-up (a minute after its start, and not before the run's phase 2 has run 30 s); the
+  series go to rss.csv and rss.png.
 
 Run: .venv/bin/python -m bench.soak --domain minigrid --minutes 30 --seed 1 [--profile test]
 (`make soak`). Exit 0: every invariant held; 1: one failed; 2: a bad option.
@@ -143,6 +144,22 @@ def memory_mib(pid: int) -> dict[str, float] | None:
         if name in MEMORY_FIELDS:
             found[name] = int(value.split()[0]) / 1024
     return found if "VmRSS" in found else None
+
+
+def table_mappings_mib(pid: int) -> float:
+    """The resident MiB of the replay server's table files a process maps (a learner on its
+    host: `hdqn+<run>+...` in /dev/shm or the run directory), from /proc/PID/smaps; 0 if gone."""
+    try:
+        text = Path(f"/proc/{pid}/smaps").read_text()
+    except OSError:
+        return 0.0
+    total, counting = 0, False
+    for line in text.splitlines():
+        if not line[:1].isupper():  # a mapping's header: address range ... path
+            counting = "/hdqn+" in line
+        elif counting and line.startswith("Rss:"):
+            total += int(line.split()[1])
+    return total / 1024
 
 
 def truncate(path: Path) -> None:
@@ -303,7 +320,11 @@ class Soak:
         return status
 
     def _judged_rss(self, incarnation: Incarnation, rss: float) -> float:
-        """The replay server's RSS net of its tables' filled share (they grow as they fill)."""
+        """The replay server's RSS net of its tables' filled share (they grow as they fill),
+        and a learner's net of the table files it maps (the server's, judged there: a
+        restarted server's new files fill as the old ones did)."""
+        if incarnation.role == "learner":
+            return rss - table_mappings_mib(incarnation.process.pid)
         counters = incarnation.last_status
         if incarnation.role != "replay" or not counters:
             return rss

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mmap
 import os
 import random
 import subprocess
@@ -9,7 +10,7 @@ import time
 
 import zenoh
 
-from bench.soak import memory_mib, schedule
+from bench.soak import memory_mib, schedule, table_mappings_mib
 from hdqn.common.runtime import TRIM_EVERY_S
 from hdqn.common.transport.session import (
     ZenohSettings,
@@ -17,6 +18,7 @@ from hdqn.common.transport.session import (
     open_session,
     wait_for_subscribers,
 )
+from hdqn.common.transport.shared_tables import SHM_DIRECTORY
 from tests.test_replay_server import HDQN, reported_port, stop_process
 
 PROMISED = {"router-restart", "truncated-checkpoint", "truncated-snapshot", "attach", "detach"}
@@ -83,3 +85,21 @@ def test_a_routers_memory_comes_back_after_bursts_of_broadcasts_and_restarts(tmp
         assert after <= before + 8, f"RssAnon {before:.0f} MiB before, {after:.0f} MiB after"
     finally:
         assert stop_process(router) == 0, log.read_text()
+
+
+def test_the_table_files_a_process_maps_are_counted_apart(tmp_path):
+    """A learner's mapping of the replay server's tables is the server's memory: the soak
+    counts what a mapped table file holds resident apart from the process's own."""
+    path = SHM_DIRECTORY / f"hdqn+soaktest+0+{os.getpid()}+{0:016x}+d1"
+    try:
+        with open(path, "wb") as handle:
+            handle.truncate(8 * 2**20)
+        with open(path, "r+b") as handle:
+            mapped = mmap.mmap(handle.fileno(), 0)
+        before = table_mappings_mib(os.getpid())
+        mapped[:] = b"\1" * len(mapped)  # every page touched: resident
+        assert table_mappings_mib(os.getpid()) - before >= 7.5
+        mapped.close()
+    finally:
+        path.unlink(missing_ok=True)
+    assert table_mappings_mib(2**22 + 1) == 0.0
