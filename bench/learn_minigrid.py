@@ -42,6 +42,10 @@ METHODS = ("hdqn", "dqn")
 SB3_METHODS = ("sb3-ppo", "sb3-dqn")  # pip install -e '.[bench]'; bench/sb3_minigrid.py
 BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000,
            "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000}
+# Per task, before --set: the settings the bench's larger sizes run with (every method alike).
+# The egocentric view: on 8x8 the grid from above failed every variant tried (docs/experiments.md).
+SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
+            "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric"]}
 EPISODES = 100
 
 
@@ -162,10 +166,12 @@ def main() -> None:
     if steps is None:
         parser.error(f"no default budget for {env_id}: give --steps")
     solved_by = FAMILIES[minigrid_family(env_id)].solved_by
+    settings = [*SETTINGS.get(env_id, []), *args.overrides]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"{env_id}: {', '.join(args.methods)}, seeds {' '.join(map(str, seeds))}, "
-          f"{steps:,} env steps each, greedy success over {EPISODES} episodes", flush=True)
+          f"{steps:,} env steps each, greedy success over {EPISODES} episodes; settings: "
+          f"{' '.join(settings) or 'the defaults'}", flush=True)
     print(f"{'method':<7} {'env':<26} {'seed':>4} {'env steps':>10} {'greedy success':>15} "
           f"{'mean return':>12} {'minutes':>8}", flush=True)
     runs = []
@@ -179,7 +185,7 @@ def main() -> None:
                     "seconds", "greedy_success", "mean_return", "env_steps"))
                 learned = tuple(done["curve"])
             else:
-                seconds = train(env_id, method, seed, steps, run_dir, args.overrides)
+                seconds = train(env_id, method, seed, steps, run_dir, settings)
                 success, ret, trained, use = greedy(run_dir, seed, solved_by)
                 learned = curve(run_dir, solved_by)
             runs.append({"method": method, "env": env_id, "seed": seed, "env_steps": trained,
@@ -197,7 +203,7 @@ def main() -> None:
         mine = [run["greedy_success"] for run in runs if run["method"] == method]
         print(f"{method}: greedy success {np.mean(mine):.2f} mean, {min(mine):.2f} worst seed")
     (out / "learn_minigrid.json").write_text(json.dumps(
-        {"env": env_id, "steps": steps, "settings": args.overrides, "runs": runs}, indent=1))
+        {"env": env_id, "steps": steps, "settings": settings, "runs": runs}, indent=1))
     plot(runs, out / "learn_minigrid.png")
     print(f"{(time.monotonic() - started) / 60:.1f} minutes in all; wrote "
           f"{out / 'learn_minigrid.png'} and {out / 'learn_minigrid.json'}")
