@@ -26,8 +26,8 @@ fits the ring. It is not thread-safe: the server serialises access.
 
 from __future__ import annotations
 
+import functools
 from collections import OrderedDict
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -210,17 +210,10 @@ class D1Table:
         """The per-slot arrays a snapshot holds beside the frames."""
         return {"prev": self._prev, "oldest": self._oldest, **self._values, "flags": self._flags}
 
-    def _is_valid(self, slots: np.ndarray) -> np.ndarray:
-        floor = self._written - self.capacity
-        return ((self._flags[slots] & _HAS_STEP) != 0) & (self._oldest[slots] >= floor)
-
-    def _drawable(self, margin: int) -> Callable[[np.ndarray], np.ndarray]:
-        """Valid, with no frame among the `margin` writes the ring overwrites next."""
-        if margin == 0:
-            return self._is_valid
+    def _is_valid(self, slots: np.ndarray, margin: int = 0) -> np.ndarray:
+        """Intact, and with no frame among the `margin` writes the ring overwrites next."""
         floor = self._written - self.capacity + margin
-        return lambda slots: ((self._flags[slots] & _HAS_STEP) != 0) \
-            & (self._oldest[slots] >= floor)
+        return ((self._flags[slots] & _HAS_STEP) != 0) & (self._oldest[slots] >= floor)
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> D1Batch:
         """A minibatch: each frame its stacks need once, and per transition the frames of s and
@@ -244,7 +237,7 @@ class D1Table:
             raise ValueError("d1 holds no sampleable transition yet")
         if not 0 <= margin <= self.capacity // 2:
             raise ValueError(f"margin: expected 0..{self.capacity // 2}, got {margin}")
-        drawable = self._drawable(margin)
+        drawable = functools.partial(self._is_valid, margin=margin)
         drawn = [self._sampler.draw(batch_size, rng, self._filled, self._valid, drawable)
                  for _ in range(count)]
         slots, weights = (np.concatenate(column) for column in zip(*drawn, strict=True))
