@@ -42,6 +42,7 @@ from hdqn.common.runtime import process_logger, stop_on_signals, worth_logging
 from hdqn.common.transport import codec
 from hdqn.common.transport.keys import Keys, check_key_chunk, default_actor_id
 from hdqn.common.transport.messages import HOLD_INSERTS, Params, Sender, Stats
+from hdqn.common.transport.params_parts import ParamsAssembler
 from hdqn.common.transport.session import (
     AliveWatcher,
     StatusResponder,
@@ -97,6 +98,7 @@ class Actor:
         self.agent = agent_named(config.run.agent)
         self.networks = make_networks(self.agent, self.domain, pick_device(config.actor.device))
         self.follower = ParameterFollower()
+        self.assembler = ParamsAssembler(self.limits)
         self.epsilon = 1.0
         self.phase = 1
         self.params_rejected = 0
@@ -145,15 +147,17 @@ class Actor:
         which may be below what its dead predecessor had broadcast: follow the new one."""
         self.presence[role]["joined" if joined else "left"] += 1
         if joined:
+            self.assembler.forget()
             self.follower.learner_joined()
             self.log.info("learner %s joined; taking its next parameters", ident)
         else:
             self.log.warning("learner %s left; acting with parameters v%d until one returns",
                              ident, self.follower.version)
 
-    def _decode_params(self, payload: bytes, what: str) -> Params | None:
+    def _join_params(self, payload: bytes, what: str) -> Params | None:
+        """The broadcast this part completes, if any."""
         try:
-            return codec.decode(payload, self.limits, Params)
+            return self.assembler.add(payload)
         except codec.WireError as error:
             self.params_rejected += 1
             if worth_logging(self.params_rejected):
@@ -162,16 +166,17 @@ class Actor:
             return None
 
     def _on_params(self, sample: zenoh.Sample) -> None:
-        message = self._decode_params(sample.payload.to_bytes(), "a parameter broadcast")
+        message = self._join_params(sample.payload.to_bytes(), "a parameter broadcast's part")
         if message is not None and not self.follower.offer(message):
             self._check_now.set()  # it looks old: is this actor ahead of the live learner?
 
     def _ask_latest(self) -> None:
         """Offer what the learner answers on params/latest."""
-        for reply in self.session.get(self.keys.params_latest, timeout=QUERY_TIMEOUT_S):
+        for reply in self.session.get(self.keys.params_latest, timeout=QUERY_TIMEOUT_S,
+                                      consolidation=zenoh.ConsolidationMode.NONE):  # every part
             if reply.ok is not None:
-                message = self._decode_params(reply.ok.payload.to_bytes(),
-                                              "the latest parameters")
+                message = self._join_params(reply.ok.payload.to_bytes(),
+                                            "a part of the latest parameters")
                 if message is not None:
                     self.follower.offer(message)
 
@@ -286,6 +291,7 @@ class Actor:
                     "silent_s": round(self.outbox.silent_s, 3),
                     "no_replay_s": round(self.outbox.no_replay_s, 3),
                     "params_rejected": self.params_rejected,
+                    "params_incomplete": self.assembler.incomplete,
                     "resyncs": self.follower.resyncs,
                     "learners": {"alive": len(self.learners.ids()),
                                  **self.presence["learner"]},

@@ -157,20 +157,22 @@ def netem_missing() -> str | None:
 
 
 def broadcast_bytes(domain: str, profile: str) -> int:
-    """The size of one encoded parameter broadcast of this run's networks."""
+    """The bytes of one parameter broadcast of this run's networks, its parts together."""
     import torch
 
     from hdqn.common.config import load_config
     from hdqn.common.domains import make_domain
     from hdqn.common.transport import codec
     from hdqn.common.transport.messages import Sender
+    from hdqn.common.transport.params_parts import split_params
     from hdqn.learner.core import Learner
 
     config = load_config(None, [f"run.domain={domain}"], profile)
     made = make_domain(config)
     core = Learner(config, made, torch.device("cpu"))
     limits = codec.WireLimits.of_run(made.shapes, config.zenoh.max_message_mib)
-    return len(codec.encode(core.params(Sender(config.run.name, "learner", "0")), limits))
+    return sum(map(len, split_params(core.params(Sender(config.run.name, "learner", "0")),
+                                     limits)))
 
 
 class TwoHosts:

@@ -41,6 +41,7 @@ from hdqn.common.transport.messages import (
     Shapes,
     Stats,
 )
+from hdqn.common.transport.params_parts import split_params
 from hdqn.common.transport.session import (
     AliveWatcher,
     StatusResponder,
@@ -94,7 +95,7 @@ class LearnerProcess:
         self.publisher = declare_data_publisher(session, keys.params)
         self.priority_publisher = (declare_data_publisher(session, keys.priorities(ident))
                                    if self.prioritized else None)
-        self._latest = b""
+        self._latest: list[bytes] = []  # the newest broadcast's parts
         self._lock = threading.Lock()  # the latest parameters, progress and episode stats
         self._progress: dict[str, ReplayProgress] = {}
         lc = config.learner
@@ -155,9 +156,9 @@ class LearnerProcess:
 
     def _on_latest(self, query: zenoh.Query) -> None:
         with self._lock:
-            payload = self._latest
-        if payload:
-            query.reply(self.keys.params_latest, payload)
+            parts = self._latest
+        for part in parts:
+            query.reply(self.keys.params_latest, part)
 
     def _on_actor(self, role: str, ident: str, joined: bool, alive: int) -> None:
         self.log.info("actor %s %s (%d alive)", ident, "joined" if joined else "left", alive)
@@ -190,10 +191,11 @@ class LearnerProcess:
 
     # --- what the core decides ------------------------------------------------------------
     def broadcast(self) -> None:
-        payload = codec.encode(self.core.params(self.sender), self.limits)
+        parts = split_params(self.core.params(self.sender), self.limits)
         with self._lock:
-            self._latest = payload
-        self.publisher.put(payload)
+            self._latest = parts
+        for part in parts:
+            self.publisher.put(part)
 
     def _send_priorities(self, table: str, indices: np.ndarray, td_errors: np.ndarray) -> None:
         """Proportional prioritization: the new priority of an item is its |TD error|."""

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from hdqn.common.transport import codec
 from hdqn.common.transport.codec import WireError, WireLimits
 from hdqn.common.transport.messages import (
+    SCHEMA_VERSION,
     Column,
     D1Batch,
     D1Segment,
@@ -21,6 +22,7 @@ from hdqn.common.transport.messages import (
     D2Transitions,
     NotReady,
     Params,
+    ParamsPart,
     PriorityUpdate,
     ReplayProgress,
     SampleReply,
@@ -71,6 +73,7 @@ def every_kind() -> list:
         PriorityUpdate(ACTOR, "d1", np.array([4, 9], np.int64), np.array([0.5, 2.0], np.float32)),
         Params(ACTOR, 7, {"controller.conv1.weight": RNG.standard_normal((32, 5, 8, 8)).astype(
             np.float32), "meta.fc.bias": np.zeros(6, np.float16)}, 0.35, 2, 1_000_000, 250_000),
+        ParamsPart(ACTOR, 7, 2, 3, 2_500_000, b"\x00\xff" * 100),
         Status(REPLAY, {"uptime_s": 3.5, "d1": {"size": 10, "sampler": "uniform"},
                         "ready": True}),
         Stats(ACTOR, {"episode_return": 400.0, "episodes": 12.0}),
@@ -406,9 +409,10 @@ _trees = st.recursive(_scalars, lambda children: st.one_of(
 @given(st.sampled_from(codec.KINDS), st.dictionaries(
     st.sampled_from(["episode", "first_step", "frames", "action", "goal", "start_state",
                      "table", "batch_size", "request_id", "batch", "arrays", "counters",
-                     "values", "version", "epsilon", "progress", "run", "role", "id"]), _trees))
+                     "values", "version", "epsilon", "progress", "part", "parts", "size", "data",
+                     "run", "role", "id"]), _trees))
 def test_well_formed_maps_with_wrong_contents_are_refused(kind, fields):
-    body = {"v": 2, "kind": kind, "run": "r", "role": "actor", "id": "0", **fields}
+    body = {"v": SCHEMA_VERSION, "kind": kind, "run": "r", "role": "actor", "id": "0", **fields}
     try:
         payload = msgpack.packb(body, use_bin_type=True)
     except (OverflowError, ValueError):

@@ -17,7 +17,9 @@ D1 segments that repeat steps the actor already sent (valid on the wire, refused
 episode continuity as "inconsistent"), and messages of another run. A mutation that decodes
 to a valid new episode, D2 batch, stats message or sample request is a forgery only
 authentication stops (test_secure.py): it is left out, except on `params`, where every
-mutation is sent (a valid one with a huge version is what must not freeze the actor).
+mutation is sent (a valid one with a huge version is what must not freeze the actor), each a
+mutated whole broadcast cut into parts as the learner cuts its own (a part's own checks are
+test_params_parts.py's).
 
 "Only genuine data" is checked by counts, which is sound here because every step and
 transition has one sender: at one instant (the actor's counters read before and after the
@@ -55,6 +57,7 @@ from hdqn.common.transport.messages import (
     Stats,
     Status,
 )
+from hdqn.common.transport.params_parts import ParamsAssembler, cut_into_parts, split_params
 from hdqn.common.transport.session import (
     alive_members,
     declare_data_publisher,
@@ -69,6 +72,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("fuzz-live")]
 RUN = "fuzzed"
 KEYS = Keys(RUN)
 ACTOR = "actor-0"
+LEARNER = Sender(RUN, "learner", "0")
 SEED = 13
 # MiniGrid, as the faults' run: what is checked is the wire, whatever the game, and its
 # broadcasts are small enough to mutate by the hundred.
@@ -112,10 +116,12 @@ def counters(run: LiveRun, role: str) -> dict[str, Any]:
 
 
 class Capture:
-    """Genuine payloads of each kind, as they go by."""
+    """Genuine payloads of each kind, as they go by; for "params", whole broadcasts joined
+    from their parts (mutations are made of the whole, and sent in parts)."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.payloads: dict[str, list[bytes]] = collections.defaultdict(list)
+        self._assembler = ParamsAssembler(LIMITS)
         self._lock = threading.Lock()
         self._subscribers = [
             session.declare_subscriber(key, lambda sample, kind=kind: self._keep(kind, sample))
@@ -123,9 +129,15 @@ class Capture:
                               ("stats", KEYS.stats_of("actor")))]
 
     def _keep(self, kind: str, sample: zenoh.Sample) -> None:
+        payload = sample.payload.to_bytes()
+        if kind == "params":
+            joined = self._assembler.add(payload)
+            if joined is None:
+                return
+            payload = codec.encode(joined, LIMITS)
         with self._lock:
             if len(self.payloads[kind]) < (3 if kind == "params" else 40):
-                self.payloads[kind].append(sample.payload.to_bytes())
+                self.payloads[kind].append(payload)
 
     def enough(self) -> bool:
         with self._lock:
@@ -174,15 +186,19 @@ def test_every_status_reply_comes_on_its_own_processes_key(fuzz_run):
     assert set(fuzz_run.status()) == {f"{role}/{ident}" for role, ident in members}
 
 
+def genuine_params(captured: dict[str, list[bytes]]) -> Params:
+    return codec.decode(captured["params"][0], LIMITS, Params)
+
+
 def test_a_forged_broadcast_with_a_huge_version_does_not_freeze_the_actor(fuzz_run, captured):
-    genuine = codec.decode(captured["params"][0], LIMITS, Params)
-    forged = codec.encode(dataclasses.replace(genuine, version=2**40), LIMITS)
+    forged = split_params(dataclasses.replace(genuine_params(captured), version=2**40), LIMITS)
     before = counters(fuzz_run, "actor")
     publisher = declare_data_publisher(fuzz_run.session, KEYS.params)
     try:
         assert wait_for_subscribers(publisher, 10)
-        publisher.put(forged)
-        publisher.put(forged)  # a first put just after matching can be lost (test_secure.py)
+        for _ in range(2):  # a first put just after matching can be lost (test_secure.py)
+            for part in forged:
+                publisher.put(part)
     finally:
         publisher.undeclare()
     # Taken, found ahead of the live learner (a resync), and left for the learner's versions.
@@ -379,6 +395,8 @@ def test_mutated_messages_are_rejected_and_counted_and_the_run_goes_on(fuzz_run,
         for kind in itertools.chain.from_iterable(
                 itertools.repeat(k, n) for k, n in COUNTS.items()):
             payload = mutate(rng, _pick(rng, captured[kind]))
+            if kind == "params" and not payload:  # a broadcast has parts only when it has bytes
+                payload = PROBE
             reason = predict(kind, payload)
             if kind == "sample":
                 if reason is None:
@@ -386,12 +404,14 @@ def test_mutated_messages_are_rejected_and_counted_and_the_run_goes_on(fuzz_run,
                 replies = list(session.get(KEYS.sample, payload=payload, timeout=10))
                 if [r.err is not None for r in replies] == [True]:
                     expected[f"sample.{reason}"] += 1
-            elif reason is not None or kind == "params":
-                publishers[kind].put(payload)
-                if kind in ("d1", "d2"):
-                    expected[f"{kind}.{reason}"] += 1
-                elif reason is not None:
+            elif kind == "params":  # in parts, as a learner sends it: each its own broadcast
+                for part in cut_into_parts(payload, LEARNER, 2**62 + sent[kind], LIMITS):
+                    publishers[kind].put(part)
+                if reason is not None:
                     expected[kind] += 1
+            elif reason is not None:
+                publishers[kind].put(payload)
+                expected[f"{kind}.{reason}" if kind in ("d1", "d2") else kind] += 1
             else:
                 continue
             sent[kind] += 1
@@ -443,10 +463,11 @@ def the_largest_version_is_taken_and_resynced_from(run: LiveRun, captured: dict[
     publisher = declare_data_publisher(run.session, KEYS.params)
     try:
         assert wait_for_subscribers(publisher, 10)
-        largest = codec.encode(dataclasses.replace(
-            codec.decode(captured["params"][0], LIMITS, Params), version=2**63 - 1), LIMITS)
-        publisher.put(largest)
-        publisher.put(largest)  # a first put just after matching can be lost
+        largest = split_params(dataclasses.replace(genuine_params(captured), version=2**63 - 1),
+                               LIMITS)
+        for _ in range(2):  # a first put just after matching can be lost
+            for part in largest:
+                publisher.put(part)
     finally:
         publisher.undeclare()
     run.wait_status("the learner updating and actor-0 resynced from 2**63 - 1, following it",

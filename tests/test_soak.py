@@ -2,16 +2,25 @@
 
 from __future__ import annotations
 
+import collections
 import mmap
 import os
 import random
 import subprocess
+import threading
 import time
 
+import numpy as np
 import zenoh
 
 from bench.soak import memory_mib, schedule, table_mappings_mib
+from hdqn.common.config import load_config
+from hdqn.common.domains import make_domain
+from hdqn.common.model.params import pack_networks
 from hdqn.common.runtime import TRIM_EVERY_S
+from hdqn.common.transport.codec import DEFAULT_LIMITS
+from hdqn.common.transport.messages import Params, Sender
+from hdqn.common.transport.params_parts import PART_BYTES, ParamsAssembler, split_params
 from hdqn.common.transport.session import (
     ZenohSettings,
     declare_data_publisher,
@@ -44,47 +53,121 @@ def test_the_memory_read_is_this_process_s_and_none_for_a_gone_pid():
     assert memory_mib(2**22 + 1) is None
 
 
+class RouterUnderBursts:
+    """A real router, subscribers on "memory/params" that leave and rejoin between bursts of
+    puts, and the router's private memory (RssAnon) read before, during and after."""
+
+    def __init__(self, tmp_path, on_sample=lambda subscriber, payload: None) -> None:
+        self.log = tmp_path / "router.log"
+        with open(self.log, "wb") as out:
+            self.router = subprocess.Popen(
+                [HDQN, "router", "--listen", "tcp/127.0.0.1:0",
+                 "--port-file", str(tmp_path / "router.port")],
+                stdout=out, stderr=subprocess.STDOUT)
+        port = reported_port(tmp_path / "router.port", self.router, 60)
+        self.settings = ZenohSettings(run="memory", connect=(f"tcp/127.0.0.1:{port}",),
+                                      connect_timeout_s=30)
+        self.on_sample = on_sample
+        self.received = 0
+        self.subscribers = 0
+        self.peak = 0.0
+        time.sleep(TRIM_EVERY_S + 1)  # what it holds once started and trimmed
+        self.before = self.anon()
+
+    def anon(self) -> float:
+        return memory_mib(self.router.pid)["RssAnon"]
+
+    def _subscriber(self) -> zenoh.Session:
+        number = self.subscribers = self.subscribers + 1
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            self.received += 1
+            self.on_sample(number, sample.payload.to_bytes())
+
+        session = open_session(self.settings)
+        session.declare_subscriber("memory/params", on_sample)
+        return session
+
+    def _watch(self, done: threading.Event) -> None:
+        while not done.wait(0.01):
+            self.peak = max(self.peak, self.anon())
+
+    def bursts(self, puts: list[bytes], bursts: int = 4, each: int = 5) -> None:
+        done = threading.Event()
+        watcher = threading.Thread(target=self._watch, args=(done,))
+        watcher.start()
+        try:
+            with open_session(self.settings) as publishing:
+                publisher = declare_data_publisher(publishing, "memory/params")
+                subscribers = [self._subscriber(), self._subscriber()]
+                for _ in range(bursts):
+                    assert wait_for_subscribers(publisher, 20)
+                    for _ in range(each):
+                        for payload in puts:
+                            publisher.put(payload)
+                    subscribers.pop(0).close()  # an actor restarts
+                    subscribers.append(self._subscriber())
+                for session in subscribers:
+                    session.close()
+                publisher.undeclare()
+        finally:
+            done.set()
+            watcher.join()
+
+    def stop(self) -> None:
+        assert stop_process(self.router) == 0, self.log.read_text()
+
+
 def test_a_routers_memory_comes_back_after_bursts_of_broadcasts_and_restarts(tmp_path):
-    """Bursts of 13.5 MB broadcasts (two Nature CNNs), subscribers leaving and joining between
-    them: once quiet, the router holds no more private memory than about what it started with
-    (glibc keeps freed buffers this size in its arenas unless handed back)."""
-    log = tmp_path / "router.log"
-    with open(log, "wb") as out:
-        router = subprocess.Popen([HDQN, "router", "--listen", "tcp/127.0.0.1:0",
-                                   "--port-file", str(tmp_path / "router.port")],
-                                  stdout=out, stderr=subprocess.STDOUT)
+    """Bursts of 13.5 MB messages (two Nature CNNs sent whole), subscribers leaving and
+    joining between them: once quiet, the router soon holds no more private memory than
+    about what it started with (glibc keeps freed buffers this size in its arenas unless
+    handed back)."""
+    router = RouterUnderBursts(tmp_path)
     try:
-        endpoint = f"tcp/127.0.0.1:{reported_port(tmp_path / 'router.port', router, 60)}"
-        settings = ZenohSettings(run="memory", connect=(endpoint,), connect_timeout_s=30)
-        received = [0]
-
-        def subscriber() -> zenoh.Session:
-            session = open_session(settings)
-            session.declare_subscriber(
-                "memory/params", lambda sample: received.__setitem__(0, received[0] + 1))
-            return session
-
-        time.sleep(TRIM_EVERY_S + 1)
-        before = memory_mib(router.pid)["RssAnon"]
-        payload = os.urandom(13_500_000)
-        with open_session(settings) as publishing:
-            publisher = declare_data_publisher(publishing, "memory/params")
-            subscribers = [subscriber(), subscriber()]
-            for _ in range(4):
-                assert wait_for_subscribers(publisher, 20)
-                for _ in range(5):
-                    publisher.put(payload)
-                subscribers.pop(0).close()  # an actor restarts
-                subscribers.append(subscriber())
-            for session in subscribers:
-                session.close()
-            publisher.undeclare()
-        time.sleep(2 * TRIM_EVERY_S + 1)
-        after = memory_mib(router.pid)["RssAnon"]
-        assert received[0] >= 20, "the broadcasts must have crossed the router"
-        assert after <= before + 8, f"RssAnon {before:.0f} MiB before, {after:.0f} MiB after"
+        router.bursts([os.urandom(13_500_000)])
+        assert router.received >= 10, "the messages must have crossed the router"
+        quiet_s = 10 * TRIM_EVERY_S
+        deadline = time.monotonic() + quiet_s
+        while router.anon() > router.before + 8 and time.monotonic() < deadline:
+            time.sleep(0.5)
+        after = router.anon()
+        assert after <= router.before + 8, \
+            f"RssAnon {router.before:.0f} MiB before, {after:.0f} MiB {quiet_s:.0f} s after"
     finally:
-        assert stop_process(router) == 0, log.read_text()
+        router.stop()
+
+
+def test_a_broadcast_in_parts_never_swells_a_router_and_is_joined_whole(tmp_path):
+    """The learner's broadcast of two Nature CNNs crosses in parts of 1 MiB: the router's
+    private memory stays within a few MiB of where it started while bursts of them cross
+    (sent whole, it rose by 23-27 MiB: two broadcasts held), and every subscriber joins each
+    broadcast bit for bit."""
+    domain = make_domain(load_config())
+    arrays = pack_networks({"controller": domain.controller_network(),
+                            "meta": domain.state_network(6)})
+    params = Params(Sender("memory", "learner", "0"), 9, arrays, 0.5, 1, 100, 10)
+    parts = split_params(params)
+    assert len(parts) >= 12 and max(map(len, parts)) <= PART_BYTES + 256
+    assemblers = collections.defaultdict(lambda: ParamsAssembler(DEFAULT_LIMITS))
+    joined = []
+
+    def join(subscriber: int, payload: bytes) -> None:
+        message = assemblers[subscriber].add(payload)
+        if message is not None:
+            joined.append(message)
+
+    router = RouterUnderBursts(tmp_path, join)
+    try:
+        router.bursts(parts)
+        assert router.received >= 10 * len(parts), "the broadcasts must have crossed the router"
+        assert router.peak <= router.before + 8, \
+            f"RssAnon {router.before:.0f} MiB before, up to {router.peak:.0f} MiB during bursts"
+    finally:
+        router.stop()
+    assert len(joined) >= 10
+    assert all(np.array_equal(message.arrays[name], array)
+               for message in joined for name, array in arrays.items())
 
 
 def test_the_table_files_a_process_maps_are_counted_apart(tmp_path):

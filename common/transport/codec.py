@@ -32,6 +32,7 @@ from hdqn.common.transport.messages import (
     Message,
     NotReady,
     Params,
+    ParamsPart,
     PriorityUpdate,
     ReplayProgress,
     SampleReply,
@@ -390,6 +391,18 @@ def _params(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> Params:
                   _int(m, "phase"), _int(m, "env_steps"), _int(m, "updates"))
 
 
+def _params_part(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> ParamsPart:
+    size = _int(m, "size", 1, limits.max_payload)
+    parts = _int(m, "parts", 1, size)
+    data = _get(m, "data")
+    if not isinstance(data, bytes):
+        raise WireError("bad_type", f"data: expected bytes, got {type(data).__name__}")
+    if not 1 <= len(data) <= size:
+        raise WireError("bad_shape", f"data: expected 1..{size} bytes, got {len(data)}")
+    return ParamsPart(sender, _int(m, "version"), _int(m, "part", 0, parts - 1), parts, size,
+                      data)
+
+
 def _stats(m: Mapping[str, Any], sender: Sender, limits: WireLimits) -> Stats:
     values = {}
     for name, value in _map(m, "values", limits).items():
@@ -442,6 +455,10 @@ _KINDS: tuple[_Kind, ...] = (
                      "env_steps": m.env_steps, "updates": m.updates,
                      "arrays": {k: _pack_array(a) for k, a in m.arrays.items()}},
           _params),
+    _Kind("params_part", ParamsPart,
+          lambda m: {"version": m.version, "part": m.part, "parts": m.parts, "size": m.size,
+                     "data": m.data},
+          _params_part),
     _Kind("status", Status, lambda m: {"counters": m.counters},
           lambda m, s, lim: Status(s, _counters(_map(m, "counters", lim), "counters", lim,
                                                 nested=True))),

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 TABLES = ("d1", "d2")
 HOLD_INSERTS = "hold_inserts"  # a replay server's status: actors hold their data for now
 
@@ -350,6 +350,19 @@ class Params:
     updates: int
 
 
+@dataclass(frozen=True)
+class ParamsPart:
+    """One piece of an encoded `Params`, which crosses in pieces (`params_parts.py`): `part`
+    of `parts`, the whole being `size` bytes."""
+
+    sender: Sender
+    version: int
+    part: int
+    parts: int
+    size: int
+    data: bytes
+
+
 Scalar = int | float | str | bool
 
 
@@ -370,4 +383,4 @@ class Stats:
 
 
 Message = (D1Segment | D2Transitions | SampleRequest | SampleReply | SharedSampleReply | NotReady
-           | PriorityUpdate | Params | Status | Stats)
+           | PriorityUpdate | Params | ParamsPart | Status | Stats)
