@@ -49,6 +49,7 @@ from hdqn.common.transport.session import (
     add_zenoh_arguments,
     declare_data_publisher,
     declare_liveliness,
+    every_reply,
     open_session,
     status_replies,
     zenoh_settings,
@@ -172,13 +173,10 @@ class Actor:
 
     def _ask_latest(self) -> None:
         """Offer what the learner answers on params/latest."""
-        for reply in self.session.get(self.keys.params_latest, timeout=QUERY_TIMEOUT_S,
-                                      consolidation=zenoh.ConsolidationMode.NONE):  # every part
-            if reply.ok is not None:
-                message = self._join_params(reply.ok.payload.to_bytes(),
-                                            "a part of the latest parameters")
-                if message is not None:
-                    self.follower.offer(message)
+        for payload in every_reply(self.session, self.keys.params_latest, QUERY_TIMEOUT_S):
+            message = self._join_params(payload, "a part of the latest parameters")
+            if message is not None:
+                self.follower.offer(message)
 
     def fetch_latest(self, timeout_s: float) -> None:
         """Ask the learner for its newest parameters; retries until the timeout."""

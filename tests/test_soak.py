@@ -24,10 +24,12 @@ from hdqn.common.transport.params_parts import PART_BYTES, ParamsAssembler, spli
 from hdqn.common.transport.session import (
     ZenohSettings,
     declare_data_publisher,
+    every_reply,
     open_session,
     wait_for_subscribers,
 )
 from hdqn.common.transport.shared_tables import SHM_DIRECTORY
+from tests.conftest import wait_until
 from tests.test_replay_server import HDQN, reported_port, stop_process
 
 PROMISED = {"router-restart", "truncated-checkpoint", "truncated-snapshot", "attach", "detach"}
@@ -163,6 +165,18 @@ def test_a_broadcast_in_parts_never_swells_a_router_and_is_joined_whole(tmp_path
         assert router.received >= 10 * len(parts), "the broadcasts must have crossed the router"
         assert router.peak <= router.before + 8, \
             f"RssAnon {router.before:.0f} MiB before, up to {router.peak:.0f} MiB during bursts"
+        # params/latest answers in the same parts, one reply each: an actor asking gets them all
+        with open_session(router.settings) as learner, open_session(router.settings) as actor:
+            key = "memory/params/latest"
+            learner.declare_queryable(key, lambda query: [query.reply(key, p) for p in parts])
+
+            def latest() -> list[Params]:
+                asked = ParamsAssembler(DEFAULT_LIMITS)
+                return [m for m in map(asked.add, every_reply(actor, key, 5)) if m is not None]
+
+            answer = wait_until(latest, 20, "the parameters whole from params/latest")
+            assert len(answer) == 1
+            joined.extend(answer)
     finally:
         router.stop()
     assert len(joined) >= 10

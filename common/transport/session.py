@@ -228,6 +228,14 @@ def listening_locators(session: zenoh.Session) -> list[str]:
                           f"{ADMIN_QUERY_S:.0f} s: its listening port is unknown")
 
 
+def every_reply(session: zenoh.Session, key: str, timeout_s: float) -> Iterator[bytes]:
+    """The payload of every reply to a query of `key`. A queryable may answer in several
+    replies on one key (a broadcast's parts), which Zenoh's default consolidation cuts to one."""
+    for reply in session.get(key, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is not None:
+            yield reply.ok.payload.to_bytes()
+
+
 def wait_for_subscribers(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     """Wait until some subscriber matches (what is put before that is lost); says if one does."""
     deadline = time.monotonic() + timeout_s
