@@ -49,9 +49,9 @@ class _Assembly:
 class ParamsAssembler:
     """Joins broadcasts from their parts (any thread). At most ASSEMBLING broadcasts wait for
     parts, each holding at most the size it announced, so at most ASSEMBLING times
-    `limits.max_payload` bytes are held: a part of a
-    newer broadcast drops the broadcast touched longest ago (counted in `incomplete`); a
-    broadcast cut by a partition is then replaced by the next."""
+    `limits.max_payload` bytes are held: a part of a newer broadcast drops the broadcast
+    touched longest ago (counted in `incomplete`); a broadcast cut by a partition is then
+    replaced by the next."""
 
     def __init__(self, limits: codec.WireLimits) -> None:
         self.limits = limits
