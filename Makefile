@@ -36,7 +36,12 @@ test-compose: setup
 soak: setup
 	# A run under a fault schedule drawn from --seed, its invariants checked, one table printed
 	# (docs/operations.md, Soak); e.g. SOAK_ARGS="--domain montezuma --minutes 120 --seed 7".
+	# Then two hosts in network namespaces with a partition between them (bench/two_hosts.py),
+	# skipped with its reason where namespaces cannot be made (its exit code 3).
 	$(BIN)/python -m bench.soak $(SOAK_ARGS)
+	$(BIN)/python -m bench.two_hosts; status=$$?; \
+		if [ $$status -eq 3 ]; then echo "two hosts: skipped (the reason is above)"; \
+		else exit $$status; fi
 
 soak-short: setup
 	# CI's soak: three minutes of MiniGrid under six faults, every kind the soak promises
