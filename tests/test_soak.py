@@ -129,13 +129,8 @@ def test_a_routers_memory_comes_back_after_bursts_of_broadcasts_and_restarts(tmp
     try:
         router.bursts([os.urandom(13_500_000)])
         assert router.received >= 10, "the messages must have crossed the router"
-        quiet_s = 10 * TRIM_EVERY_S
-        deadline = time.monotonic() + quiet_s
-        while router.anon() > router.before + 8 and time.monotonic() < deadline:
-            time.sleep(0.5)
-        after = router.anon()
-        assert after <= router.before + 8, \
-            f"RssAnon {router.before:.0f} MiB before, {after:.0f} MiB {quiet_s:.0f} s after"
+        wait_until(lambda: router.anon() <= router.before + 8, 10 * TRIM_EVERY_S,
+                   f"RssAnon back within 8 MiB of its {router.before:.0f} MiB before", every_s=0.5)
     finally:
         router.stop()
 
@@ -143,7 +138,7 @@ def test_a_routers_memory_comes_back_after_bursts_of_broadcasts_and_restarts(tmp
 def test_a_broadcast_in_parts_never_swells_a_router_and_is_joined_whole(tmp_path):
     """The learner's broadcast of two Nature CNNs crosses in parts of 1 MiB: the router's
     private memory stays within a few MiB of where it started while bursts of them cross
-    (sent whole, it rose by 23-27 MiB: two broadcasts held), and every subscriber joins each
+    (sent whole, it rose by about 28 MiB: two broadcasts held), and every subscriber joins each
     broadcast bit for bit."""
     domain = make_domain(load_config())
     arrays = pack_networks({"controller": domain.controller_network(),

@@ -65,24 +65,23 @@ class ParamsAssembler:
         part = codec.decode(payload, self.limits, ParamsPart)
         key = (part.sender, part.version)
         with self._lock:
-            assembly = self._assembling.pop(key, None) or _Assembly(part)
+            assembly = self._assembling.setdefault(key, _Assembly(part))
+            self._assembling.move_to_end(key)  # touched last
             if (assembly.parts, assembly.size) != (part.parts, part.size):
-                self._assembling[key] = assembly
                 raise codec.WireError("out_of_range", f"part {part.part} says {part.parts} parts "
                                       f"of {part.size} bytes, its broadcast's first said "
                                       f"{assembly.parts} of {assembly.size}")
             held = assembly.held + len(part.data) - len(assembly.pieces.get(part.part, b""))
             if held > assembly.size:
-                self._assembling[key] = assembly
                 raise codec.WireError("too_large", f"parts beyond the {assembly.size} bytes "
                                       "announced")
             assembly.pieces[part.part], assembly.held = part.data, held
             if len(assembly.pieces) < assembly.parts:
-                self._assembling[key] = assembly
                 while len(self._assembling) > ASSEMBLING:
                     self._assembling.popitem(last=False)
                     self.incomplete += 1
                 return None
+            del self._assembling[key]
         whole = b"".join(assembly.pieces[index] for index in range(assembly.parts))
         if len(whole) != assembly.size:
             raise codec.WireError("bad_shape", f"{assembly.parts} parts of {len(whole)} bytes, "
