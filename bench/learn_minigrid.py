@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from hdqn.actors.evaluate import load_agent, play
+from hdqn.common.agents import agent_named
 from hdqn.common.config import minigrid_family, minigrid_tasks
 from hdqn.common.domains.minigrid.families import FAMILIES
 from hdqn.common.harness.local_processes import hdqn_command
@@ -86,9 +87,11 @@ def sb3_run(env_id: str, method: str, seed: int, steps: int, run_dir: Path) -> d
 
 def greedy(run_dir: Path, seed: int, solved_by: str) -> tuple[float, float, int, dict]:
     """(greedy success, mean extrinsic return, env steps trained, goal use) of the newest
-    checkpoint; an episode succeeds where the event `solved_by` happens. Goal use (h-DQN):
-    the share of the greedy meta-controller's choices per goal, how many options a solved
-    episode took, and the share of solved episodes that took one option (no subgoal)."""
+    checkpoint; an episode succeeds where the event `solved_by` happens. Goal use: the share
+    of greedy episodes with each event (how far a policy that fails gets: the key picked up,
+    the door opened); for h-DQN also the share of the greedy meta-controller's choices per
+    goal, how many options a solved episode took, and the share of solved episodes that took
+    one option (no subgoal)."""
     agent = load_agent(run_dir)
     prepare_torch(1)
     summaries = play(agent, EPISODES, epsilon=0.0, seed=10_000 + seed)
@@ -97,10 +100,14 @@ def greedy(run_dir: Path, seed: int, solved_by: str) -> tuple[float, float, int,
     choices = [goal for s in summaries for goal in s.goals_chosen]
     names = agent.domain.goal_names
     options = [len(s.goals_chosen) for s, won in zip(summaries, solved, strict=True) if won]
-    use = {"chosen": {names[g]: choices.count(g) / len(choices) for g in sorted(set(choices))},
-           "options_per_solve": float(np.mean(options)) if options else None,
-           "one_option_solves": float(np.mean([n == 1 for n in options])) if options else None
-           } if choices else {}
+    use = {"events": {event: float(np.mean([s.events.get(event, 0) > 0 for s in summaries]))
+                      for event in agent.domain.events}}
+    if agent_named(agent.config.run.agent).hierarchical:
+        use |= {"chosen": {names[g]: choices.count(g) / len(choices)
+                           for g in sorted(set(choices))},
+                "options_per_solve": float(np.mean(options)) if options else None,
+                "one_option_solves": float(np.mean([n == 1 for n in options]))
+                if options else None}
     return float(np.mean(solved)), float(ret), int(agent.counters.get("env_steps", 0)), use
 
 
@@ -183,7 +190,7 @@ def main() -> None:
                 done = sb3_run(env_id, method, seed, steps, run_dir)
                 seconds, success, ret, trained = (done[k] for k in (
                     "seconds", "greedy_success", "mean_return", "env_steps"))
-                learned = tuple(done["curve"])
+                learned, use = tuple(done["curve"]), {}
             else:
                 seconds = train(env_id, method, seed, steps, run_dir, settings)
                 success, ret, trained, use = greedy(run_dir, seed, solved_by)
@@ -194,6 +201,9 @@ def main() -> None:
             print(f"{method:<7} {env_id:<26} {seed:>4} {trained:>10,} {success:>15.2f} "
                   f"{ret:>12.3f} {seconds / 60:>8.1f}", flush=True)
             if use:
+                events = ", ".join(f"{event} {share:.0%}" for event, share in use["events"].items())
+                print(f"        greedy episodes with each event: {events}", flush=True)
+            if "chosen" in use:
                 chosen = ", ".join(f"{goal} {share:.0%}" for goal, share in use["chosen"].items())
                 solves = "" if use["options_per_solve"] is None else (
                     f"; a solved episode took {use['options_per_solve']:.1f} options, "
