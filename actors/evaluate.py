@@ -251,10 +251,12 @@ class EvalRecorder:
 
 def play(agent: Agent, episodes: int, epsilon: float, seed: int,
          video: VideoWriter | None = None, scale: int | None = None,
-         max_steps: int | None = None) -> list[EpisodeSummary]:
-    """Play `episodes` episodes through the hierarchical loop; returns their summaries."""
+         max_steps: int | None = None, recorder: EvalRecorder | None = None
+         ) -> list[EpisodeSummary]:
+    """Play `episodes` episodes through the hierarchical loop; returns their summaries.
+    `recorder` replaces the sink that keeps them (one that also watches every step)."""
     flat = not agent_named(agent.config.run.agent).hierarchical
-    recorder = EvalRecorder(agent.domain, flat, video, scale)
+    recorder = recorder or EvalRecorder(agent.domain, flat, video, scale)
     loop = make_loop(agent.config, agent.domain, agent.networks, recorder,
                      epsilon=lambda _step: epsilon, seed=seed, n_envs=1,
                      epsilon1=AnnealedGoalEpsilon(lambda _step: epsilon),

@@ -1,0 +1,113 @@
+"""Why a MiniGrid policy that solves its task with exploration fails greedily: it plays the
+newest checkpoint at each epsilon, and at epsilon 0 finds where each failed episode entered a
+cycle.
+
+MiniGrid is deterministic and a greedy policy is a function of what it sees (one frame, and
+for h-DQN the goal it pursues), so once the whole state (the agent's cell and way, what it
+carries, every object of the grid, the goal) comes round again, the episode repeats that
+stretch until the step limit: it can never succeed. A failed greedy episode is either caught
+in such a cycle (how long, from which step) or wandered without one; and what the failed
+episodes did (the key picked up, the door opened).
+
+Run: .venv/bin/python -m bench.greedy_cycles RUN_DIR [--episodes 100] [--epsilons 0 0.05 0.1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hdqn.actors.evaluate import EvalRecorder, load_agent, play
+from hdqn.common.agents import agent_named
+from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary
+from hdqn.common.domains import Domain
+from hdqn.common.model.networks import prepare_torch
+
+SEED = 20_000  # the first layout: apart from the bench's greedy evaluation (10,000 + seed)
+
+
+@dataclass(frozen=True)
+class Cycle:
+    start: int  # the step at which the state first seen again was first seen
+    length: int
+
+
+class CycleWatch(EvalRecorder):
+    """The evaluation's sink, also keeping each step's whole state to find the first repeat."""
+
+    def __init__(self, domain: Domain, flat: bool) -> None:
+        super().__init__(domain, flat, None, None)
+        self.seen: dict[int, dict[bytes, int]] = {}
+        self.found: dict[int, Cycle] = {}
+        self.cycles: list[Cycle | None] = []  # per episode, in the order they ended
+
+    def controller_transition(self, transition: ControllerTransition) -> None:
+        super().controller_transition(transition)
+        index = transition.env_index
+        if index in self.found:
+            return
+        task = self.envs[index].unwrapped.task
+        carried = task.carrying
+        state = b"|".join((np.asarray(task.agent_pos, np.int64).tobytes(),
+                           bytes([task.agent_dir, transition.goal]),
+                           b"-" if carried is None else f"{carried.type}:{carried.color}".encode(),
+                           task.grid.encode().tobytes()))
+        seen = self.seen.setdefault(index, {})
+        if state in seen:
+            self.found[index] = Cycle(seen[state], transition.step - seen[state])
+        else:
+            seen[state] = transition.step
+
+    def episode_end(self, summary: EpisodeSummary) -> None:
+        super().episode_end(summary)
+        self.cycles.append(self.found.pop(summary.env_index, None))
+        self.seen.pop(summary.env_index, None)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", help="a MiniGrid run directory (or checkpoint)")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--epsilons", type=float, nargs="+", default=[0.0, 0.05, 0.1])
+    parser.add_argument("--json", help="write the figures here too")
+    args = parser.parse_args()
+    agent = load_agent(args.run_dir)
+    prepare_torch(1)
+    solved_by = agent.domain.solved_by
+    flat = not agent_named(agent.config.run.agent).hierarchical
+    out: dict = {"run": args.run_dir, "env_steps": agent.counters.get("env_steps", 0)}
+    for epsilon in args.epsilons:
+        summaries = play(agent, args.episodes, epsilon=epsilon, seed=SEED)
+        solved = np.mean([s.events.get(solved_by, 0) > 0 for s in summaries])
+        out[f"success_at_{epsilon}"] = float(solved)
+        print(f"epsilon {epsilon}: success {solved:.2f} over {len(summaries)} episodes")
+    recorder = CycleWatch(agent.domain, flat)
+    summaries = play(agent, args.episodes, epsilon=0.0, seed=SEED, recorder=recorder)
+    failed = [(s, c) for s, c in zip(summaries, recorder.cycles, strict=True)
+              if not s.events.get(solved_by, 0)]
+    caught = [c for _, c in failed if c is not None]
+    out |= {"greedy_failed": len(failed), "greedy_failed_in_a_cycle": len(caught),
+            "cycle_lengths": [c.length for c in caught],
+            "cycle_starts": [c.start for c in caught],
+            "done_by_failed_episodes": {event: sum(s.events.get(event, 0) > 0 for s, _ in failed)
+                                        for event in agent.domain.events}}
+    print(f"greedy: {len(failed)} of {len(summaries)} episodes failed, {len(caught)} of them "
+          f"caught in a cycle", end="")
+    if caught:
+        lengths = np.array(out["cycle_lengths"])
+        starts = np.array(out["cycle_starts"])
+        print(f" (length median {np.median(lengths):.0f}, {np.mean(lengths <= 4):.0%} of 4 "
+              f"steps or fewer; entered at step {np.median(starts):.0f} at the median)", end="")
+    done = ", ".join(f"{event} {count}" for event, count in
+                     out["done_by_failed_episodes"].items())
+    print(f"; the failed episodes did: {done}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
