@@ -9,7 +9,8 @@ opened, the box or ball picked up in UnlockPickup, BlockedUnlockPickup and KeyCo
 mean extrinsic return; the learning curves (the share of training episodes that solved it, by
 env steps, with exploration) go to <out>/learn_minigrid.png, every number to
 <out>/learn_minigrid.json. Any task of the supported families runs; one without a budget here
-needs --steps.
+needs --steps. Every method of ours runs with the task's SETTINGS; flat DQN also with its best
+discount of a sweep (METHOD_SETTINGS), so that it is not a weak baseline.
 
 `--methods ... sb3-ppo sb3-dqn` adds Stable-Baselines3's PPO and DQN as rows of the same table
 (bench/sb3_minigrid.py: the RL Zoo's settings, the same budget, seeds and greedy evaluation;
@@ -47,6 +48,10 @@ BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000
 # The egocentric view: on 8x8 the grid from above failed every variant tried (docs/experiments.md).
 SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
             "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric"]}
+# Per method, after the task's: flat DQN's discount, the best of a sweep on DoorKey-6x6 seed 0
+# (0.99, 0.95, 0.9, 0.8; docs/experiments.md, "Why flat DQN ..."). h-DQN keeps the paper's
+# 0.99 for its meta-controller; its controller learns at 0.9 already.
+METHOD_SETTINGS = {"dqn": ["learner.meta_gamma=0.9"]}
 EPISODES = 100
 
 
@@ -173,12 +178,14 @@ def main() -> None:
     if steps is None:
         parser.error(f"no default budget for {env_id}: give --steps")
     solved_by = FAMILIES[minigrid_family(env_id)].solved_by
-    settings = [*SETTINGS.get(env_id, []), *args.overrides]
+    settings = [*SETTINGS.get(env_id, []), *args.overrides]  # every method's; and per method:
+    per_method = {m: METHOD_SETTINGS[m] for m in args.methods if m in METHOD_SETTINGS}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"{env_id}: {', '.join(args.methods)}, seeds {' '.join(map(str, seeds))}, "
           f"{steps:,} env steps each, greedy success over {EPISODES} episodes; settings: "
-          f"{' '.join(settings) or 'the defaults'}", flush=True)
+          f"{' '.join(settings) or 'the defaults'}"
+          + "".join(f"; {m} also {' '.join(v)}" for m, v in per_method.items()), flush=True)
     print(f"{'method':<7} {'env':<26} {'seed':>4} {'env steps':>10} {'greedy success':>15} "
           f"{'mean return':>12} {'minutes':>8}", flush=True)
     runs = []
@@ -192,7 +199,9 @@ def main() -> None:
                     "seconds", "greedy_success", "mean_return", "env_steps"))
                 learned, use = tuple(done["curve"]), {}
             else:
-                seconds = train(env_id, method, seed, steps, run_dir, settings)
+                run_settings = [*SETTINGS.get(env_id, []), *METHOD_SETTINGS.get(method, []),
+                                *args.overrides]
+                seconds = train(env_id, method, seed, steps, run_dir, run_settings)
                 success, ret, trained, use = greedy(run_dir, seed, solved_by)
                 learned = curve(run_dir, solved_by)
             runs.append({"method": method, "env": env_id, "seed": seed, "env_steps": trained,
@@ -213,7 +222,8 @@ def main() -> None:
         mine = [run["greedy_success"] for run in runs if run["method"] == method]
         print(f"{method}: greedy success {np.mean(mine):.2f} mean, {min(mine):.2f} worst seed")
     (out / "learn_minigrid.json").write_text(json.dumps(
-        {"env": env_id, "steps": steps, "settings": settings, "runs": runs}, indent=1))
+        {"env": env_id, "steps": steps, "settings": settings, "method_settings": per_method,
+         "runs": runs}, indent=1))
     plot(runs, out / "learn_minigrid.png")
     print(f"{(time.monotonic() - started) / 60:.1f} minutes in all; wrote "
           f"{out / 'learn_minigrid.png'} and {out / 'learn_minigrid.json'}")
