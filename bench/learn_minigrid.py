@@ -9,8 +9,9 @@ opened, the box or ball picked up in UnlockPickup, BlockedUnlockPickup and KeyCo
 mean extrinsic return; the learning curves (the share of training episodes that solved it, by
 env steps, with exploration) go to <out>/learn_minigrid.png, every number to
 <out>/learn_minigrid.json. Any task of the supported families runs; one without a budget here
-needs --steps. Every method of ours runs with the task's SETTINGS; flat DQN also with its best
-discount of a sweep (METHOD_SETTINGS), so that it is not a weak baseline.
+needs --steps. Every method of ours runs with the task's SETTINGS; flat DQN also with the
+discount that did best for it where one did better than the default (METHOD_SETTINGS), so
+that it is not a weak baseline.
 
 `--methods ... sb3-ppo sb3-dqn` adds Stable-Baselines3's PPO and DQN as rows of the same table
 (bench/sb3_minigrid.py: the RL Zoo's settings, the same budget, seeds and greedy evaluation;
@@ -48,10 +49,13 @@ BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000
 # The egocentric view: on 8x8 the grid from above failed every variant tried (docs/experiments.md).
 SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
             "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric"]}
-# Per method, after the task's: flat DQN's discount, the best of a sweep on DoorKey-6x6 seed 0
-# (0.99, 0.95, 0.9, 0.8; docs/experiments.md, "Why flat DQN ..."). h-DQN keeps the paper's
-# 0.99 for its meta-controller; its controller learns at 0.9 already.
-METHOD_SETTINGS = {"dqn": ["learner.meta_gamma=0.9"]}
+# Per method and task, after the task's settings: flat DQN's discount where another did better.
+# DoorKey-6x6: the best of a sweep on seed 0 (0.99, 0.95, 0.9, 0.8 gave 0.00, 0.14, 0.38, 0.00
+# greedy; docs/experiments.md, "Why flat DQN ..."); KeyCorridorS3R1, as short a task, with it.
+# DoorKey-8x8 keeps 0.99: 0.9 gave 0.00 there against 0.99's 0.11 (seed 100). h-DQN keeps the
+# paper's 0.99 for its meta-controller; its controller learns at 0.9 already.
+METHOD_SETTINGS = {"dqn": {"MiniGrid-DoorKey-6x6-v0": ["learner.meta_gamma=0.9"],
+                           "MiniGrid-KeyCorridorS3R1-v0": ["learner.meta_gamma=0.9"]}}
 EPISODES = 100
 
 
@@ -179,7 +183,8 @@ def main() -> None:
         parser.error(f"no default budget for {env_id}: give --steps")
     solved_by = FAMILIES[minigrid_family(env_id)].solved_by
     settings = [*SETTINGS.get(env_id, []), *args.overrides]  # every method's; and per method:
-    per_method = {m: METHOD_SETTINGS[m] for m in args.methods if m in METHOD_SETTINGS}
+    per_method = {m: METHOD_SETTINGS[m][env_id] for m in args.methods
+                  if env_id in METHOD_SETTINGS.get(m, {})}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"{env_id}: {', '.join(args.methods)}, seeds {' '.join(map(str, seeds))}, "
@@ -199,7 +204,7 @@ def main() -> None:
                     "seconds", "greedy_success", "mean_return", "env_steps"))
                 learned, use = tuple(done["curve"]), {}
             else:
-                run_settings = [*SETTINGS.get(env_id, []), *METHOD_SETTINGS.get(method, []),
+                run_settings = [*SETTINGS.get(env_id, []), *per_method.get(method, []),
                                 *args.overrides]
                 seconds = train(env_id, method, seed, steps, run_dir, run_settings)
                 success, ret, trained, use = greedy(run_dir, seed, solved_by)
