@@ -44,11 +44,17 @@ from hdqn.common.model.networks import prepare_torch
 METHODS = ("hdqn", "dqn")
 SB3_METHODS = ("sb3-ppo", "sb3-dqn")  # pip install -e '.[bench]'; bench/sb3_minigrid.py
 BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000,
-           "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000}
-# Per task, before --set: the settings the bench's larger sizes run with (every method alike).
+           "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000,
+           "MiniGrid-KeyCorridorS3R1-v0": 100_000}
+# Per task, before --set: the settings a task runs with here (every method alike).
 # The egocentric view: on 8x8 the grid from above failed every variant tried (docs/experiments.md).
+# KeyCorridorS3R1 (7 x 3): exploration annealed over 30k env steps, the test profile's schedule,
+# which solved it once on seed 0 (a pipeline check at 68k env steps, greedy 30 of 30).
+SHORT_SCHEDULE = ["exploration.phase1_steps=5000", "exploration.anneal_steps=30000",
+                  "exploration.epsilon1_anneal_steps=30000", "exploration.dqn_anneal_steps=30000"]
 SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
-            "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric"]}
+            "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric"],
+            "MiniGrid-KeyCorridorS3R1-v0": SHORT_SCHEDULE}
 # Per method and task, after the task's settings: flat DQN's discount where another did better.
 # DoorKey-6x6: the best of a sweep on seed 0 (0.99, 0.95, 0.9, 0.8 gave 0.00, 0.14, 0.38, 0.00
 # greedy; docs/experiments.md, "Why flat DQN ..."); KeyCorridorS3R1, as short a task, with it.
@@ -112,8 +118,11 @@ def greedy(run_dir: Path, seed: int, solved_by: str) -> tuple[float, float, int,
     use = {"events": {event: float(np.mean([s.events.get(event, 0) > 0 for s in summaries]))
                       for event in agent.domain.events}}
     if agent_named(agent.config.run.agent).hierarchical:
+        kinds = [agent.domain.family.goals[g].type for g in choices]
         use |= {"chosen": {names[g]: choices.count(g) / len(choices)
                            for g in sorted(set(choices))},
+                "chosen_by_type": {kind: kinds.count(kind) / len(kinds)
+                                   for kind in dict.fromkeys(kinds)},
                 "options_per_solve": float(np.mean(options)) if options else None,
                 "one_option_solves": float(np.mean([n == 1 for n in options]))
                 if options else None}
@@ -218,11 +227,12 @@ def main() -> None:
                 events = ", ".join(f"{event} {share:.0%}" for event, share in use["events"].items())
                 print(f"        greedy episodes with each event: {events}", flush=True)
             if "chosen" in use:
-                chosen = ", ".join(f"{goal} {share:.0%}" for goal, share in use["chosen"].items())
+                chosen = ", ".join(f"{kind} {share:.0%}"
+                                   for kind, share in use["chosen_by_type"].items())
                 solves = "" if use["options_per_solve"] is None else (
                     f"; a solved episode took {use['options_per_solve']:.1f} options, "
                     f"{use['one_option_solves']:.0%} of them one")
-                print(f"        greedy meta-controller chose: {chosen}{solves}", flush=True)
+                print(f"        greedy meta-controller chose, by type: {chosen}{solves}")
     for method in args.methods:
         mine = [run["greedy_success"] for run in runs if run["method"] == method]
         print(f"{method}: greedy success {np.mean(mine):.2f} mean, {min(mine):.2f} worst seed")
