@@ -80,13 +80,16 @@ def main() -> None:
     solved_by = agent.domain.solved_by
     flat = not agent_named(agent.config.run.agent).hierarchical
     out: dict = {"run": args.run_dir, "env_steps": agent.counters.get("env_steps", 0)}
-    for epsilon in args.epsilons:
-        summaries = play(agent, args.episodes, epsilon=epsilon, seed=SEED)
-        solved = np.mean([s.events.get(solved_by, 0) > 0 for s in summaries])
-        out[f"success_at_{epsilon}"] = float(solved)
-        print(f"epsilon {epsilon}: success {solved:.2f} over {len(summaries)} episodes")
-    recorder = CycleWatch(agent.domain, flat)
-    summaries = play(agent, args.episodes, epsilon=0.0, seed=SEED, recorder=recorder)
+    played: dict[float, tuple[list[EpisodeSummary], CycleWatch]] = {}
+    for epsilon in dict.fromkeys([*args.epsilons, 0.0]):  # the greedy episodes played once
+        recorder = CycleWatch(agent.domain, flat)
+        summaries = play(agent, args.episodes, epsilon=epsilon, seed=SEED, recorder=recorder)
+        played[epsilon] = summaries, recorder
+        if epsilon in args.epsilons:
+            solved = np.mean([s.events.get(solved_by, 0) > 0 for s in summaries])
+            out[f"success_at_{epsilon}"] = float(solved)
+            print(f"epsilon {epsilon}: success {solved:.2f} over {len(summaries)} episodes")
+    summaries, recorder = played[0.0]
     failed = [(s, c) for s, c in zip(summaries, recorder.cycles, strict=True)
               if not s.events.get(solved_by, 0)]
     caught = [c for _, c in failed if c is not None]
