@@ -19,6 +19,8 @@ that it is not a weak baseline.
 
 Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-6x6-v0] [--seeds 0 1 2]
      .venv/bin/python -m bench.learn_minigrid --env MiniGrid-UnlockPickup-v0 --steps 400000
+     .venv/bin/python -m bench.learn_minigrid --env MiniGrid-DoorKey-8x8-v0 --seeds 100 101 102 \\
+         --baseline-seeds 1 --jobs 2      # flat DQN on seed 100 only; two runs at a time
      .venv/bin/python -m bench.learn_minigrid --quick      # 5x5, one seed each, a few minutes
 """
 
@@ -30,6 +32,7 @@ import json
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -168,6 +171,25 @@ def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
     plt.close(fig)
 
 
+def report(run: dict) -> None:
+    """A run's table row and its goal use, printed as soon as it ends."""
+    print(f"{run['method']:<7} {run['env']:<26} {run['seed']:>4} {run['env_steps']:>10,} "
+          f"{run['greedy_success']:>15.2f} {run['mean_return']:>12.3f} "
+          f"{run['seconds'] / 60:>8.1f}", flush=True)
+    use = run["goal_use"]
+    if use:
+        events = ", ".join(f"{event} {share:.0%}" for event, share in use["events"].items())
+        print(f"        {run['method']} seed {run['seed']}: greedy episodes with each event: "
+              f"{events}", flush=True)
+    if "chosen" in use:
+        chosen = ", ".join(f"{kind} {share:.0%}" for kind, share in use["chosen_by_type"].items())
+        solves = "" if use["options_per_solve"] is None else (
+            f"; a solved episode took {use['options_per_solve']:.1f} options, "
+            f"{use['one_option_solves']:.0%} of them one")
+        print(f"        hdqn seed {run['seed']}: greedy meta-controller chose, by type: "
+              f"{chosen}{solves}", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="MiniGrid-DoorKey-6x6-v0", metavar="ENV_ID",
@@ -182,6 +204,12 @@ def main() -> None:
     parser.add_argument("--out", default="results/learn_minigrid")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="SECTION.NAME=VALUE", help="passed to every run (repeatable)")
+    parser.add_argument("--baseline-seeds", type=int, metavar="K",
+                        help="the baselines (every method but hdqn) on the first K seeds "
+                             "only (default: every seed)")
+    parser.add_argument("--jobs", type=int, default=1, metavar="N",
+                        help="runs at a time, each learner on one thread (default 1: one "
+                             "run at a time on every core)")
     parser.add_argument("--quick", action="store_true",
                         help="DoorKey-5x5, one seed per method: a few minutes")
     args = parser.parse_args()
@@ -191,7 +219,12 @@ def main() -> None:
     if steps is None:
         parser.error(f"no default budget for {env_id}: give --steps")
     solved_by = FAMILIES[minigrid_family(env_id)].solved_by
-    settings = [*SETTINGS.get(env_id, []), *args.overrides]  # every method's; and per method:
+    if args.jobs < 1 or (args.baseline_seeds is not None and args.baseline_seeds < 1):
+        parser.error("--jobs and --baseline-seeds: at least 1")
+    # Learners sharing the cores take one thread each: with a thread per core each, two
+    # slowed each other about tenfold; one thread is as fast as two here.
+    shared_box = ["learner.torch_threads=1"] if args.jobs > 1 else []
+    settings = [*SETTINGS.get(env_id, []), *shared_box, *args.overrides]  # every method's;
     per_method = {m: METHOD_SETTINGS[m][env_id] for m in args.methods
                   if env_id in METHOD_SETTINGS.get(m, {})}
     out = Path(args.out)
@@ -202,37 +235,41 @@ def main() -> None:
           + "".join(f"; {m} also {' '.join(v)}" for m, v in per_method.items()), flush=True)
     print(f"{'method':<7} {'env':<26} {'seed':>4} {'env steps':>10} {'greedy success':>15} "
           f"{'mean return':>12} {'minutes':>8}", flush=True)
-    runs = []
     started = time.monotonic()
-    for seed in seeds:
-        for method in args.methods:
-            run_dir = out / f"{method}-{seed}"
-            if method in SB3_METHODS:
-                done = sb3_run(env_id, method, seed, steps, run_dir)
-                seconds, success, ret, trained = (done[k] for k in (
-                    "seconds", "greedy_success", "mean_return", "env_steps"))
-                learned, use = tuple(done["curve"]), {}
-            else:
-                run_settings = [*SETTINGS.get(env_id, []), *per_method.get(method, []),
-                                *args.overrides]
-                seconds = train(env_id, method, seed, steps, run_dir, run_settings)
-                success, ret, trained, use = greedy(run_dir, seed, solved_by)
-                learned = curve(run_dir, solved_by)
-            runs.append({"method": method, "env": env_id, "seed": seed, "env_steps": trained,
-                         "greedy_success": success, "mean_return": ret, "seconds": seconds,
-                         "curve": learned, "goal_use": use})
-            print(f"{method:<7} {env_id:<26} {seed:>4} {trained:>10,} {success:>15.2f} "
-                  f"{ret:>12.3f} {seconds / 60:>8.1f}", flush=True)
-            if use:
-                events = ", ".join(f"{event} {share:.0%}" for event, share in use["events"].items())
-                print(f"        greedy episodes with each event: {events}", flush=True)
-            if "chosen" in use:
-                chosen = ", ".join(f"{kind} {share:.0%}"
-                                   for kind, share in use["chosen_by_type"].items())
-                solves = "" if use["options_per_solve"] is None else (
-                    f"; a solved episode took {use['options_per_solve']:.1f} options, "
-                    f"{use['one_option_solves']:.0%} of them one")
-                print(f"        greedy meta-controller chose, by type: {chosen}{solves}")
+
+    def one_run(seed: int, method: str) -> dict:
+        run_dir = out / f"{method}-{seed}"
+        if method in SB3_METHODS:
+            done = sb3_run(env_id, method, seed, steps, run_dir)
+            seconds, success, ret, trained = (done[k] for k in (
+                "seconds", "greedy_success", "mean_return", "env_steps"))
+            learned, use = tuple(done["curve"]), {}
+        else:
+            run_settings = [*SETTINGS.get(env_id, []), *per_method.get(method, []),
+                            *shared_box, *args.overrides]
+            seconds = train(env_id, method, seed, steps, run_dir, run_settings)
+            success, ret, trained, use = greedy(run_dir, seed, solved_by)
+            learned = curve(run_dir, solved_by)
+        run = {"method": method, "env": env_id, "seed": seed, "env_steps": trained,
+               "greedy_success": success, "mean_return": ret, "seconds": seconds,
+               "curve": learned, "goal_use": use}
+        report(run)
+        return run
+
+    # Each run is a process tree of its own; with --jobs N, N of them at a time, h-DQN's (the
+    # longest) first so that the last round is not one long run alone.
+    baseline_seeds = seeds[:args.baseline_seeds] if args.baseline_seeds else seeds
+    jobs = [(seed, method) for seed in seeds for method in args.methods
+            if method == "hdqn" or seed in baseline_seeds]
+    jobs.sort(key=lambda job: job[1] != "hdqn")
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = [pool.submit(one_run, seed, method) for seed, method in jobs]
+        try:
+            runs = [future.result() for future in futures]
+        except BaseException:  # a failed run ends the bench: the runs not started never start
+            for future in futures:
+                future.cancel()
+            raise
     for method in args.methods:
         mine = [run["greedy_success"] for run in runs if run["method"] == method]
         print(f"{method}: greedy success {np.mean(mine):.2f} mean, {min(mine):.2f} worst seed")
