@@ -88,6 +88,9 @@ class MontezumaConfig:
                                "0: only at the goal or the episode's end (the authors')")
 
 
+AVAILABILITY = ("present", "reachable")
+
+
 @dataclass
 class MinigridConfig:
     env_id: str = _f("MiniGrid-DoorKey-6x6-v0", doc="a task of Farama's minigrid of the "
@@ -101,6 +104,11 @@ class MinigridConfig:
     view: str = _f("grid", choices=("grid", "egocentric"), doc="grid: the grid from above; "
                    "egocentric: the whole grid around the agent, turned to its way (a square "
                    "of side 2 x the grid's side - 1)")
+    available: str = _f("present", choices=AVAILABILITY, doc="which goals the meta-controller "
+                        "may choose: present (an object of the goal lies on the grid, a door of "
+                        "it is not open) or reachable (present, and the agent can walk to it "
+                        "through empty cells and doors it can open, objects in the way: what "
+                        "a locked door hides is not available until it is open)")
     step_cost: float = _f(0.0, lo=0.0, hi=1.0, doc="intrinsic reward -step_cost for each step "
                           "that does not reach the goal (the authors' -0.1 a step against +50): "
                           "it widens the gap between a step towards the goal and one wasted")

@@ -54,8 +54,9 @@ ONE_PER_FAMILY = {"DoorKey": "MiniGrid-DoorKey-6x6-v0", "Unlock": "MiniGrid-Unlo
 TASKS = sorted(minigrid_tasks())
 
 
-def domain_for(env_id: str):
-    return make_domain(load_config(None, ["run.domain=minigrid", f"minigrid.env_id={env_id}"]))
+def domain_for(env_id: str, available: str = "present"):
+    return make_domain(load_config(None, ["run.domain=minigrid", f"minigrid.env_id={env_id}",
+                                          f"minigrid.available={available}"]))
 
 
 def expected_planes(env: GridEnv) -> np.ndarray:
@@ -116,7 +117,10 @@ class Planner:
     def act(self, action: Actions) -> dict:
         state, reward, terminated, truncated, info = self.env.step(self.index[action])
         assert np.array_equal(state[0], expected_planes(self.env))
-        assert info["available"] == expected_available(self.env)
+        if self.env.availability == "reachable":
+            assert info["available"] == self.within_reach() or terminated
+        else:
+            assert info["available"] == expected_available(self.env)
         assert not truncated
         for goal in range(len(self.env.family.goals)):
             verdict = self.critic.assess(goal, info, terminated)
@@ -127,6 +131,19 @@ class Planner:
         self.reward, self.terminated, self.info = reward, terminated, info
         self.steps += 1
         return info
+
+    def within_reach(self) -> tuple[bool, ...]:
+        """Per goal: present, and there is a way to face one of its objects (to stand on its
+        goal square), by this planner's own search."""
+        def reachable(goal: int) -> bool:
+            kind = self.env.family.goals[goal]
+            encoded = self.task.grid.encode()
+            cells = zip(*np.nonzero((encoded[..., 0] == OBJECT_TO_IDX[kind.type])
+                                    & (encoded[..., 1] == COLOR_TO_IDX[kind.colour])), strict=True)
+            return any(self.search(self.facing((int(x), int(y)), onto=kind.type == "goal"))
+                       is not None for x, y in cells)
+        return tuple(on and reachable(goal)
+                     for goal, on in enumerate(expected_available(self.env)))
 
     def _passable(self, cell, blocked) -> bool:
         obj = self.task.grid.get(*cell)
@@ -274,6 +291,24 @@ def test_each_family_is_solved_goal_by_goal_each_reached_by_its_kind(family, see
     assert set(planner.events) <= set(grid.events)
     opened = [name for name in planner.reached if "door" in name]
     assert planner.events.count("door") == len(opened)
+
+
+@pytest.mark.parametrize("family", sorted(ONE_PER_FAMILY))
+def test_reachable_goals_are_those_the_agent_can_walk_up_to_and_a_locked_prize_waits(family):
+    """With minigrid.available=reachable, every step's goals are those a search finds a way
+    to; what a locked door (or an object in the way) hides is masked out until it opens."""
+    grid = domain_for(ONE_PER_FAMILY[family], "reachable")
+    env, critic = grid.make_env(1), grid.make_critic()
+    _, info = env.reset()
+    planner = Planner(env, critic)
+    assert info["available"] == planner.within_reach()
+    prize = env.family.solved_by
+    hidden = [g for g in range(len(grid.goal_names)) if env.family.goals[g].type == prize
+              and expected_available(env)[g]]
+    if family not in ("Unlock", "MultiRoom"):  # the prize is the locked door; none is locked
+        assert hidden and not any(info["available"][g] for g in hidden)
+    aims = solve(planner)
+    assert planner.terminated and planner.reward > 0 and aims[-1] in planner.reached
 
 
 @pytest.mark.parametrize("env_id", TASKS)

@@ -15,13 +15,14 @@ faces up, and the cells beyond the grid walls. A place is then where it lies fro
 its way, which is what an action changes: the network sees "the key two cells ahead and one to
 the left" the same in every layout.
 
-minigrid computes a partial egocentric view on every step; nothing here uses it, so it is skipped
-(`gen_obs`), which makes a step some forty times cheaper and plays the same game. The actions
-are those the family's task needs. `info` of every reset and step holds: available (per goal,
-whether one of its objects lies on the grid, a door of its kind is not open, its goal square
-is there), reached (the goals achieved on this step: an object of the kind picked up, a door
-of the kind opened, the goal square stood on), carrying (the carried object's goal name, or
-""), at_goal, and events: the types achieved on this step ("key", "door", "goal", ...).
+minigrid computes a partial egocentric view on every step; nothing here uses it, so it is
+skipped (`gen_obs`), which makes a step some forty times cheaper and plays the same game. The
+actions are those the family's task needs. `info` of every reset and step holds: available (per
+goal, whether one of its objects lies on the grid, a door of its kind is not open, its goal
+square is there; with `available="reachable"`, and the agent can walk up to it), reached (the
+goals achieved on this step: an object of the kind picked up, a door of the kind opened, the
+goal square stood on), carrying (the carried object's goal name, or ""), at_goal, and events:
+the types achieved on this step ("key", "door", "goal", ...).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ import minigrid
 import numpy as np
 from gymnasium import spaces
 
-from hdqn.common.config import ConfigError, minigrid_family
+from hdqn.common.config import AVAILABILITY, ConfigError, minigrid_family
 from hdqn.common.domains import FirstResetSeed
 from hdqn.common.domains.minigrid.families import DOOR_STATES, FAMILIES, Family
 
@@ -72,10 +73,15 @@ class GridEnv(gym.Env):
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
 
-    def __init__(self, env_id: str, seed: int | None = None, view: str = "grid") -> None:
+    def __init__(self, env_id: str, seed: int | None = None, view: str = "grid",
+                 available: str = "present") -> None:
+        if available not in AVAILABILITY:
+            raise ValueError(f"available: expected one of {', '.join(AVAILABILITY)}, "
+                             f"got {available!r}")
         self.task, self.family = make_task(env_id)
         self.env_id = env_id
         self.view = view
+        self.availability = available
         self.actions = self.family.actions
         self.render_mode = "rgb_array"
         self.height, self.width = self.task.height, self.task.width
@@ -176,12 +182,37 @@ class GridEnv(gym.Env):
         # Turned about the centre (odd side) so that the agent's way points up.
         return np.ascontiguousarray(np.rot90(around, k=(facing + 1) % 4, axes=(1, 2)))[None]
 
+    def _reachable(self) -> set[Cell]:
+        """The cells the agent can walk to: through empty cells, goal squares and doors it
+        can open without a key; walls, locked doors and objects stop it."""
+        grid, seen = self.task.grid, {self.agent_cell}
+        frontier = [self.agent_cell]
+        while frontier:
+            x, y = frontier.pop()
+            for cell in ((x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)):
+                if cell in seen or not (0 <= cell[0] < self.width and 0 <= cell[1] < self.height):
+                    continue
+                obj = grid.get(*cell)
+                if obj is None or obj.type == "goal" or (obj.type == "door" and not obj.is_locked):
+                    seen.add(cell)
+                    frontier.append(cell)
+        return seen
+
     def _available(self) -> tuple[bool, ...]:
+        """Per goal: an object of it is present (a door not open, the goal square); with
+        availability "reachable", also next to or on a cell the agent can walk to."""
+        reachable = self._reachable() if self.availability == "reachable" else None
+
+        def within_reach(cell: Cell) -> bool:
+            x, y = cell
+            return reachable is None or any(near in reachable for near in (
+                cell, (x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)))
+
         available = [False] * len(self.family.goals)
-        for goal in self._goal_squares.values():
-            available[goal] = True
+        for cell, goal in self._goal_squares.items():
+            available[goal] = available[goal] or reachable is None or cell in reachable
         for obj, goal, cell in zip(self._objects, self._goals, self._cells, strict=True):
-            if cell is not None and not (obj.type == "door" and obj.is_open):
+            if cell is not None and not (obj.type == "door" and obj.is_open) and within_reach(cell):
                 available[goal] = True
         return tuple(available)
 
