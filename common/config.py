@@ -104,6 +104,9 @@ class MinigridConfig:
     view: str = _f("grid", choices=("grid", "egocentric"), doc="grid: the grid from above; "
                    "egocentric: the whole grid around the agent, turned to its way (a square "
                    "of side 2 x the grid's side - 1)")
+    view_side: int = _f(0, lo=0, hi=255, doc="egocentric view: the square's side in cells, odd, "
+                        "cropped about the agent (what lies further is out of sight; a fixed "
+                        "input size whatever the grid's); 0: the whole grid")
     available: str = _f("present", choices=AVAILABILITY, doc="which goals the meta-controller "
                         "may choose: present (an object of the goal lies on the grid, a door of "
                         "it is not open) or reachable (present, and the agent can walk to it "
@@ -524,6 +527,11 @@ def check_consistency(config: Config) -> None:
                               f"({cap}), got {low}")
     if config.run.domain == "minigrid":
         minigrid_family(config.minigrid.env_id)
+        side = config.minigrid.view_side
+        if side and (side % 2 == 0 or config.minigrid.view != "egocentric"):
+            raise ConfigError(f"minigrid.view_side: expected 0 or an odd side with "
+                              f"minigrid.view=egocentric, got {side} with "
+                              f"minigrid.view={config.minigrid.view}")
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),

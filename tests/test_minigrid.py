@@ -11,7 +11,7 @@ import pytest
 import torch
 from minigrid.core.actions import Actions
 
-from hdqn.common.config import load_config
+from hdqn.common.config import ConfigError, load_config
 from hdqn.common.domains import make_domain
 from hdqn.common.domains.minigrid.env import GridEnv
 from hdqn.common.domains.minigrid.families import FAMILIES
@@ -201,11 +201,15 @@ def test_only_supported_tasks_and_valid_actions_are_taken():
 def test_the_egocentric_view_is_the_grid_around_the_agent_turned_to_its_way():
     """Through random play on 8x8: every cell of the grid lies in the view where it lies from
     the agent (ahead is up, its left is left), the agent at the centre, beyond the grid walls;
-    and the domain's network takes the view's square."""
+    and the domain's network takes the view's square. Cropped (`view_side`), it is the
+    middle of that square; wider than the grid, walls beyond."""
     rng = np.random.default_rng(4)
     env_id = "MiniGrid-DoorKey-8x8-v0"
     ego, grid = GridEnv(env_id, 3, "egocentric"), GridEnv(env_id, 3, "grid")
-    (seen, _), (above, _) = ego.reset(), grid.reset()
+    near, wide = GridEnv(env_id, 3, "egocentric", side=7), GridEnv(env_id, 3, "egocentric",
+                                                                    side=19)
+    (seen, _), (above, _), (close, _), (far, _) = ego.reset(), grid.reset(), near.reset(), \
+        wide.reset()
     side, centre = 2 * 8 - 1, 7
     assert seen.shape == (1, len(ego.family.planes), side, side)
     ways = [np.array(v) for v in ((1, 0), (0, 1), (-1, 0), (0, -1))]  # minigrid's 0..3
@@ -219,13 +223,23 @@ def test_the_egocentric_view_is_the_grid_around_the_agent_turned_to_its_way():
                 row, column = centre - offset @ ahead, centre - offset @ left
                 assert np.array_equal(seen[0, :, row, column], above[0, :, y, x])
         assert seen[0, 0, 0, 0] == 1 or seen[0, 0, -1, -1] == 1  # beyond the grid: walls
+        assert np.array_equal(close, seen[:, :, 4:11, 4:11])
+        assert np.array_equal(far[:, :, 2:17, 2:17], seen) and far[0, 0, [0, 1, -2, -1]].all()
         action = int(rng.integers(len(ego.actions)))
         (seen, *_, done, cut, _), (above, *_) = ego.step(action), grid.step(action)
+        (close, *_), (far, *_) = near.step(action), wide.step(action)
         if done or cut:
-            (seen, _), (above, _) = ego.reset(), grid.reset()
+            (seen, _), (above, _), (close, _), (far, _) = ego.reset(), grid.reset(), \
+                near.reset(), wide.reset()
     config = load_config(None, ["run.domain=minigrid", f"minigrid.env_id={env_id}",
                                 "minigrid.view=egocentric"])
     domain = make_domain(config)
     assert domain.shapes.frame == (len(ego.family.planes), side, side)
     torso = domain.torso(len(ego.family.planes))
     assert torso(torch.zeros(2, *domain.shapes.frame)).shape == (2, config.minigrid.hidden)
+    cropped = make_domain(load_config(None, ["run.domain=minigrid", f"minigrid.env_id={env_id}",
+                                             "minigrid.view=egocentric", "minigrid.view_side=7"]))
+    assert cropped.shapes.frame == (len(ego.family.planes), 7, 7)
+    for wrong in (["minigrid.view=egocentric", "minigrid.view_side=8"], ["minigrid.view_side=7"]):
+        with pytest.raises(ConfigError, match=r"minigrid\.view_side"):
+            load_config(None, ["run.domain=minigrid", *wrong])

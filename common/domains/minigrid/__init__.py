@@ -61,7 +61,7 @@ class MinigridDomain(Domain):
     def __init__(self, cfg: MinigridConfig) -> None:
         self.cfg = cfg
         self.hidden = cfg.hidden
-        probe = GridEnv(cfg.env_id, view=cfg.view, available=cfg.available)
+        probe = GridEnv(cfg.env_id, view=cfg.view, available=cfg.available, side=cfg.view_side)
         self.family = probe.family
         self.height, self.width = probe.height, probe.width
         frame = probe.observation_space.shape[1:]  # (planes, rows, columns) in the view
@@ -83,7 +83,7 @@ class MinigridDomain(Domain):
         return self.family.solved_by
 
     def make_env(self, seed: int | None = None) -> GridEnv:
-        return GridEnv(self.cfg.env_id, seed, self.cfg.view, self.cfg.available)
+        return GridEnv(self.cfg.env_id, seed, self.cfg.view, self.cfg.available, self.cfg.view_side)
 
     def make_critic(self) -> GridCritic:
         return GridCritic(self.family, self.cfg.step_cost)

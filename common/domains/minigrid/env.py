@@ -59,12 +59,16 @@ def make_task(env_id: str) -> tuple[Any, Family]:
 VIEWS = ("grid", "egocentric")
 
 
-def view_side(view: str, height: int, width: int) -> tuple[int, int]:
-    """(height, width) of a frame of a grid of this size in this view."""
+def view_side(view: str, height: int, width: int, side: int = 0) -> tuple[int, int]:
+    """(height, width) of a frame of a grid of this size in this view; `side`: the egocentric
+    square's, cropped (0: the whole grid's)."""
     if view not in VIEWS:
         raise ValueError(f"view: expected one of {', '.join(VIEWS)}, got {view!r}")
-    side = 2 * max(height, width) - 1
-    return (height, width) if view == "grid" else (side, side)
+    if side and (side % 2 == 0 or view != "egocentric"):
+        raise ValueError(f"view side: expected 0 or an odd side of the egocentric view, got "
+                         f"{side} ({view})")
+    whole = 2 * max(height, width) - 1
+    return (height, width) if view == "grid" else (side or whole, side or whole)
 
 
 class GridEnv(gym.Env):
@@ -74,7 +78,7 @@ class GridEnv(gym.Env):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
 
     def __init__(self, env_id: str, seed: int | None = None, view: str = "grid",
-                 available: str = "present") -> None:
+                 available: str = "present", side: int = 0) -> None:
         if available not in AVAILABILITY:
             raise ValueError(f"available: expected one of {', '.join(AVAILABILITY)}, "
                              f"got {available!r}")
@@ -87,7 +91,7 @@ class GridEnv(gym.Env):
         self.height, self.width = self.task.height, self.task.width
         planes = len(self.family.planes)
         self.observation_space = spaces.Box(
-            0, 1, (1, planes, *view_side(view, self.height, self.width)), np.uint8)
+            0, 1, (1, planes, *view_side(view, self.height, self.width, side)), np.uint8)
         self.action_space = spaces.Discrete(len(self.actions))
         self._first_seed = FirstResetSeed(seed)
         self._goal_of = {(goal.type, goal.colour): index
@@ -174,13 +178,16 @@ class GridEnv(gym.Env):
         if self.view == "grid":
             return frame[None]
         side = self.observation_space.shape[2]
-        centre = side // 2
-        around = np.zeros((frame.shape[0], side, side), np.uint8)
+        whole = max(side, 2 * max(self.height, self.width) - 1)
+        centre = whole // 2
+        around = np.zeros((frame.shape[0], whole, whole), np.uint8)
         around[0] = 1  # beyond the grid: walls
         top, left = centre - y, centre - x
         around[:, top:top + self.height, left:left + self.width] = frame
-        # Turned about the centre (odd side) so that the agent's way points up.
-        return np.ascontiguousarray(np.rot90(around, k=(facing + 1) % 4, axes=(1, 2)))[None]
+        # Turned about the centre (odd side) so that the agent's way points up; then cropped.
+        turned = np.rot90(around, k=(facing + 1) % 4, axes=(1, 2))
+        low = centre - side // 2
+        return np.ascontiguousarray(turned[:, low:low + side, low:low + side])[None]
 
     def _reachable(self) -> set[Cell]:
         """The cells the agent can walk to: through empty cells, goal squares and doors it
