@@ -18,7 +18,7 @@ that it is not a weak baseline.
 `pip install -e '.[bench]'` first).
 
 Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-6x6-v0] [--seeds 0 1 2]
-     .venv/bin/python -m bench.learn_minigrid --env MiniGrid-UnlockPickup-v0 --steps 400000
+     .venv/bin/python -m bench.learn_minigrid --env MiniGrid-UnlockPickup-v0 --seeds 100 101 102
      .venv/bin/python -m bench.learn_minigrid --env MiniGrid-DoorKey-8x8-v0 --seeds 100 101 102 \\
          --baseline-seeds 1 --jobs 2      # flat DQN on seed 100 only; two runs at a time
      .venv/bin/python -m bench.learn_minigrid --quick      # 5x5, one seed each, a few minutes
@@ -48,16 +48,21 @@ METHODS = ("hdqn", "dqn")
 SB3_METHODS = ("sb3-ppo", "sb3-dqn")  # pip install -e '.[bench]'; bench/sb3_minigrid.py
 BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000,
            "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000,
-           "MiniGrid-KeyCorridorS3R1-v0": 100_000}
+           "MiniGrid-KeyCorridorS3R1-v0": 100_000, "MiniGrid-UnlockPickup-v0": 300_000}
 # Per task, before --set: the settings a task runs with here (every method alike).
 # The egocentric view: on 8x8 the grid from above failed every variant tried (docs/experiments.md).
 # KeyCorridorS3R1 (7 x 3): exploration annealed over 30k env steps, the test profile's schedule,
 # which solved it once on seed 0 (a pipeline check at 68k env steps, greedy 30 of 30).
 SHORT_SCHEDULE = ["exploration.phase1_steps=5000", "exploration.anneal_steps=30000",
                   "exploration.epsilon1_anneal_steps=30000", "exploration.dqn_anneal_steps=30000"]
+# UnlockPickup (11 x 6): the egocentric view cropped to 11 x 11 and only the goals within reach
+# (the box once its door is open); chosen on seed 0 (0.99 greedy at 300k), where the grid from
+# above never took the box and, cropped, every goal offered opened the door a quarter as often.
 SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
             "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric"],
-            "MiniGrid-KeyCorridorS3R1-v0": SHORT_SCHEDULE}
+            "MiniGrid-KeyCorridorS3R1-v0": SHORT_SCHEDULE,
+            "MiniGrid-UnlockPickup-v0": ["minigrid.view=egocentric", "minigrid.view_side=11",
+                                         "minigrid.available=reachable"]}
 # Per method and task, after the task's settings: flat DQN's discount where another did better.
 # DoorKey-6x6: the best of a sweep on seed 0 (0.99, 0.95, 0.9, 0.8 gave 0.00, 0.14, 0.38, 0.00
 # greedy; docs/experiments.md, "Why flat DQN ..."); KeyCorridorS3R1, as short a task, with it.
@@ -66,15 +71,17 @@ SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
 METHOD_SETTINGS = {"dqn": {"MiniGrid-DoorKey-6x6-v0": ["learner.meta_gamma=0.9"],
                            "MiniGrid-KeyCorridorS3R1-v0": ["learner.meta_gamma=0.9"]}}
 EPISODES = 100
+RUN_LIMIT_S = 3 * 3600
 
 
 def train(env_id: str, method: str, seed: int, steps: int, run_dir: Path,
           settings: list[str]) -> float:
-    """One run through `hdqn train`; returns its wall seconds."""
+    """One run through `hdqn train`; returns its wall seconds. The env steps end it; the
+    duration only bounds it (UnlockPickup's runs take about an hour two at a time)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     command = hdqn_command("train", "--domain", "minigrid", "--agent", method, "--run",
                            f"{method}-{seed}", "--run-dir", str(run_dir), "--port",
-                           "0", "--steps", str(steps), "--duration", "3600",
+                           "0", "--steps", str(steps), "--duration", str(RUN_LIMIT_S),
                            "--set", f"minigrid.env_id={env_id}", "--set", f"run.seed={seed}",
                            *[part for item in settings for part in ("--set", item)])
     started = time.monotonic()
