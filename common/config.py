@@ -507,6 +507,13 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> Iterable[tuple[str, 
             yield key, value
 
 
+def check_view_side(view: str, side: int) -> None:
+    """A cropped view's side: odd (the agent at its centre), and only of the egocentric view."""
+    if side and (side % 2 == 0 or view != "egocentric"):
+        raise ConfigError(f"minigrid.view_side: expected 0 or an odd side with "
+                          f"minigrid.view=egocentric, got {side} with minigrid.view={view}")
+
+
 def check_consistency(config: Config) -> None:
     """Rules that span fields, the agent, which is one of common/agents/'s modules, and a
     MiniGrid run's task, which is one of the supported families'."""
@@ -527,11 +534,7 @@ def check_consistency(config: Config) -> None:
                               f"({cap}), got {low}")
     if config.run.domain == "minigrid":
         minigrid_family(config.minigrid.env_id)
-        side = config.minigrid.view_side
-        if side and (side % 2 == 0 or config.minigrid.view != "egocentric"):
-            raise ConfigError(f"minigrid.view_side: expected 0 or an odd side with "
-                              f"minigrid.view=egocentric, got {side} with "
-                              f"minigrid.view={config.minigrid.view}")
+        check_view_side(config.minigrid.view, config.minigrid.view_side)
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),

@@ -35,7 +35,7 @@ import minigrid
 import numpy as np
 from gymnasium import spaces
 
-from hdqn.common.config import AVAILABILITY, ConfigError, minigrid_family
+from hdqn.common.config import AVAILABILITY, ConfigError, check_view_side, minigrid_family
 from hdqn.common.domains import FirstResetSeed
 from hdqn.common.domains.minigrid.families import DOOR_STATES, FAMILIES, Family
 
@@ -64,9 +64,7 @@ def view_side(view: str, height: int, width: int, side: int = 0) -> tuple[int, i
     square's, cropped (0: the whole grid's)."""
     if view not in VIEWS:
         raise ValueError(f"view: expected one of {', '.join(VIEWS)}, got {view!r}")
-    if side and (side % 2 == 0 or view != "egocentric"):
-        raise ValueError(f"view side: expected 0 or an odd side of the egocentric view, got "
-                         f"{side} ({view})")
+    check_view_side(view, side)
     whole = 2 * max(height, width) - 1
     return (height, width) if view == "grid" else (side or whole, side or whole)
 
