@@ -48,7 +48,8 @@ METHODS = ("hdqn", "dqn")
 SB3_METHODS = ("sb3-ppo", "sb3-dqn")  # pip install -e '.[bench]'; bench/sb3_minigrid.py
 BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000,
            "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000,
-           "MiniGrid-KeyCorridorS3R1-v0": 100_000, "MiniGrid-UnlockPickup-v0": 300_000}
+           "MiniGrid-KeyCorridorS3R1-v0": 100_000, "MiniGrid-UnlockPickup-v0": 300_000,
+           "MiniGrid-BlockedUnlockPickup-v0": 300_000}
 # Per task, before --set: the settings a task runs with here (every method alike).
 # The egocentric view: on 8x8 the grid from above failed every variant tried (docs/experiments.md).
 # KeyCorridorS3R1 (7 x 3): exploration annealed over 30k env steps, the test profile's schedule,
@@ -58,11 +59,14 @@ SHORT_SCHEDULE = ["exploration.phase1_steps=5000", "exploration.anneal_steps=300
 # UnlockPickup (11 x 6): the egocentric view cropped to 11 x 11 and only the goals within reach
 # (the box once its door is open); chosen on seed 0 (0.99 greedy at 300k), where the grid from
 # above never took the box and, cropped, every goal offered opened the door a quarter as often.
+# BlockedUnlockPickup (the same room and box, a ball before the door) takes them untuned.
+UNLOCK_PICKUP = ["minigrid.view=egocentric", "minigrid.view_side=11",
+                 "minigrid.available=reachable"]
 SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
             "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric"],
             "MiniGrid-KeyCorridorS3R1-v0": SHORT_SCHEDULE,
-            "MiniGrid-UnlockPickup-v0": ["minigrid.view=egocentric", "minigrid.view_side=11",
-                                         "minigrid.available=reachable"]}
+            "MiniGrid-UnlockPickup-v0": UNLOCK_PICKUP,
+            "MiniGrid-BlockedUnlockPickup-v0": UNLOCK_PICKUP}
 # Per method and task, after the task's settings: flat DQN's discount where another did better.
 # DoorKey-6x6: the best of a sweep on seed 0 (0.99, 0.95, 0.9, 0.8 gave 0.00, 0.14, 0.38, 0.00
 # greedy; docs/experiments.md, "Why flat DQN ..."); KeyCorridorS3R1, as short a task, with it.
@@ -86,7 +90,8 @@ def train(env_id: str, method: str, seed: int, steps: int, run_dir: Path,
                            *[part for item in settings for part in ("--set", item)])
     started = time.monotonic()
     with open(run_dir / "train.log", "w") as log:
-        done = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, timeout=3900)
+        done = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT,
+                              timeout=RUN_LIMIT_S + 300)
     if done.returncode:
         sys.exit(f"hdqn train exited with {done.returncode}; see {run_dir / 'train.log'}")
     result = json.loads((run_dir / "train-result.json").read_text())
