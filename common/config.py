@@ -216,6 +216,10 @@ class LearnerConfig:
     adam_eps: float = _f(1.5e-4, lo=0.0, hi=1.0, doc="Adam epsilon (Dopamine's Rainbow scale)")
     huber_delta: float = _f(1.0, lo=0.0, doc="Huber loss threshold; 0: the squared error")
     meta_discount_by_steps: bool = _f(False, doc="Q2 target discounted by gamma**N, not gamma")
+    n_step: int = _f(1, lo=1, hi=256, doc="flat DQN: the TD target sums the extrinsic "
+                     "reward of this many steps from D1 (discounted by meta_gamma; fewer at an "
+                     "episode's end) and bootstraps from the state after them; 1: DQN's. "
+                     "The controller's target stays 1-step: its goal changes between options")
     pretrain_controller_only: bool = _f(False, doc="phase 1 trains Q1 alone (the paper's "
                                         "controller pre-training); false: Algorithm 1 as "
                                         "written, both networks at every step")
@@ -526,6 +530,9 @@ def check_consistency(config: Config) -> None:
     if ex.epsilon_end > ex.epsilon_start:
         raise ConfigError("exploration.epsilon_end: expected at most exploration.epsilon_start "
                           f"({ex.epsilon_start}), got {ex.epsilon_end}")
+    if config.learner.n_step > 1 and agents.agent_named(config.run.agent).hierarchical:
+        raise ConfigError(f"learner.n_step: expected 1 for agent {config.run.agent!r} (n-step "
+                          f"targets are flat DQN's), got {config.learner.n_step}")
     rp = config.replay
     for table in ("d1", "d2"):
         cap, low = getattr(rp, f"{table}_capacity"), getattr(rp, f"{table}_min_size")

@@ -4,8 +4,10 @@
     meta:        y = scale * F + gamma_N * (1 - terminal) * max_{g' allowed} Q2_target(s_N, g')
                  gamma_N = gamma (the paper's equation) or gamma**N (meta_discount_by_steps);
                  the max runs over the goals the meta-controller may choose at s_N
-    flat DQN:    y = scale * extrinsic + gamma * (1 - terminal) * max_a' Q_target(s', a')
-                 scale = the domain's reward_scale
+    flat DQN:    y = scale * R_n + gamma**n * (1 - terminal_n) * max_a' Q_target(s_n, a')
+                 over D1's window of n steps (learner.n_step, fewer at an episode's end):
+                 R_n = sum_{m<n} gamma**m extrinsic_m, terminal_n the last step's, s_n after it;
+                 n = 1 is DQN's; scale = the domain's reward_scale
     Double DQN:  max_x Q_target(s', x)  becomes  Q_target(s', argmax_x Q_online(s', x))
     loss:        mean Huber_delta(Q_online(s, chosen) - y)  (delta 0: mean squared error)
     target net:  Polyak averaging with tau after every update (the authors'), or a hard copy
@@ -256,8 +258,8 @@ class MetaUpdate(UpdateStep):
 
 
 class FlatUpdate(UpdateStep):
-    """Flat DQN (the paper's Figure 6a baseline) from D1 batches: the scaled extrinsic reward,
-    bootstrapping until the episode's end."""
+    """Flat DQN (the paper's Figure 6a baseline) from D1 batches: the scaled extrinsic return
+    of each step's window, bootstrapping until the episode's end."""
 
     table = "d1"
 
@@ -268,8 +270,9 @@ class FlatUpdate(UpdateStep):
 
     def td_batch(self, batch: D1Batch) -> TDBatch:
         frames = self._tensor(batch.frames)
-        discount = (self.gamma * (1.0 - batch.terminal)).astype(np.float32)
-        reward = batch.extrinsic * np.float32(self.reward_scale)
+        discount = (np.power(self.gamma, batch.horizon) * (1.0 - batch.window_terminal)
+                    ).astype(np.float32)
+        reward = batch.window_return * np.float32(self.reward_scale)
         return TDBatch(inputs=(frames[self._tensor(batch.state, torch.int64)],),
                        next_inputs=(frames[self._tensor(batch.next_state, torch.int64)],),
                        chosen=self._tensor(batch.action, torch.int64),

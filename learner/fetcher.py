@@ -134,8 +134,10 @@ class SharedTables:
     """
 
     def __init__(self, directory: Path, run: str, shapes: Shapes,
-                 allocate: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> None:
+                 allocate: Callable[[tuple[int, ...]], np.ndarray] | None = None,
+                 n_step: int = 1) -> None:
         self.directory, self.run, self.shapes = directory, run, shapes
+        self.n_step = n_step  # D1's windows, which bound a batch's frames
         self.buffers = FrameBuffers(allocate)
         self.host = host_identity()
         self.remaps = 0  # files mapped (a restarted server names new ones)
@@ -167,7 +169,8 @@ class SharedTables:
         if int(refs.slots.max()) >= len(arrays["generation"]):
             raise Unmappable(f"{reply.file}: the answer names slots beyond the table")
         # Every buffer of a table and batch size has one shape, so each is reused.
-        shape = (most_frame_rows(reply.table, self.shapes, reply.batch_size), *self.shapes.frame)
+        shape = (most_frame_rows(reply.table, self.shapes, reply.batch_size, self.n_step),
+                 *self.shapes.frame)
         for part, (start, end) in enumerate(zip([0, *ends[:-1]], ends, strict=True)):
             slots = refs.slots[start:end]
             rows = frame_rows(reply.table, self.shapes, end - start)

@@ -14,8 +14,12 @@ it (action, goal, rewards, flags of step j-1). Beside each slot:
   count of sampleable transitions stays exact as frames are overwritten.
 - `generation`: the write count of the frame the slot holds, -1 while it is rewritten, so that
   a learner gathering frames from a shared copy of the ring sees an overwrite that raced it.
+- `following`: the write count of f_{j+1} of the same episode once it is stored, else -1, so
+  that a window of `n_step` steps can be walked forward from a sampled step (Dopamine's
+  update horizon): the return discounted over the window and the state at its end. Its frames
+  are newer than the step's, so they are intact while the step is.
 
-That is 31 bytes beside each 84x84 frame (7056 bytes); the prioritized sampler adds a float64
+That is 39 bytes beside each 84x84 frame (7056 bytes); the prioritized sampler adds a float64
 sum tree (about 16 bytes a slot). The frames and generations may live in a file a learner maps
 (`place`, `shared_tables.py`). A sampled batch carries each frame once with the indices that
 make its stacks (`D1Batch`), or, for a learner that gathers them itself, where they lie
@@ -75,7 +79,7 @@ class D1Table:
 
     def __init__(self, capacity: int, frame_shape: tuple[int, ...] = (84, 84), stack: int = 4,
                  sampler: str = "uniform", alpha: float = 0.6, beta: float = 0.4,
-                 max_open_episodes: int = 4096) -> None:
+                 max_open_episodes: int = 4096, n_step: int = 1, gamma: float = 1.0) -> None:
         for name, value, lo, hi in (("capacity", capacity, 2, 2**31 - 1), ("stack", stack, 1, 64),
                                     ("max_open_episodes", max_open_episodes, 1, 2**31 - 1)):
             if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
@@ -91,6 +95,7 @@ class D1Table:
         self._frames = np.zeros((capacity, *frame_shape), np.uint8)
         self._generation = np.zeros(capacity, np.int64)  # slots never written are never sampled
         self._prev = np.zeros(capacity, np.int32)
+        self._following = np.full(capacity, -1, np.int64)
         self._oldest = np.zeros(capacity, np.int64)
         self._dependents = np.zeros(capacity, np.uint8)
         self._values = {spec.name: np.zeros(capacity, spec.dtype) for spec in _VALUES}
@@ -99,6 +104,16 @@ class D1Table:
         self._valid = 0  # sampleable transitions
         self._open: OrderedDict[EpisodeKey, _OpenEpisode] = OrderedDict()
         self._ended: OrderedDict[EpisodeKey, None] = OrderedDict()
+        self.set_window(n_step, gamma)
+
+    def set_window(self, n_step: int, gamma: float) -> None:
+        """Sample windows of up to `n_step` steps, their extrinsic rewards discounted by `gamma`
+        (a table's storage does not depend on them, so a restored table takes the run's)."""
+        if not isinstance(n_step, int) or isinstance(n_step, bool) or not 1 <= n_step <= 256:
+            raise ValueError(f"n_step: expected an integer in 1..256, got {n_step!r}")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma: expected a value in [0, 1], got {gamma!r}")
+        self.n_step, self.gamma = n_step, float(gamma)
 
     def __len__(self) -> int:
         return self._valid
@@ -109,7 +124,8 @@ class D1Table:
 
     @property
     def nbytes(self) -> int:
-        arrays = (self._frames, self._generation, self._prev, self._oldest, self._dependents,
+        arrays = (self._frames, self._generation, self._prev, self._following, self._oldest,
+                  self._dependents,
                   self._flags, *self._values.values())
         return sum(a.nbytes for a in arrays) + self._sampler.nbytes
 
@@ -155,6 +171,13 @@ class D1Table:
         ring_put(self._frames, start, segment.frames)
         ring_put(self._generation, start, counters)  # after them: the slots are whole again
         ring_put(self._prev, start, (prev % capacity).astype(np.int32))
+        # Each new frame but f_0 follows its predecessor: one written just before it in this
+        # segment, or the episode's last stored one while that is still in the ring.
+        following = np.full(count, -1, np.int64)
+        following[:-1] = counters[1:]
+        ring_put(self._following, start, following)
+        if first_step and known[-1] >= written + count - capacity:
+            self._following[known[-1] % capacity] = counters[0]
         ring_put(self._oldest, start, oldest)
         ring_put(self._flags, start, flags)
         for name, column in self._values.items():
@@ -241,19 +264,58 @@ class D1Table:
         drawn = [self._sampler.draw(batch_size, rng, self._filled, self._valid, drawable)
                  for _ in range(count)]
         slots, weights = (np.concatenate(column) for column in zip(*drawn, strict=True))
-        columns = [slots]
-        for _ in range(self.stack):
-            columns.append(self._prev[columns[-1]])
-        chain = np.stack(columns[::-1], axis=1)
-        unique, rows, counts = _distinct_per_batch(chain, count, self.capacity)
         flags = self._flags[slots]
+        values = {name: column[slots] for name, column in self._values.items()}
+        if self.n_step == 1:  # s' is the step's own frame: one chain holds s and s'
+            chain = self._stacks_ending(slots, self.stack + 1)
+            window = {"horizon": np.ones(len(slots), np.int32),
+                      "window_return": values["extrinsic"],
+                      "window_terminal": (flags & _BITS["terminal"]) != 0}
+            ends = None
+        else:
+            ends, window = self._windows(slots)
+            chain = np.concatenate([self._stacks_ending(self._prev[slots], self.stack),
+                                    self._stacks_ending(ends, self.stack)], axis=1)
+        unique, rows, counts = _distinct_per_batch(chain, count, self.capacity)
+        states = (rows[:, :-1], rows[:, 1:]) if ends is None else \
+            (rows[:, :self.stack], rows[:, self.stack:])
         refs = FrameRefs(slots=unique, generations=self._generation[unique])
         return refs, {
-            "state": rows[:, :-1], "next_state": rows[:, 1:],
-            **{name: column[slots] for name, column in self._values.items()},
-            **{name: (flags & bit) != 0 for name, bit in _BITS.items()},
+            "state": states[0], "next_state": states[1], **values,
+            **{name: (flags & bit) != 0 for name, bit in _BITS.items()}, **window,
             "indices": ring_counters(slots, self._written, self.capacity), "weights": weights,
         }, counts
+
+    def _stacks_ending(self, slots: np.ndarray, length: int) -> np.ndarray:
+        """(B, length) slots of the frames up to each of `slots`, oldest first."""
+        columns = [slots]
+        for _ in range(length - 1):
+            columns.append(self._prev[columns[-1]])
+        return np.stack(columns[::-1], axis=1)
+
+    def _windows(self, slots: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Each sampled step's window forward: up to n_step steps, stopping after a terminal
+        one and where the episode's stored steps end (truncated, or not yet arrived: the
+        window is shorter and bootstraps from its last frame). The slots of the windows'
+        last frames, and per window its length, discounted extrinsic return and terminal."""
+        terminal_bit = _BITS["terminal"]
+        extrinsic = self._values["extrinsic"]
+        ends = slots.copy()
+        horizon = np.ones(len(slots), np.int32)
+        returns = extrinsic[slots].astype(np.float64)
+        going = (self._flags[slots] & terminal_bit) == 0
+        floor = self._written - self.capacity
+        for hop in range(1, self.n_step):
+            following = self._following[ends]
+            going &= following >= max(floor, 0)
+            if not going.any():
+                break
+            ends = np.where(going, following % self.capacity, ends)
+            horizon += going
+            returns += np.where(going, self.gamma ** hop * extrinsic[ends].astype(np.float64), 0.0)
+            going &= (self._flags[ends] & terminal_bit) == 0
+        return ends, {"horizon": horizon, "window_return": returns.astype(np.float32),
+                      "window_terminal": (self._flags[ends] & terminal_bit) != 0}
 
     def place(self, arrays: dict[str, np.ndarray]) -> None:
         """Keep the frames and generations in these arrays from now on (a shared table file's,
@@ -335,6 +397,11 @@ class D1Table:
         table._written = written
         table._generation[:filled] = ring_counters(np.arange(filled), written, capacity)
         intact = table._is_valid(np.arange(filled))
+        # The forward links, from the backward ones: an intact step's frames are all stored, so
+        # its predecessor's slot holds its predecessor; every window from an intact step passes
+        # only through intact steps.
+        steps = np.flatnonzero(intact)
+        table._following[table._prev[steps]] = table._generation[steps]
         dependents = np.bincount(table._oldest[:filled][intact] % capacity, minlength=capacity)
         if dependents.max(initial=0) > stack:
             raise ValueError("state: more transitions share an oldest frame than a stack allows")

@@ -208,6 +208,8 @@ class ReplayService:
                                      "%d", name, stores[name].capacity, capacity)
         except FileNotFoundError:
             stores = self._new_stores()
+        # The windows D1 samples are the run's, whatever the snapshot's run had.
+        stores["d1"].set_window(self.config.learner.n_step, self.config.learner.meta_gamma)
         tables = {}
         seeds = np.random.SeedSequence(self.config.run.seed).spawn(2)
         for (name, store), seed in zip(stores.items(), seeds, strict=True):
@@ -310,7 +312,8 @@ class ReplayService:
         A learner on this host (its request names this host) is answered where the batches'
         frames lie in the shared table files instead of the frames: up to `request.count`
         batches, as many as the rate limiter allows."""
-        if codec.batch_nbytes(self.shapes, request.table, request.batch_size) \
+        if codec.batch_nbytes(self.shapes, request.table, request.batch_size,
+                              self.config.learner.n_step) \
                 > self.limits.max_payload - 4096:
             raise codec.WireError("too_large", f"a {request.table} batch of "
                                   f"{request.batch_size} exceeds the message size limit")

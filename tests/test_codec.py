@@ -359,14 +359,15 @@ def test_params_take_finite_float32_or_float16_only_and_counters_nest_once():
     assert reason_of(codec.encode(Stats(ACTOR, {"return": float("nan")}))) == "out_of_range"
 
 
-@pytest.mark.parametrize("table", ["d1", "d2"])
-def test_batch_nbytes_bounds_the_reply(table):
+@pytest.mark.parametrize(("table", "n_step"), [("d1", 1), ("d1", 3), ("d2", 1)])
+def test_batch_nbytes_bounds_the_reply(table, n_step):
     batch = d1_batch(RNG, 32) if table == "d1" else d2_batch(RNG, 32)
-    if table == "d1":  # the most frames a d1 batch of 32 can need: 5 per transition
-        batch = dataclasses.replace(batch, frames=np.zeros((32 * 5, 84, 84), np.uint8))
+    if table == "d1":  # the most frames a d1 batch of 32 can need: 5 per transition, or 8
+        per_item = 5 if n_step == 1 else 8  # with windows (s and the stack at the window's end)
+        batch = dataclasses.replace(batch, frames=np.zeros((32 * per_item, 84, 84), np.uint8))
     payload = codec.encode(SampleReply(REPLAY, 1, PROGRESS, batch))
-    assert codec.batch_nbytes(MONTEZUMA, table, 32) <= len(payload) \
-        < codec.batch_nbytes(MONTEZUMA, table, 32) + 2048
+    assert codec.batch_nbytes(MONTEZUMA, table, 32, n_step) <= len(payload) \
+        < codec.batch_nbytes(MONTEZUMA, table, 32, n_step) + 2048
 
 
 @settings(max_examples=300, deadline=None)

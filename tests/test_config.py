@@ -76,6 +76,10 @@ def test_cross_field_rules():
     with pytest.raises(ConfigError, match=r"replay\.rate_limit is no longer a config key: use "
                                           r"replay\.pacing"):
         load_config(overrides=["replay.rate_limit=false"])
+    # n-step targets are flat DQN's: the controller's goal changes between its options.
+    with pytest.raises(ConfigError, match=r"learner\.n_step: expected 1 for agent 'hdqn'"):
+        load_config(overrides=["learner.n_step=3"])
+    assert load_config(overrides=["run.agent=dqn", "learner.n_step=3"]).learner.n_step == 3
 
 
 def test_round_trip_through_dict():

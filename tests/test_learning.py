@@ -140,6 +140,23 @@ def test_flat_dqn_learns_the_scaled_extrinsic_reward_until_the_episode_ends():
     np.testing.assert_allclose(got.numpy(), expected, rtol=1e-5)
 
 
+def test_flat_dqn_n_step_target_bootstraps_after_the_window_at_gamma_to_its_length():
+    """y = scale * window_return + gamma**horizon * (1 - window_terminal) * max Q(s_n): the
+    window's columns, not the step's own reward and terminal flag."""
+    learner = _flat(LearnerConfig(meta_gamma=0.9))
+    rng = np.random.default_rng(4)
+    batch = d1_batch(rng, 8, horizon=rng.integers(1, 6, 8).astype(np.int32),
+                     window_return=rng.standard_normal(8).astype(np.float32),
+                     window_terminal=np.arange(8) % 3 == 0, terminal=np.arange(8) % 3 == 1)
+    with torch.no_grad():
+        next_q = learner.target(torch.from_numpy(stacks(batch.frames, batch.next_state)))
+    expected = (MONTEZUMA_DOMAIN.reward_scale * batch.window_return
+                + 0.9 ** batch.horizon * (1 - batch.window_terminal)
+                * next_q.max(dim=1).values.numpy())
+    got = td_targets(learner.online, learner.target, learner.td_batch(batch), double_dqn=False)
+    np.testing.assert_allclose(got.numpy(), expected, rtol=1e-5)
+
+
 def test_double_dqn_evaluates_the_online_argmax_with_the_target_network():
     learner = _meta(LearnerConfig(double_dqn=True))
     learner.target.load_state_dict(_meta(seed=99).online.state_dict())  # one that disagrees
@@ -292,7 +309,8 @@ def _corridor_d1() -> D1Batch:
                    next_state=np.repeat(place_next[:, None], 4, 1).astype(np.int32),
                    action=action.astype(np.uint8), goal=goal.astype(np.uint8),
                    intrinsic=reward.astype(np.float32), extrinsic=np.zeros(n, np.float32),
-                   goal_reached=done, terminal=np.zeros(n, bool),
+                   goal_reached=done, terminal=np.zeros(n, bool), horizon=np.ones(n, np.int32),
+                   window_return=np.zeros(n, np.float32), window_terminal=np.zeros(n, bool),
                    indices=np.arange(n, dtype=np.int64), weights=np.ones(n, np.float32))
 
 

@@ -101,7 +101,8 @@ class Actors:
 
 def assert_same_batch(got, expected) -> None:
     for name in ("frames", "state", "next_state", "action", "goal", "intrinsic", "extrinsic",
-                 "goal_reached", "terminal", "indices", "weights", "start_state", "end_state",
+                 "goal_reached", "terminal", "horizon", "window_return", "window_terminal",
+                 "indices", "weights", "start_state", "end_state",
                  "extrinsic_return", "steps", "next_goals"):
         if hasattr(expected, name):
             mine, theirs = getattr(got, name), getattr(expected, name)
@@ -109,17 +110,21 @@ def assert_same_batch(got, expected) -> None:
             assert mine.tobytes() == theirs.tobytes(), name
 
 
-@pytest.mark.parametrize("sampler", ["uniform", "prioritized"])
-def test_gathered_d1_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path, sampler):
+@pytest.mark.parametrize(("sampler", "n_step"), [("uniform", 1), ("prioritized", 1),
+                                                 ("uniform", 3)])
+def test_gathered_d1_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path, sampler, n_step):
+    """Also for n-step windows, whose batches have more distinct frames (the stack at each
+    window's end), which the learner's buffers must hold."""
     rng = np.random.default_rng(3)
     capacity = 97
-    table = D1Table(capacity, SMALL.frame, SMALL.stack, sampler=sampler)
+    table = D1Table(capacity, SMALL.frame, SMALL.stack, sampler=sampler, n_step=n_step,
+                    gamma=0.9)
     actors = Actors(rng)
     actors.fill(table, 20)  # stored before the table moves into its file (a restore)
     shared = create_table_file(tmp_path, file_name(RUN, "0", TOKEN, "d1"), TOKEN, "d1", SMALL,
                                capacity)
     table.place(shared.arrays)
-    learner = SharedTables(tmp_path, RUN, SMALL)
+    learner = SharedTables(tmp_path, RUN, SMALL, n_step=n_step)
     repeated_first_frame = 0
     weights = set()
     for round_index in range(12):

@@ -1,7 +1,9 @@
 """D1 storage: stacks rebuilt from a ring of frames equal the naive stacks of the frames sent.
 
 A reference model keeps every episode's frames as sent and builds s_t and s'_t by plain
-indexing with f_0 repeated below 0; it knows nothing of the ring. It also tracks which
+indexing with f_0 repeated below 0; it knows nothing of the ring. A step's window of n steps
+(n-step targets) is walked the same way: forward over the steps sent, stopping after a terminal
+one, its return summed step by step. It also tracks which
 transitions are still whole after the ring wrapped (all their frames not yet overwritten), so
 the table must sample exactly those and nothing else. A batch carries each frame once: the
 stacks it indexes must equal the naive stacks bit for bit.
@@ -90,15 +92,25 @@ class Reference:
         return {c for c, (ep, j) in self.by_counter.items()
                 if j >= 1 and ep.counters[max(0, j - STACK)] >= floor}
 
-    def expected(self, counter: int) -> dict:
+    def expected(self, counter: int, n_step: int = 1, gamma: float = 1.0) -> dict:
         ep, j = self.by_counter[counter]
         t = j - 1
         frame = lambda i: ep.frames[max(0, i)]  # noqa: E731 - f_0 repeated below the start
         step = {name: ep.steps[name][t] for name in STEP_FIELDS}
+        horizon, window_return = 0, 0.0
+        while True:
+            window_return += gamma ** horizon * float(ep.steps["extrinsic"][t + horizon])
+            horizon += 1
+            if ep.steps["terminal"][t + horizon - 1] or horizon == n_step \
+                    or t + horizon == ep.sent:
+                break
+        end = t + horizon  # the window's last frame
         return {
             "state": np.stack([frame(t - 3 + i) for i in range(STACK)]),
-            "next_state": np.stack([frame(t - 2 + i) for i in range(STACK)]),
-            **step, "done": step["goal_reached"] or step["terminal"],
+            "next_state": np.stack([frame(end - 3 + i) for i in range(STACK)]),
+            **step, "done": step["goal_reached"] or step["terminal"], "horizon": horizon,
+            "window_return": window_return,
+            "window_terminal": ep.steps["terminal"][end - 1],
         }
 
 
@@ -112,10 +124,14 @@ def columns(batch: D1Batch) -> dict[str, np.ndarray]:
     """The batch with its stacks rebuilt, as the learner rebuilds them."""
     return {"state": stacks(batch.frames, batch.state),
             "next_state": stacks(batch.frames, batch.next_state), "done": batch.done,
-            **{name: getattr(batch, name) for name in STEP_FIELDS}}
+            **{name: getattr(batch, name) for name in (*STEP_FIELDS, *WINDOW_FIELDS)}}
 
 
-def assert_batch_matches(batch: D1Batch, ref: Reference) -> None:
+WINDOW_FIELDS = ("horizon", "window_return", "window_terminal")
+
+
+def assert_batch_matches(batch: D1Batch, ref: Reference, n_step: int = 1,
+                         gamma: float = 1.0) -> None:
     whole = ref.whole()
     indices = batch.indices
     rebuilt = columns(batch)
@@ -124,8 +140,10 @@ def assert_batch_matches(batch: D1Batch, ref: Reference) -> None:
     for counter in np.unique(indices).tolist():
         assert counter in whole, f"sampled {counter}, which is not a whole transition"
         rows = indices == counter
-        for name, value in ref.expected(counter).items():
-            assert (rebuilt[name][rows] == value).all(), (name, counter)
+        for name, value in ref.expected(counter, n_step, gamma).items():
+            same = np.isclose(rebuilt[name][rows], value, rtol=1e-6, atol=1e-7) \
+                if name == "window_return" else rebuilt[name][rows] == value
+            assert same.all(), (name, counter)
 
 
 def check_table(table: D1Table, ref: Reference, rng: np.random.Generator,
@@ -141,9 +159,10 @@ def check_table(table: D1Table, ref: Reference, rng: np.random.Generator,
     assert big.frames.shape[1:] == ref.frame_shape and big.done.dtype == np.bool_
     if coverage:
         assert set(big.indices.tolist()) == whole
-    assert_batch_matches(big, ref)
+    window = (table.n_step, table.gamma)
+    assert_batch_matches(big, ref, *window)
     for _ in range(3):  # small batches: rejection of invalid candidate slots
-        assert_batch_matches(table.sample(3, rng), ref)
+        assert_batch_matches(table.sample(3, rng), ref, *window)
 
 
 @st.composite
@@ -174,6 +193,29 @@ def test_interleaved_actors_across_wraparound_sample_the_naive_stacks(program, s
     for i, n in order:
         send(table, ref, episodes[i], n)
         check_table(table, ref, rng)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(programs(), st.integers(2, 6), st.integers(0, 2**32 - 1))
+def test_n_step_windows_walk_each_episode_forward_and_survive_a_snapshot(program, n_step, seed):
+    """Each sampled step's window: its next steps as sent, never another actor's or episode's,
+    ending after a terminal step, at the last step sent so far or at n_step; the same after
+    the table is rebuilt from its snapshot (whose forward links are rebuilt from the backward
+    ones)."""
+    capacity, episodes, order = program
+    table = D1Table(capacity, frame_shape=SMALL, n_step=n_step, gamma=0.9)
+    ref = Reference(capacity, SMALL, seed)
+    rng = np.random.default_rng(seed)
+    for i, n in order:
+        send(table, ref, episodes[i], n)
+        check_table(table, ref, rng)
+    restored = D1Table.from_state_dict(table.state_dict())
+    restored.set_window(n_step, 0.9)
+    check_table(restored, ref, rng)
+    for ep in episodes:  # the restored table links what arrives after it to what it holds
+        if ep.sent < ep.length:
+            send(restored, ref, ep, ep.length - ep.sent)
+            check_table(restored, ref, rng)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -61,7 +61,8 @@ def transitions(rng: np.random.Generator, n: int = 3, shapes: Shapes = MONTEZUMA
 
 def d1_batch(rng: np.random.Generator, n: int = 4, shapes: Shapes = MONTEZUMA,
              **changes: Any) -> D1Batch:
-    """A D1 batch whose states share frames as a real one does (s' is s shifted by one)."""
+    """A D1 batch whose states share frames as a real one does (s' is s shifted by one), each
+    step its own 1-step window."""
     frames = rng.integers(0, 256, (n + shapes.stack, *shapes.frame), dtype=np.uint8)
     window = np.arange(shapes.stack, dtype=np.int32)
     starts = rng.integers(0, n, n).astype(np.int32)
@@ -74,6 +75,8 @@ def d1_batch(rng: np.random.Generator, n: int = 4, shapes: Shapes = MONTEZUMA,
         goal_reached=rng.random(n) < 0.3, terminal=rng.random(n) < 0.2,
         indices=np.arange(n, dtype=np.int64), weights=np.ones(n, np.float32))
     fields.update(changes)
+    fields = {"horizon": np.ones(n, np.int32), "window_return": fields["extrinsic"],
+              "window_terminal": fields["terminal"], **fields}
     return D1Batch(**fields)
 
 

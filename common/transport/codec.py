@@ -556,9 +556,10 @@ def decode(payload: Payload, limits: WireLimits = DEFAULT_LIMITS,
         raise WireError("bad_type", f"{kind.name}: {str(error)[:120]}") from None
 
 
-def batch_nbytes(shapes: Shapes, table: str, batch_size: int) -> int:
-    """The most bytes a reply's arrays take, to refuse a request whose reply would be too big."""
-    frames = most_frame_rows(table, shapes, batch_size)
+def batch_nbytes(shapes: Shapes, table: str, batch_size: int, n_step: int = 1) -> int:
+    """The most bytes a reply's arrays take, to refuse a request whose reply would be too big
+    (D1's windows of `n_step` steps)."""
+    frames = most_frame_rows(table, shapes, batch_size, n_step)
     per_item = sum(np.dtype(_DTYPES[spec.dtype]).itemsize
                    * math.prod(spec.item_shape(shapes.dims))
                    for spec in columns(BATCH_TYPES[table]))

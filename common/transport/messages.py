@@ -4,7 +4,8 @@ Each record names each quantity once, and the same name is used everywhere it tr
 
 - a controller step (D1): state, goal, action, intrinsic (the critic's reward), extrinsic (the
   game's), goal_reached, terminal, next_state; `done` (goal reached or terminal) is derived,
-  never stored;
+  never stored; a sampled one also its window (horizon, window_return, window_terminal), which
+  flat DQN's n-step target uses;
 - a meta step (D2): start_state, goal, extrinsic_return (F, summed over the option),
   end_state, terminal, steps (N), next_goals (the goals that may be chosen at end_state).
 
@@ -29,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 TABLES = ("d1", "d2")
 HOLD_INSERTS = "hold_inserts"  # a replay server's status: actors hold their data for now
 
@@ -200,10 +201,16 @@ class D2Transitions(D2Option):
 
 @dataclass(frozen=True, eq=False, kw_only=True)
 class D1Batch(D1Step, Sampled):
-    """A minibatch of controller steps, frames once each."""
+    """A minibatch of controller steps, frames once each, each step with its window: the
+    `horizon` steps from it (1 unless the table samples n-step windows), their extrinsic
+    rewards discounted (`window_return`), whether the last is terminal (`window_terminal`);
+    `next_state` is the state after the window, which for a 1-step window is the step's s'."""
 
     state: np.ndarray = column("int32", "stack", at_least=0, below="frame_rows")
     next_state: np.ndarray = column("int32", "stack", at_least=0, below="frame_rows")
+    horizon: np.ndarray = column("int32", at_least=1)
+    window_return: np.ndarray = column("float32", finite=True)
+    window_terminal: np.ndarray = column("bool")
 
     table = "d1"
 

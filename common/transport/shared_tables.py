@@ -234,7 +234,10 @@ def frame_rows(table: str, shapes: Shapes, n_slots: int) -> int:
     return n_slots if table == "d1" else 2 * n_slots * shapes.stack
 
 
-def most_frame_rows(table: str, shapes: Shapes, batch_size: int) -> int:
+def most_frame_rows(table: str, shapes: Shapes, batch_size: int, n_step: int = 1) -> int:
     """The most rows of frames a batch of `batch_size` gathers: D1's distinct frames (every
-    transition's stack and the next frame), D2's start and end stacks."""
-    return batch_size * (shapes.stack + 1) if table == "d1" else 2 * batch_size * shapes.stack
+    transition's stack and the next frame; with windows of more than one step, the stack at
+    the window's end), D2's start and end stacks."""
+    if table == "d2":
+        return 2 * batch_size * shapes.stack
+    return batch_size * (shapes.stack + 1 if n_step == 1 else 2 * shapes.stack)
