@@ -125,8 +125,7 @@ class D1Table:
     @property
     def nbytes(self) -> int:
         arrays = (self._frames, self._generation, self._prev, self._following, self._oldest,
-                  self._dependents,
-                  self._flags, *self._values.values())
+                  self._dependents, self._flags, *self._values.values())
         return sum(a.nbytes for a in arrays) + self._sampler.nbytes
 
     @property

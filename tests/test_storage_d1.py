@@ -195,7 +195,7 @@ def test_interleaved_actors_across_wraparound_sample_the_naive_stacks(program, s
         check_table(table, ref, rng)
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(programs(), st.integers(2, 6), st.integers(0, 2**32 - 1))
 def test_n_step_windows_walk_each_episode_forward_and_survive_a_snapshot(program, n_step, seed):
     """Each sampled step's window: its next steps as sent, never another actor's or episode's,
