@@ -248,7 +248,9 @@ def main() -> None:
     print(f"{env_id}: {', '.join(args.methods)}, seeds {' '.join(map(str, seeds))}, "
           f"{steps:,} env steps each, greedy success over {EPISODES} episodes; settings: "
           f"{' '.join(settings) or 'the defaults'}"
-          + "".join(f"; {m} also {' '.join(v)}" for m, v in per_method.items()), flush=True)
+          + "".join(f"; {m} also {' '.join(v)}" for m, v in per_method.items())
+          + (" (--set wins where they differ)" if per_method and args.overrides else ""),
+          flush=True)
     print(f"{'method':<7} {'env':<26} {'seed':>4} {'env steps':>10} {'greedy success':>15} "
           f"{'mean return':>12} {'minutes':>8}", flush=True)
     started = time.monotonic()
