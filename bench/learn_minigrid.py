@@ -62,8 +62,12 @@ SHORT_SCHEDULE = ["exploration.phase1_steps=5000", "exploration.anneal_steps=300
 # BlockedUnlockPickup (the same room and box, a ball before the door) takes them untuned.
 UNLOCK_PICKUP = ["minigrid.view=egocentric", "minigrid.view_side=11",
                  "minigrid.available=reachable"]
+# DoorKey-16x16: the egocentric view cropped to 15 x 15 (8x8's whole view, so 8x8's input and
+# network) at 8 samples per env step (8x8's cheaper ratio), untuned here: 2M env steps take
+# about 2 hours on 2 cores, where the whole 31 x 31 view would take about 7.
 SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
-            "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric"],
+            "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric", "minigrid.view_side=15",
+                                          "learner.updates_per_env_step=0.125"],
             "MiniGrid-KeyCorridorS3R1-v0": SHORT_SCHEDULE,
             "MiniGrid-UnlockPickup-v0": UNLOCK_PICKUP,
             "MiniGrid-BlockedUnlockPickup-v0": UNLOCK_PICKUP}
