@@ -59,11 +59,11 @@ from hdqn.common.transport.messages import (
 )
 from hdqn.common.transport.shared_tables import (
     Unmappable,
+    batch_frame_rows,
     frame_rows,
     gather,
     host_identity,
     map_table_file,
-    most_frame_rows,
 )
 
 NOT_READY_BACKOFF_S = 0.2  # before a table first answers a batch: it is filling up
@@ -134,10 +134,8 @@ class SharedTables:
     """
 
     def __init__(self, directory: Path, run: str, shapes: Shapes,
-                 allocate: Callable[[tuple[int, ...]], np.ndarray] | None = None,
-                 n_step: int = 1) -> None:
+                 allocate: Callable[[tuple[int, ...]], np.ndarray] | None = None) -> None:
         self.directory, self.run, self.shapes = directory, run, shapes
-        self.n_step = n_step  # D1's windows, which bound a batch's frames
         self.buffers = FrameBuffers(allocate)
         self.host = host_identity()
         self.remaps = 0  # files mapped (a restarted server names new ones)
@@ -168,9 +166,9 @@ class SharedTables:
         refs, ends = reply.refs, np.cumsum(reply.frame_counts).tolist()
         if int(refs.slots.max()) >= len(arrays["generation"]):
             raise Unmappable(f"{reply.file}: the answer names slots beyond the table")
-        # Every buffer of a table and batch size has one shape, so each is reused.
-        shape = (most_frame_rows(reply.table, self.shapes, reply.batch_size, self.n_step),
-                 *self.shapes.frame)
+        # Buffers have one shape per table, batch size and window, so each is reused.
+        shape = (batch_frame_rows(reply.table, self.shapes, reply.batch_size,
+                                  int(reply.frame_counts.max())), *self.shapes.frame)
         for part, (start, end) in enumerate(zip([0, *ends[:-1]], ends, strict=True)):
             slots = refs.slots[start:end]
             rows = frame_rows(reply.table, self.shapes, end - start)

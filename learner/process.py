@@ -309,7 +309,7 @@ def shared_tables(config: Config, shapes: Shapes, device: torch.device) -> Share
     if device.type == "cuda":
         def allocate(shape: tuple[int, ...]) -> np.ndarray:
             return torch.empty(shape, dtype=torch.uint8, pin_memory=True).numpy()
-    return SharedTables(directory, config.run.name, shapes, allocate, config.learner.n_step)
+    return SharedTables(directory, config.run.name, shapes, allocate)
 
 
 def learner_threads(config: Config, device: torch.device) -> int:

@@ -124,7 +124,7 @@ def test_gathered_d1_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path, sam
     shared = create_table_file(tmp_path, file_name(RUN, "0", TOKEN, "d1"), TOKEN, "d1", SMALL,
                                capacity)
     table.place(shared.arrays)
-    learner = SharedTables(tmp_path, RUN, SMALL, n_step=n_step)
+    learner = SharedTables(tmp_path, RUN, SMALL)
     repeated_first_frame = 0
     weights = set()
     for round_index in range(12):
@@ -146,6 +146,26 @@ def test_gathered_d1_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path, sam
     assert learner.buffers.allocated <= 4, "36 batches gathered into the buffers of 4"
     assert repeated_first_frame, "some stacks must start inside their episode"
     assert len(weights) > 1 if sampler == "prioritized" else weights == {1.0}
+
+
+def test_long_windows_with_more_frames_than_one_step_needs_decode_and_gather(tmp_path):
+    """Long episodes in a big table: most sampled 5-step windows end in a stack of their own,
+    so a batch has more distinct frames than stack + 1 per item. The learner sizes its
+    buffers from the answer (the server's n_step decides), and the codec admits them."""
+    rng = np.random.default_rng(6)
+    capacity = 4000
+    table = D1Table(capacity, SMALL.frame, SMALL.stack, n_step=5, gamma=0.9)
+    shared = create_table_file(tmp_path, file_name(RUN, "0", TOKEN, "d1"), TOKEN, "d1", SMALL,
+                               capacity)
+    table.place(shared.arrays)
+    for index in range(100):
+        table.add(segment(rng, 30, 30 * index, SMALL, Sender(RUN, "actor", "a0"), 0, False))
+    expected = copy.deepcopy(table).sample(64, np.random.default_rng(1))
+    reply = answer("d1", shared, table.sample_refs(64, np.random.default_rng(1)))
+    assert int(reply.frame_counts.max()) > (SMALL.stack + 1) * 64
+    [got] = gathered(SharedTables(tmp_path, RUN, SMALL), reply)
+    assert got is not None and got.horizon.max() == 5
+    assert_same_batch(got, expected)
 
 
 def test_gathered_d2_stacks_are_bit_for_bit_the_servers_own_sample(tmp_path):

@@ -44,7 +44,7 @@ from hdqn.common.transport.messages import (
     Status,
     columns,
 )
-from hdqn.common.transport.shared_tables import most_frame_rows
+from hdqn.common.transport.shared_tables import ANY_WINDOW, most_frame_rows
 
 _INT64_MAX = 2**63 - 1
 _NAME = re.compile(r"[A-Za-z0-9_.\-]{1,64}\Z")
@@ -362,8 +362,9 @@ def _shared_sample_reply(m: Mapping[str, Any], sender: Sender,
     if n % parts:
         raise WireError("bad_shape", f"{n} items do not make {parts} batches of one size")
     slots = _array(m, "slots", "int64", (None,)).shape[0]
-    size = n // parts  # a D1 transition needs at most stack + 1 frames; a D2 item one slot
-    per_batch = (1, (shapes.stack + 1) * size) if table == "d1" else (size, size)
+    size = n // parts  # D1: at most each item's stack and its window's end; D2: one slot each
+    per_batch = (1, most_frame_rows(table, shapes, size, ANY_WINDOW)) if table == "d1" \
+        else (size, size)
     if int(counts.min()) < per_batch[0] or int(counts.max()) > per_batch[1] \
             or int(counts.sum()) != slots:
         raise WireError("out_of_range", f"frame_counts: expected {parts} counts in "

@@ -234,10 +234,25 @@ def frame_rows(table: str, shapes: Shapes, n_slots: int) -> int:
     return n_slots if table == "d1" else 2 * n_slots * shapes.stack
 
 
+# most_frame_rows' n_step for a bound that holds whatever D1's window length: every window of
+# more than one step ends in a stack of its own.
+ANY_WINDOW = 2
+
+
 def most_frame_rows(table: str, shapes: Shapes, batch_size: int, n_step: int = 1) -> int:
     """The most rows of frames a batch of `batch_size` gathers: D1's distinct frames (every
     transition's stack and the next frame; with windows of more than one step, the stack at
-    the window's end), D2's start and end stacks."""
+    the window's end, whatever the window's length), D2's start and end stacks."""
     if table == "d2":
         return 2 * batch_size * shapes.stack
     return batch_size * (shapes.stack + 1 if n_step == 1 else 2 * shapes.stack)
+
+
+def batch_frame_rows(table: str, shapes: Shapes, batch_size: int, frame_count: int) -> int:
+    """The rows of the buffers a batch of `frame_count` distinct frames is gathered into: the
+    one-step bound where it fits, else the bound of D1's windows. The replay server alone
+    decides the windows (`learner.n_step` in its config); a receiver sizes from the answer."""
+    one_step = most_frame_rows(table, shapes, batch_size)
+    if frame_count <= one_step:
+        return one_step
+    return most_frame_rows(table, shapes, batch_size, ANY_WINDOW)
