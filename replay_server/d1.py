@@ -265,18 +265,13 @@ class D1Table:
         slots, weights = (np.concatenate(column) for column in zip(*drawn, strict=True))
         flags = self._flags[slots]
         values = {name: column[slots] for name, column in self._values.items()}
-        if self.n_step == 1:  # s' is the step's own frame: one chain holds s and s'
-            chain = self._stacks_ending(slots, self.stack + 1)
-            window = {"horizon": np.ones(len(slots), np.int32),
-                      "window_return": values["extrinsic"],
-                      "window_terminal": (flags & _BITS["terminal"]) != 0}
-            ends = None
-        else:
-            ends, window = self._windows(slots)
-            chain = np.concatenate([self._stacks_ending(self._prev[slots], self.stack),
-                                    self._stacks_ending(ends, self.stack)], axis=1)
+        ends, window = self._windows(slots)
+        one_step = self.n_step == 1  # s' is the step's own frame: one chain holds s and s'
+        chain = self._stacks_ending(slots, self.stack + 1) if one_step else np.concatenate(
+            [self._stacks_ending(self._prev[slots], self.stack),
+             self._stacks_ending(ends, self.stack)], axis=1)
         unique, rows, counts = _distinct_per_batch(chain, count, self.capacity)
-        states = (rows[:, :-1], rows[:, 1:]) if ends is None else \
+        states = (rows[:, :-1], rows[:, 1:]) if one_step else \
             (rows[:, :self.stack], rows[:, self.stack:])
         refs = FrameRefs(slots=unique, generations=self._generation[unique])
         return refs, {
