@@ -97,8 +97,9 @@ class FrameBuffers:
     A lease is a ctypes view of a pooled buffer: every array and tensor made from it keeps it
     alive, and once the last is gone (the learner is done with the batch) `weakref.finalize`
     puts the buffer back, so a batch still in use is never written over. A lease finding no
-    idle buffer allocates one: there are never more than the batches once in use together (a
-    learner's fetchers hold at most `learner.prefetch` answers and a queue of batches).
+    idle buffer allocates one: there are never more of a shape than the batches once in use
+    together (a learner's fetchers hold at most `learner.prefetch` answers and a queue of
+    batches; D1 has two shapes, one-step and windowed).
     """
 
     def __init__(self, allocate: Callable[[tuple[int, ...]], np.ndarray] | None) -> None:
