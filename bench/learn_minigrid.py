@@ -77,8 +77,8 @@ SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
 # the two best then on seeds 1 and 2, where 5-step at 0.99 did better (0.18 and 0.73 against
 # 0.08 and 0.46; docs/experiments.md, "Why flat DQN ..."). KeyCorridorS3R1, as short a task,
 # keeps 1-step at 0.9, which it was run with. DoorKey-8x8 takes 6x6's choice untuned: 5-step at
-# 0.99 played 0.86 greedy on seed 100 (1-step: 0.11 and 0.63 at 0.99, 0.00 at 0.9). h-DQN keeps
-# the paper's 0.99 for its meta-controller; its controller learns at 0.9 already.
+# 0.99 played 0.86 greedy on seed 100 (1-step: 0.11 and 0.63 at 0.99, 0.00 at 0.9) and 0.00 on
+# 101. h-DQN keeps the paper's 0.99 for its meta-controller; its controller learns at 0.9.
 METHOD_SETTINGS = {"dqn": {"MiniGrid-DoorKey-6x6-v0": ["learner.n_step=5"],
                            "MiniGrid-DoorKey-8x8-v0": ["learner.n_step=5"],
                            "MiniGrid-KeyCorridorS3R1-v0": ["learner.meta_gamma=0.9"]}}
