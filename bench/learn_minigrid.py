@@ -63,11 +63,16 @@ SHORT_SCHEDULE = ["exploration.phase1_steps=5000", "exploration.anneal_steps=300
 UNLOCK_PICKUP = ["minigrid.view=egocentric", "minigrid.view_side=11",
                  "minigrid.available=reachable"]
 # DoorKey-16x16: the egocentric view cropped to 15 x 15 (8x8's whole view, so 8x8's input and
-# network) at 8 samples per env step (8x8's cheaper ratio), untuned here: 2M env steps take
-# about 2 hours on 2 cores, where the whole 31 x 31 view would take about 7.
+# network) at 8 samples per env step (8x8's cheaper ratio): 2M env steps take about 2 hours on
+# 2 cores, where the whole 31 x 31 view would take about 7. Exploration scaled to its episodes
+# of up to 2,560 steps: with the 8x8 schedule (over in 100k env steps) seed 100 played 0.00
+# greedy at 2M, with this one 0.86 (one run each; docs/experiments.md).
+LONG_SCHEDULE = ["exploration.phase1_steps=50000", "exploration.anneal_steps=500000",
+                 "exploration.epsilon1_anneal_steps=1000000",
+                 "exploration.dqn_anneal_steps=1000000"]
 SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
             "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric", "minigrid.view_side=15",
-                                          "learner.updates_per_env_step=0.125"],
+                                          "learner.updates_per_env_step=0.125", *LONG_SCHEDULE],
             "MiniGrid-KeyCorridorS3R1-v0": SHORT_SCHEDULE,
             "MiniGrid-UnlockPickup-v0": UNLOCK_PICKUP,
             "MiniGrid-BlockedUnlockPickup-v0": UNLOCK_PICKUP}
