@@ -248,7 +248,7 @@ def test_same_host_answers_hold_whole_batches_that_index_only_their_own_frames()
     body = raw(shared_reply("d1", 3))
     assert counts.sum() - 2 > 32
     with_array(body, "frame_counts", np.array([counts.sum() - 2, 1, 1]))
-    refused(body, "out_of_range", "frame_counts")  # 4 windows' stacks, 4 frames each: 32
+    refused(body, "out_of_range", "frame_counts")  # a batch of 4: two stacks of 4 an item, 32
     body = raw(shared_reply("d1", 3))
     with_array(body, "frame_counts", np.array([1, counts[0] + counts[1] - 1, counts[2]]))
     refused(body, "out_of_range", "state rows beyond their batch's frames")
