@@ -327,7 +327,8 @@ def _batch(m: Mapping[str, Any], table: str, limits: WireLimits) -> D1Batch | D2
     record = BATCH_TYPES[table]
     n = _items(m, record, shapes, f"batch of {table}", limits.max_batch)
     frames = _array(m, "frames", "uint8", (None, *shapes.frame))
-    rows = _count(frames.shape[0], "frames", 2 * shapes.stack * limits.max_batch)
+    rows = _count(frames.shape[0], "frames",
+                  most_frame_rows(table, shapes, limits.max_batch, ANY_WINDOW))
     return record(frames=frames, **_columns(m, record, n, shapes, rows))
 
 
