@@ -112,6 +112,9 @@ class MinigridConfig:
                         "it is not open) or reachable (present, and the agent can walk to it "
                         "through empty cells and doors it can open, objects in the way: what "
                         "a locked door hides is not available until it is open)")
+    drop_goal: bool = _f(False, doc="a goal \"drop\": what is carried put down, to be chosen "
+                         "while something is (families whose task needs the drop action: a "
+                         "prize taken with empty hands becomes two options, not one)")
     step_cost: float = _f(0.0, lo=0.0, hi=1.0, doc="intrinsic reward -step_cost for each step "
                           "that does not reach the goal (the authors' -0.1 a step against +50): "
                           "it widens the gap between a step towards the goal and one wasted")
@@ -511,6 +514,16 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> Iterable[tuple[str, 
             yield key, value
 
 
+def check_drop_goal(family: str) -> None:
+    """The drop goal only where the family's task has the drop action."""
+    from hdqn.common.domains.minigrid.families import FAMILIES
+
+    if not FAMILIES[family].drops:
+        dropping = ", ".join(name for name, f in FAMILIES.items() if f.drops)
+        raise ConfigError(f"minigrid.drop_goal: the {family} family has no drop action, so no "
+                          f"drop goal; the families with one: {dropping}")
+
+
 def check_view_side(view: str, side: int) -> None:
     """A cropped view's side: odd (the agent at its centre), and only of the egocentric view."""
     if side and (side % 2 == 0 or view != "egocentric"):
@@ -540,8 +553,10 @@ def check_consistency(config: Config) -> None:
             raise ConfigError(f"replay.{table}_min_size: expected at most replay.{table}_capacity "
                               f"({cap}), got {low}")
     if config.run.domain == "minigrid":
-        minigrid_family(config.minigrid.env_id)
+        family = minigrid_family(config.minigrid.env_id)
         check_view_side(config.minigrid.view, config.minigrid.view_side)
+        if config.minigrid.drop_goal:
+            check_drop_goal(family)
 
 
 def load_config(path: str | Path | None = None, overrides: Iterable[str] = (),

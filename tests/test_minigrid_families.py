@@ -31,7 +31,7 @@ from hdqn.common.config import (
 )
 from hdqn.common.domains import make_domain
 from hdqn.common.domains.minigrid.env import TILE, GridEnv
-from hdqn.common.domains.minigrid.families import FAMILIES
+from hdqn.common.domains.minigrid.families import DROP, FAMILIES
 from hdqn.common.model.checkpoint import CheckpointError, save_checkpoint
 from hdqn.learner.dqn import make_learners
 from hdqn.learner.plots import (
@@ -67,6 +67,8 @@ def expected_planes(env: GridEnv) -> np.ndarray:
     planes = np.zeros((len(family.planes), task.height, task.width), np.uint8)
     planes[family.plane["wall"]] = objects == OBJECT_TO_IDX["wall"]
     for goal in family.goals:
+        if goal.type == DROP:  # no plane of its own: the carried objects'
+            continue
         here = (objects == OBJECT_TO_IDX[goal.type]) & (colours == COLOR_TO_IDX[goal.colour])
         if goal.type == "door":
             for state, code in (("open", 0), ("closed", 1), ("locked", 2)):
@@ -83,9 +85,11 @@ def expected_planes(env: GridEnv) -> np.ndarray:
 
 
 def expected_available(env: GridEnv) -> tuple[bool, ...]:
-    """Per goal: an object of its type and colour lies on the grid (a door: one not open)."""
+    """Per goal: an object of its type and colour lies on the grid (a door: one not open);
+    the drop goal: something is carried."""
     encoded = env.task.grid.encode()
-    return tuple(bool(((encoded[..., 0] == OBJECT_TO_IDX[goal.type])
+    return tuple(env.task.carrying is not None if goal.type == DROP else
+                 bool(((encoded[..., 0] == OBJECT_TO_IDX[goal.type])
                        & (encoded[..., 1] == COLOR_TO_IDX[goal.colour])
                        & ((encoded[..., 2] != 0) | (goal.type != "door"))).any())
                  for goal in env.family.goals)
@@ -137,6 +141,8 @@ class Planner:
         goal square), by this planner's own search."""
         def reachable(goal: int) -> bool:
             kind = self.env.family.goals[goal]
+            if kind.type == DROP:  # put down where the agent stands
+                return True
             encoded = self.task.grid.encode()
             cells = zip(*np.nonzero((encoded[..., 0] == OBJECT_TO_IDX[kind.type])
                                     & (encoded[..., 1] == COLOR_TO_IDX[kind.colour])), strict=True)
@@ -386,6 +392,48 @@ def test_a_goals_mask_is_every_object_of_its_kind_and_networks_fit_the_grid(env_
     q1 = grid.controller_network()(batch[:2], grid.goal_masks(batch[:2], torch.tensor([0, 1])))
     assert q1.shape == (2, len(family.actions))
     assert grid.state_network(grid.n_goals)(batch[:2]).shape == (2, grid.n_goals)
+
+
+@pytest.mark.parametrize("family", ["UnlockPickup", "BlockedUnlockPickup", "KeyCorridor"])
+def test_the_drop_goal_is_putting_down_what_is_carried_offered_only_while_something_is(family):
+    """minigrid.drop_goal: one more goal, "drop", reached when the carried object is put down
+    (its own event), available exactly while something is carried, its mask everywhere then
+    and nowhere else; the planner's solution, checked step by step, reaches it at each drop."""
+    grid = make_domain(load_config(None, ["run.domain=minigrid", "minigrid.drop_goal=true",
+                                          f"minigrid.env_id={ONE_PER_FAMILY[family]}"]))
+    plain = domain_for(ONE_PER_FAMILY[family])
+    assert grid.goal_names == (*plain.goal_names, "drop") and grid.events[-1] == "drop"
+    assert grid.shapes.frame == plain.shapes.frame  # no plane of its own
+    env, critic = grid.make_env(3), grid.make_critic()
+    drop = grid.goal_names.index("drop")
+    _, info = env.reset()
+    assert not info["available"][drop] and grid.goal_box(env, drop) is None
+    planner = Planner(env, critic)
+    held, masks = [], []
+    original = planner.act
+
+    def act(action):  # every step: the drop goal's mask is the carrying planes'
+        info = original(action)
+        state = torch.from_numpy(expected_planes(env)[None, None])
+        masks.append(int(grid.goal_masks(state, torch.tensor([drop])).sum()))
+        held.append(info["carrying"] != "")
+        return info
+    planner.act = act
+    aims = solve(planner)
+    assert planner.terminated and planner.reward > 0 and aims[-1] in planner.reached
+    drops = 2 if family == "BlockedUnlockPickup" else 1  # the ball, then the key
+    assert planner.reached.count("drop") == planner.events.count("drop") == drops
+    assert masks == [env.height * env.width if carrying else 0 for carrying in held]
+
+
+def test_the_drop_goal_is_refused_before_anything_starts_where_the_task_cannot_drop():
+    for env_id in ("MiniGrid-DoorKey-5x5-v0", "MiniGrid-Unlock-v0",
+                   "MiniGrid-MultiRoom-N2-S4-v0"):
+        with pytest.raises(ConfigError, match=r"drop_goal: the \w+ family has no drop action"):
+            load_config(None, ["run.domain=minigrid", f"minigrid.env_id={env_id}",
+                               "minigrid.drop_goal=true"])
+    with pytest.raises(ValueError, match="no drop goal"):
+        FAMILIES["DoorKey"].with_drop_goal()
 
 
 def test_the_goal_box_is_the_nearest_cell_of_the_goals_objects_and_none_when_carried():

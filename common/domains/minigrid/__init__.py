@@ -3,7 +3,8 @@
 The goals are the family's vocabulary of (object type, colour) (families.py): DoorKey's key,
 door and goal; UnlockPickup's keys, doors and boxes of every colour; and so on. Each is read
 exactly from the grid and reached by its kind: a key, ball or box when picked up, a door when
-opened, the goal square when the agent stands on it. A goal may be chosen while one of its
+opened, the goal square when the agent stands on it; with `minigrid.drop_goal`, also "drop",
+what is carried put down. A goal may be chosen while one of its
 objects can still be reached (lies on the grid, a door of its kind is not open): the others,
 absent from the layout or achieved, are masked out. A goal's mask is the planes of its objects
 in the state itself (a door whatever its state), so masks need no table and follow the
@@ -61,7 +62,7 @@ class MinigridDomain(Domain):
     def __init__(self, cfg: MinigridConfig) -> None:
         self.cfg = cfg
         self.hidden = cfg.hidden
-        probe = GridEnv(cfg.env_id, view=cfg.view, available=cfg.available, side=cfg.view_side)
+        probe = self.make_env()
         self.family = probe.family
         self.height, self.width = probe.height, probe.width
         frame = probe.observation_space.shape[1:]  # (planes, rows, columns) in the view
@@ -83,7 +84,8 @@ class MinigridDomain(Domain):
         return self.family.solved_by
 
     def make_env(self, seed: int | None = None) -> GridEnv:
-        return GridEnv(self.cfg.env_id, seed, self.cfg.view, self.cfg.available, self.cfg.view_side)
+        return GridEnv(self.cfg.env_id, seed, self.cfg.view, self.cfg.available, self.cfg.view_side,
+                       self.cfg.drop_goal)
 
     def make_critic(self) -> GridCritic:
         return GridCritic(self.family, self.cfg.step_cost)

@@ -19,10 +19,11 @@ minigrid computes a partial egocentric view on every step; nothing here uses it,
 skipped (`gen_obs`), which makes a step some forty times cheaper and plays the same game. The
 actions are those the family's task needs. `info` of every reset and step holds: available (per
 goal, whether one of its objects lies on the grid, a door of its kind is not open, its goal
-square is there; with `available="reachable"`, and the agent can walk up to it), reached (the
-goals achieved on this step: an object of the kind picked up, a door of the kind opened, the
-goal square stood on), carrying (the carried object's goal name, or ""), at_goal, and events:
-the types achieved on this step ("key", "door", "goal", ...).
+square is there; with `available="reachable"`, and the agent can walk up to it; the drop goal:
+something is carried), reached (the goals achieved on this step: an object of the kind picked
+up, a door of the kind opened, the goal square stood on, the carried object put down), carrying
+(the carried object's goal name, or ""), at_goal, and events: the types achieved on this step
+("key", "door", "goal", ..., "drop").
 """
 
 from __future__ import annotations
@@ -45,12 +46,14 @@ TILE = 32  # pixels of a cell in rendered pictures
 Cell = tuple[int, int]  # (x, y)
 
 
-def make_task(env_id: str) -> tuple[Any, Family]:
-    """minigrid's environment for `env_id`, without its egocentric view, and its family."""
+def make_task(env_id: str, drop_goal: bool = False) -> tuple[Any, Family]:
+    """minigrid's environment for `env_id`, without its egocentric view, and its family (with
+    the drop goal where asked)."""
     try:
         family = FAMILIES[minigrid_family(env_id)]
     except ConfigError as error:
         raise ValueError(str(error)) from None
+    family = family.with_drop_goal() if drop_goal else family
     task = gym.make(env_id, disable_env_checker=True).unwrapped
     task.gen_obs = types.MethodType(lambda self: None, task)
     return task, family
@@ -76,11 +79,11 @@ class GridEnv(gym.Env):
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"]}
 
     def __init__(self, env_id: str, seed: int | None = None, view: str = "grid",
-                 available: str = "present", side: int = 0) -> None:
+                 available: str = "present", side: int = 0, drop_goal: bool = False) -> None:
         if available not in AVAILABILITY:
             raise ValueError(f"available: expected one of {', '.join(AVAILABILITY)}, "
                              f"got {available!r}")
-        self.task, self.family = make_task(env_id)
+        self.task, self.family = make_task(env_id, drop_goal)
         self.env_id = env_id
         self.view = view
         self.availability = available
@@ -103,6 +106,7 @@ class GridEnv(gym.Env):
         self._goals: list[int] = []  # each object's goal
         self._cells: list[Cell | None] = []  # where each lies; None: carried or gone
         self._goal_squares: dict[Cell, int] = {}
+        self._drop_goal = len(self.family.goals) - 1 if drop_goal else None
         self._over = True
 
     # --- what the layout holds --------------------------------------------------------
@@ -149,8 +153,11 @@ class GridEnv(gym.Env):
 
     def goal_cells(self, goal: int) -> list[Cell]:
         """Where goal `goal`'s objects are, those it may be reached at first (a door not
-        open), nearest the agent first; [] when none is on the grid."""
+        open), nearest the agent first; [] when none is on the grid. The drop goal's: the
+        agent's cell while it carries something."""
         ax, ay = self.agent_cell
+        if goal == self._drop_goal:
+            return [] if self.task.carrying is None else [(ax, ay)]
         squares = [cell for cell, g in self._goal_squares.items() if g == goal]
         placed = [(cell, obj) for obj, g, cell in zip(self._objects, self._goals, self._cells,
                                                       strict=True) if g == goal and cell]
@@ -219,6 +226,8 @@ class GridEnv(gym.Env):
         for obj, goal, cell in zip(self._objects, self._goals, self._cells, strict=True):
             if cell is not None and not (obj.type == "door" and obj.is_open) and within_reach(cell):
                 available[goal] = True
+        if self._drop_goal is not None:
+            available[self._drop_goal] = self.task.carrying is not None
         return tuple(available)
 
     def _info(self, reached: tuple[int, ...]) -> dict[str, Any]:
@@ -260,6 +269,8 @@ class GridEnv(gym.Env):
         square = self._goal_squares.get(self.agent_cell)
         if square is not None:
             reached.append(square)
+        if self._drop_goal is not None and carried_before is not None and carried is None:
+            reached.append(self._drop_goal)
         self._over = bool(terminated or truncated)
         return (self._draw(), float(reward), bool(terminated), bool(truncated),
                 self._info(tuple(reached)))

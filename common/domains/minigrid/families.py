@@ -10,12 +10,19 @@ open); the agent on one of four planes by the way it faces; a plane of ones per 
 object that can be carried, while it is. A family also names the actions its task needs and
 the event that solves it (the one that pays the reward).
 
+A family whose task needs the drop action may also have the goal "drop" (`minigrid.drop_goal`):
+reached when what is carried is put down, there to be chosen while something is. Where the prize
+can only be taken with empty hands (KeyCorridor's ball after its key), this makes the step the
+controller must otherwise find inside the prize's option a subgoal of its own. Its mask is the
+carried-object planes: everywhere while carrying, nowhere after.
+
 Which task ids belong to which family is `MINIGRID_FAMILIES` of the config (checked there,
 before any process starts); this module adds what each family holds.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -23,6 +30,7 @@ from minigrid.core.actions import Actions
 from minigrid.core.constants import COLOR_NAMES
 
 CARRIABLE = ("key", "ball", "box")
+DROP = "drop"
 DOOR_STATES = ("locked", "closed", "open")
 EVERY_COLOUR = tuple(COLOR_NAMES)
 MOVES = (Actions.left, Actions.right, Actions.forward)
@@ -31,7 +39,7 @@ MOVES = (Actions.left, Actions.right, Actions.forward)
 @dataclass(frozen=True)
 class Kind:
     """A goal: objects of one type and colour, reached when carried (key, ball, box), when
-    open (door) or when stood on (the goal square)."""
+    open (door) or when stood on (the goal square); or "drop", reached when hands empty."""
 
     type: str
     colour: str
@@ -48,11 +56,23 @@ class Family:
     objects: tuple[tuple[str, tuple[str, ...]], ...]  # (type, its colours), in goal order
     actions: tuple[Actions, ...]
     solved_by: str  # the event (an object type) whose step pays the reward and ends the task
+    drop_goal: bool = False
+
+    @property
+    def drops(self) -> bool:
+        """Whether its task needs the drop action (and so may have the drop goal)."""
+        return Actions.drop in self.actions
+
+    def with_drop_goal(self) -> Family:
+        if not self.drops:
+            raise ValueError(f"the {self.name} family has no drop action, so no drop goal")
+        return dataclasses.replace(self, drop_goal=True)
 
     @cached_property
     def goals(self) -> tuple[Kind, ...]:
-        return tuple(Kind(kind, colour, kind if len(colours) == 1 else f"{colour}_{kind}")
-                     for kind, colours in self.objects for colour in colours)
+        objects = tuple(Kind(kind, colour, kind if len(colours) == 1 else f"{colour}_{kind}")
+                        for kind, colours in self.objects for colour in colours)
+        return (*objects, Kind(DROP, "", DROP)) if self.drop_goal else objects
 
     @cached_property
     def planes(self) -> tuple[str, ...]:
@@ -66,17 +86,22 @@ class Family:
         return {name: index for index, name in enumerate(self.planes)}
 
     def goal_planes(self, goal: int) -> tuple[int, ...]:
-        """The planes of a goal's objects: its mask is where any of them is 1."""
+        """The planes of a goal's objects (the drop goal's: the carried objects'): its mask is
+        where any of them is 1."""
+        if self.goals[goal].type == DROP:
+            return tuple(self.plane[f"carrying_{g.name}"] for g in self.goals if g.carriable)
         return tuple(self.plane[name] for name in _object_planes(self.goals[goal]))
 
     @property
     def events(self) -> tuple[str, ...]:
         """One per object type, in goal order: a key, ball or box picked up, a door opened,
-        the goal square reached."""
-        return tuple(kind for kind, _ in self.objects)
+        the goal square reached; and, with the drop goal, a carried object put down."""
+        return (*(kind for kind, _ in self.objects), *((DROP,) if self.drop_goal else ()))
 
 
 def _object_planes(goal: Kind) -> tuple[str, ...]:
+    if goal.type == DROP:
+        return ()
     if goal.type == "door":
         return tuple(f"{goal.name}_{state}" for state in DOOR_STATES)
     return (goal.name,)
