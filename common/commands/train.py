@@ -48,7 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="router port on 127.0.0.1 (default 7447); 0: any free port, "
                              f"written to <run_dir>/{ROUTER_PORT_FILE} and train-result.json")
     parser.add_argument("--duration", type=float, help="stop after this many seconds")
-    parser.add_argument("--steps", type=int, help="stop after this many environment steps")
+    parser.add_argument("--steps", type=int, help="stop after this many environment steps "
+                        "by this command's actors (a run resumed from its checkpoint counts "
+                        "afresh, as --duration does; its schedule goes on from where it was)")
     parser.add_argument("--device", help="learner device: cpu, cuda, auto")
     parser.add_argument("--status-every", type=float, default=2.0, help="progress refresh, s")
     parser.add_argument("--secure", nargs="?", const="", metavar="DIR",
