@@ -48,7 +48,8 @@ METHODS = ("hdqn", "dqn")
 SB3_METHODS = ("sb3-ppo", "sb3-dqn")  # pip install -e '.[bench]'; bench/sb3_minigrid.py
 BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000,
            "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000,
-           "MiniGrid-KeyCorridorS3R1-v0": 100_000, "MiniGrid-UnlockPickup-v0": 300_000,
+           "MiniGrid-KeyCorridorS3R1-v0": 100_000, "MiniGrid-KeyCorridorS3R2-v0": 500_000,
+           "MiniGrid-UnlockPickup-v0": 300_000,
            "MiniGrid-BlockedUnlockPickup-v0": 300_000}
 # Per task, before --set: the settings a task runs with here (every method alike).
 # The egocentric view: on 8x8 the grid from above failed every variant tried (docs/experiments.md).
@@ -70,10 +71,15 @@ UNLOCK_PICKUP = ["minigrid.view=egocentric", "minigrid.view_side=11",
 LONG_SCHEDULE = ["exploration.phase1_steps=50000", "exploration.anneal_steps=500000",
                  "exploration.epsilon1_anneal_steps=1000000",
                  "exploration.dqn_anneal_steps=1000000"]
+# KeyCorridorS3R2 (7 x 5): the drop goal and only the goals within reach (the ball once its door
+# is open); with the MiniGrid schedule and neither, or reachable alone, no probe ever took the
+# ball; with both, seed 100 took it in 64% of training episodes by 300k and 85% by 500k.
+DROP_FIRST = ["minigrid.drop_goal=true", "minigrid.available=reachable"]
 SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
             "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric", "minigrid.view_side=15",
                                           "learner.updates_per_env_step=0.125", *LONG_SCHEDULE],
             "MiniGrid-KeyCorridorS3R1-v0": SHORT_SCHEDULE,
+            "MiniGrid-KeyCorridorS3R2-v0": DROP_FIRST,
             "MiniGrid-UnlockPickup-v0": UNLOCK_PICKUP,
             "MiniGrid-BlockedUnlockPickup-v0": UNLOCK_PICKUP}
 # Per method and task, after the task's settings: flat DQN's discount and n-step returns where
@@ -179,7 +185,10 @@ def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
                "sb3-dqn": "tab:red"}
     top = max((max(run["curve"][0], default=0) for run in runs), default=1)
     edges = np.linspace(0, top, bins + 1)
+    seen: dict[str, int] = {}  # runs of each method so far: each seed its own line style
     for run in runs:
+        style = ("-", "--", ":", "-.")[seen.get(run["method"], 0) % 4]
+        seen[run["method"]] = seen.get(run["method"], 0) + 1
         steps, values = (np.asarray(v) for v in run["curve"])
         if not len(steps):
             continue
@@ -187,7 +196,7 @@ def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
         means = [values[which == b].mean() if (which == b).any() else np.nan
                  for b in range(bins)]
         ax.plot((edges[:-1] + edges[1:]) / 2, means, color=colours[run["method"]], alpha=0.8,
-                label=f"{run['method']} seed {run['seed']}")
+                linestyle=style, label=f"{run['method']} seed {run['seed']}")
     ax.set(xlabel="environment steps", ylabel="training episodes solving the task",
            title=f"{runs[0]['env']}: training episodes (with exploration)", ylim=(-0.02, 1.02))
     ax.legend(fontsize=7, ncol=2)
