@@ -27,6 +27,7 @@ Run: .venv/bin/python -m bench.learn_minigrid [--env MiniGrid-DoorKey-6x6-v0] [-
 from __future__ import annotations
 
 import argparse
+import collections
 import csv
 import json
 import subprocess
@@ -185,10 +186,10 @@ def plot(runs: list[dict], path: Path, bins: int = 30) -> None:
                "sb3-dqn": "tab:red"}
     top = max((max(run["curve"][0], default=0) for run in runs), default=1)
     edges = np.linspace(0, top, bins + 1)
-    seen: dict[str, int] = {}  # runs of each method so far: each seed its own line style
+    seen: collections.Counter[str] = collections.Counter()  # each seed its own line style
     for run in runs:
-        style = ("-", "--", ":", "-.")[seen.get(run["method"], 0) % 4]
-        seen[run["method"]] = seen.get(run["method"], 0) + 1
+        style = ("-", "--", ":", "-.")[seen[run["method"]] % 4]
+        seen[run["method"]] += 1
         steps, values = (np.asarray(v) for v in run["curve"])
         if not len(steps):
             continue

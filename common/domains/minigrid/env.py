@@ -38,7 +38,7 @@ from gymnasium import spaces
 
 from hdqn.common.config import AVAILABILITY, ConfigError, check_view_side, minigrid_family
 from hdqn.common.domains import FirstResetSeed
-from hdqn.common.domains.minigrid.families import DOOR_STATES, FAMILIES, Family
+from hdqn.common.domains.minigrid.families import DOOR_STATES, DROP, FAMILIES, Family
 
 gym.register_envs(minigrid)
 
@@ -106,7 +106,8 @@ class GridEnv(gym.Env):
         self._goals: list[int] = []  # each object's goal
         self._cells: list[Cell | None] = []  # where each lies; None: carried or gone
         self._goal_squares: dict[Cell, int] = {}
-        self._drop_goal = len(self.family.goals) - 1 if drop_goal else None
+        self._drop_goal = next((index for index, goal in enumerate(self.family.goals)
+                                if goal.type == DROP), None)
         self._over = True
 
     # --- what the layout holds --------------------------------------------------------
