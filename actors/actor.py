@@ -7,7 +7,8 @@ no replay server is reachable: none alive, or those alive silent to its status q
 `actor.replay_silence_s` (a partition between hosts, which the far router's tokens hide).
 "updateParams" happens in the learner: the actor asks for the latest parameters on start and
 applies newer broadcasts between steps as its `ParameterFollower` decides, along with the
-learner's exploration schedule; epsilon1 per goal adapts to the actor's own success rates.
+learner's exploration schedule; epsilon1 per goal adapts to the actor's own success rates, its
+cap (`adaptive_annealed`) annealed on the run's env steps, which every broadcast carries.
 
 A broadcast's version can lie (anyone may put on `params` in a run without access control):
 every few seconds, and whenever a broadcast looks old, the actor compares its version with the
@@ -102,6 +103,7 @@ class Actor:
         self.assembler = ParamsAssembler(self.limits)
         self.epsilon = 1.0
         self.phase = 1
+        self.run_env_steps = 0  # the learner's count, all actors together: the schedules' step
         self.params_rejected = 0
         self.first_param_version: int | None = None  # what it started acting with
         # Learners and replay servers seen joining and leaving (status: learners, replays).
@@ -117,7 +119,8 @@ class Actor:
                                        self._on_episode, meta=self.agent.hierarchical)
         self.loop = make_loop(config, self.domain, self.networks, self.writer,
                               lambda _step: self.epsilon, seed, config.actor.envs,
-                              env_workers=config.actor.env_workers)
+                              env_workers=config.actor.env_workers,
+                              schedule_step=lambda: self.run_env_steps)
         self.learners = AliveWatcher(session, keys, "learner", self._on_learner)
         self.declared = [
             session.declare_subscriber(keys.params, self._on_params),
@@ -247,6 +250,7 @@ class Actor:
         if self.first_param_version is None:
             self.first_param_version = message.version
         self.epsilon, self.phase = message.epsilon, message.phase
+        self.run_env_steps = message.env_steps
         if previous == 0 or message.version < previous:
             self.log.info("applied parameters v%d (phase %d, epsilon %.3f)%s", message.version,
                           self.phase, self.epsilon,
@@ -267,16 +271,24 @@ class Actor:
         values.update({event: float(summary.events.get(event, 0) > 0)
                        for event in self.domain.events})
         if self.agent.hierarchical:  # flat DQN's one goal is the task, not an entity
+            epsilon1 = self.controller_epsilon()
             for goal in range(self.domain.n_goals):
                 values[f"chosen_{goal}"] = summary.goals_chosen.count(goal)
                 values[f"reached_{goal}"] = summary.goals_reached.count(goal)
+                values[f"epsilon1_{goal}"] = epsilon1[goal]
         self.stats_publisher.put(codec.encode(Stats(self.sender, values)))
+
+    def controller_epsilon(self) -> list[float]:
+        """epsilon1 per goal as the controller now explores (flat DQN's one goal: epsilon)."""
+        step = self.loop.schedule_step()
+        return [self.loop.epsilon1.value(goal, step) for goal in range(self.loop.n_goals)]
 
     # --- status -----------------------------------------------------------------------
     def counters(self) -> dict[str, Any]:
         writer = self.writer
         counters = {"env_steps": self.loop.total_steps, "episodes": writer.episodes,
                     "param_version": self.follower.version, "epsilon": round(self.epsilon, 4),
+                    "schedule_env_steps": self.run_env_steps,
                     "phase": self.phase, "envs": len(self.loop.envs),
                     "mean_return": writer.mean_return, "goal_success": writer.goal_success,
                     "d1_sent": self.outbox.sent["d1"], "d2_sent": self.outbox.sent["d2"],
@@ -297,6 +309,10 @@ class Actor:
                                 "unreachable": len(self.outbox.unreachable),
                                 "went_unreachable": self.outbox.went_unreachable,
                                 **self.presence["replay"]}}
+        if self.agent.hierarchical:
+            counters["epsilon1"] = {name: round(value, 4) for name, value in
+                                    zip(self.domain.goal_names, self.controller_epsilon(),
+                                        strict=True)}
         if self.first_param_version is not None:
             counters["first_param_version"] = self.first_param_version
         counters.update({f"{event}s": writer.events.get(event, 0)

@@ -41,12 +41,14 @@ def _new_env(domain: Domain, max_episode_steps: int | None) -> Any:
 def make_loop(config: Config, domain: Domain, networks: dict[str, nn.Module],
               sink: TransitionSink, epsilon: Callable[[int], float], seed: int, n_envs: int,
               epsilon1: GoalEpsilon | None = None, max_episode_steps: int | None = None,
-              env_workers: int = 0) -> HierarchicalLoop:
+              env_workers: int = 0,
+              schedule_step: Callable[[], int] | None = None) -> HierarchicalLoop:
     """The loop of `config.run.agent` over `n_envs` new environments. `epsilon` is the
     learner's schedule: h-DQN's epsilon2, or flat DQN's epsilon over actions; `epsilon1`
     replaces h-DQN's controller exploration (evaluation plays at a fixed epsilon);
     `max_episode_steps` truncates episodes sooner than the domain does; `env_workers` > 0
-    steps the environments in that many processes (close the loop to end them)."""
+    steps the environments in that many processes (close the loop to end them);
+    `schedule_step` is the step the schedules read (the loop's own count if None)."""
     make_env = functools.partial(_new_env, domain, max_episode_steps)
     envs: Sequence[Any] | EnvPool = (EnvPool(make_env, n_envs, env_workers) if env_workers
                                      else [make_env() for _ in range(n_envs)])
@@ -55,7 +57,8 @@ def make_loop(config: Config, domain: Domain, networks: dict[str, nn.Module],
     levels = agent.loop_levels(config, domain, n_envs, epsilon, epsilon1)
     try:
         return HierarchicalLoop(envs, q=q, n_actions=domain.shapes.n_actions, sink=sink,
-                                rng=np.random.default_rng(seed), seed=seed, **levels)
+                                rng=np.random.default_rng(seed), seed=seed,
+                                schedule_step=schedule_step, **levels)
     except BaseException:  # the first resets failed: end the workers too
         if isinstance(envs, EnvPool):
             envs.close()

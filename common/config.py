@@ -132,7 +132,8 @@ class ExplorationConfig:
                             "of the two, so that a goal not yet reached does not explore at 1 "
                             "for ever")
     epsilon1_anneal_steps: int = _f(2_300_000, lo=1, doc="anneal and adaptive_annealed: "
-                                    "epsilon1 reaches epsilon_end after these actor steps")
+                                    "epsilon1 reaches epsilon_end after these env steps of the "
+                                    "run, all actors together (the learner's count)")
     success_window: int = _f(100, lo=1, doc="adaptive epsilon1: attempts remembered per goal")
     epsilon1_floor: float = _f(0.1, lo=0.0, hi=1.0, doc="adaptive: 1 - min(1 - floor, rate)")
     dqn_anneal_steps: int = _f(1_000_000, lo=1, doc="flat DQN: epsilon annealed over these "

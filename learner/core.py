@@ -216,6 +216,9 @@ class EpisodeStats:
             chosen = sum(e.get(f"chosen_{goal}", 0.0) for e in episodes)
             reached = sum(e.get(f"reached_{goal}", 0.0) for e in episodes)
             values[f"goals/chosen/{name}"] = chosen
+            explored = [e[f"epsilon1_{goal}"] for e in episodes if f"epsilon1_{goal}" in e]
+            if explored:
+                values[f"goals/epsilon1/{name}"] = float(np.mean(explored))
             if chosen:
                 values[f"goals/success/{name}"] = reached / chosen
         return values

@@ -213,3 +213,31 @@ def test_a_capped_adaptive_epsilon_takes_the_lower_of_the_rule_and_the_schedule(
     assert eps.value(1, 0) == 1.0  # never reached and early: explores fully
     assert eps.value(1, 50) == pytest.approx(0.55)  # never reached, but the schedule caps it
     assert eps.value(1, 500) == pytest.approx(0.1)
+
+
+def test_the_schedules_read_the_step_they_are_given_so_a_resumed_run_does_not_explore_afresh():
+    """An actor of a run resumed at 10,000 env steps goes on with the run's schedules: its own
+    count starts at 0, and a loop on that count would explore as at the run's start."""
+    seen = {"epsilon2": [], "epsilon1": []}
+
+    class Recording(CappedGoalEpsilon):
+        def value(self, goal, step):
+            seen["epsilon1"].append(step)
+            return super().value(goal, step)
+
+    def loop(schedule_step):
+        return HierarchicalLoop(
+            [Corridor()], [PositionCritic()], AlwaysRight(), 3, 2,
+            epsilon2=lambda step: seen["epsilon2"].append(step) or 0.0,
+            epsilon1=Recording(AdaptiveGoalEpsilon(3, 10), LinearSchedule(1.0, 0.1, 100)),
+            sink=Recorder(), rng=np.random.default_rng(0), schedule_step=schedule_step)
+
+    resumed = loop(lambda: 10_000)
+    resumed.run(max_episodes=1)
+    assert set(seen["epsilon2"]) == set(seen["epsilon1"]) == {10_000}
+    assert resumed.epsilon1.value(1, resumed.schedule_step()) == pytest.approx(0.1)
+    seen["epsilon2"].clear()
+    seen["epsilon1"].clear()
+    alone = loop(None)  # the tabular experiment: the loop's own count
+    alone.run(max_episodes=1)
+    assert seen["epsilon1"] == list(range(alone.total_steps))

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from hdqn.actors.outbox import OUTBOX_LIMIT
+from hdqn.common.algo.exploration import LinearSchedule
 from hdqn.common.cli import config_from_args
 from hdqn.common.commands import train as launcher
 from hdqn.common.config import load_config
@@ -191,6 +192,14 @@ def test_actor_attached_from_another_shell_gets_latest_parameters_and_feeds_d1(l
         and "first_param_version" in actor_status(s, ident)))
     # the latest at once, not v0 then a wait
     assert actor_status(joined, ident)["first_param_version"] >= version_at_attach
+    # It explores as the run's schedule stands, not as at a run's start: its own count is 0.
+    run_steps = before["learner/0"]["env_steps"]
+    following = live_run.wait_status("the attached actor on the run's schedule", lambda s: (
+        actor_status(s, ident).get("schedule_env_steps", 0) >= run_steps > 0))
+    counters = actor_status(following, ident)
+    ex = TEST_PROFILE.exploration
+    cap = LinearSchedule(ex.epsilon_start, ex.epsilon_end, ex.epsilon1_anneal_steps)
+    assert max(counters["epsilon1"].values()) <= cap(counters["schedule_env_steps"]) + 1e-4 < 1
     live_run.wait_status("the attached actor's steps in D1 and its parameter version", lambda s: (
         replay_actors(s).get(ident, 0) > 0
         and actor_status(s, ident).get("param_version", 0)

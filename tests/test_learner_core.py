@@ -200,12 +200,16 @@ def test_episode_statistics_are_summarised_per_goal_and_bounded():
     assert stats.summarise(version=3) == {}
     for episode in range(3):
         stats.add({"extrinsic_return": 100.0 * episode, "key": float(episode > 0),
-                   "param_version": 1.0, "chosen_0": 2.0, "reached_0": 1.0, "chosen_1": 0.0})
+                   "param_version": 1.0, "chosen_0": 2.0, "reached_0": 1.0, "chosen_1": 0.0,
+                   "epsilon1_0": 0.1 * (episode + 1)})
     values = stats.summarise(version=3)
     assert values["actors/extrinsic_return"] == 100.0 and values["actors/key"] == pytest.approx(
         2 / 3)
     assert values["actors/param_lag"] == 2.0 and values["actors/episodes"] == 3.0
     assert values["goals/success/key"] == 0.5 and "goals/success/door" not in values
+    # the controller's exploration per goal, as the actors report it
+    assert values["goals/epsilon1/key"] == pytest.approx(0.2)
+    assert "goals/epsilon1/door" not in values
     for _ in range(20_000):
         stats.add({"extrinsic_return": 0.0})
     assert stats.summarise(version=0)["actors/episodes"] == 10_000

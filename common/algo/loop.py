@@ -181,12 +181,18 @@ class _EnvState:
 
 class HierarchicalLoop:
     """Runs Algorithm 1 over `envs` (gymnasium environments, or an `EnvBatch`), one `step()`
-    at a time."""
+    at a time.
+
+    `schedule_step` is the step the exploration schedules read: by default the loop's own
+    count; an actor of a distributed run passes the run's env steps, so that a resumed run or
+    an attached actor goes on with the run's schedule rather than starting it again.
+    """
 
     def __init__(self, envs: Sequence[Any] | EnvBatch, critics: Sequence[Critic], q: QFunctions,
                  n_goals: int, n_actions: int, epsilon2: Callable[[int], float],
                  epsilon1: GoalEpsilon, sink: TransitionSink, rng: np.random.Generator,
-                 seed: int | None = None, max_option_steps: int = 0) -> None:
+                 seed: int | None = None, max_option_steps: int = 0,
+                 schedule_step: Callable[[], int] | None = None) -> None:
         if len(envs) != len(critics) or not envs:
             raise ValueError("one critic per environment, and at least one environment")
         self.envs, self.critics, self.q, self.sink, self.rng = envs, critics, q, sink, rng
@@ -196,6 +202,7 @@ class HierarchicalLoop:
         self.epsilon2, self.epsilon1 = epsilon2, epsilon1
         self.max_option_steps = max_option_steps
         self.total_steps = 0
+        self.schedule_step = schedule_step or (lambda: self.total_steps)
         self.episodes_started = 0
         self._seed = seed
         self._all_goals = np.ones(n_goals, bool)
@@ -223,7 +230,7 @@ class HierarchicalLoop:
         masks = [self._available(i, self._states[i].info) for i in rows]
         allowed = None if all(m is None for m in masks) else np.stack(
             [self._all_goals if m is None else m for m in masks])
-        eps = np.full(len(rows), self.epsilon2(self.total_steps))
+        eps = np.full(len(rows), self.epsilon2(self.schedule_step()))
         goals = epsilon_greedy(
             self.rng, eps, self.n_goals,
             lambda greedy: self.q.goal_values([self._states[rows[g]].observation
@@ -236,7 +243,8 @@ class HierarchicalLoop:
 
     def _choose_actions(self, group: tuple[int, ...]) -> np.ndarray:
         goals = np.array([self._states[i].goal for i in group])
-        eps = np.array([self.epsilon1.value(int(g), self.total_steps) for g in goals])
+        step = self.schedule_step()
+        eps = np.array([self.epsilon1.value(int(g), step) for g in goals])
         return epsilon_greedy(
             self.rng, eps, self.n_actions,
             lambda greedy: self.q.action_values([self._states[group[g]].observation
