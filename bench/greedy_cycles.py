@@ -34,6 +34,7 @@ SEED = 20_000  # the first layout: apart from the bench's greedy evaluation (10,
 class Cycle:
     start: int  # the step at which the state first seen again was first seen
     length: int
+    goal: int  # the goal the controller pursues in it (flat DQN: its one)
 
 
 class CycleWatch(EvalRecorder):
@@ -58,7 +59,8 @@ class CycleWatch(EvalRecorder):
                            task.grid.encode().tobytes()))
         seen = self.seen.setdefault(index, {})
         if state in seen:
-            self.found[index] = Cycle(seen[state], transition.step - seen[state])
+            self.found[index] = Cycle(seen[state], transition.step - seen[state],
+                                      transition.goal)
         else:
             seen[state] = transition.step
 
@@ -96,6 +98,7 @@ def main() -> None:
     out |= {"greedy_failed": len(failed), "greedy_failed_in_a_cycle": len(caught),
             "cycle_lengths": [c.length for c in caught],
             "cycle_starts": [c.start for c in caught],
+            "cycle_goals": {},
             "done_by_failed_episodes": {event: sum(s.events.get(event, 0) > 0 for s, _ in failed)
                                         for event in agent.domain.events}}
     print(f"greedy: {len(failed)} of {len(summaries)} episodes failed, {len(caught)} of them "
@@ -103,8 +106,14 @@ def main() -> None:
     if caught:
         lengths = np.array(out["cycle_lengths"])
         starts = np.array(out["cycle_starts"])
+        if not flat:  # which option the controller is caught in, by the goal's type
+            kinds = [agent.domain.family.goals[c.goal].type for c in caught]
+            out["cycle_goals"] = {kind: kinds.count(kind) for kind in dict.fromkeys(kinds)}
+        pursuing = "".join(f", {count} pursuing a {kind}"
+                           for kind, count in out["cycle_goals"].items())
         print(f" (length median {np.median(lengths):.0f}, {np.mean(lengths <= 4):.0%} of 4 "
-              f"steps or fewer; entered at step {np.median(starts):.0f} at the median)", end="")
+              f"steps or fewer; entered at step {np.median(starts):.0f} at the median"
+              f"{pursuing})", end="")
     done = ", ".join(f"{event} {count}" for event, count in
                      out["done_by_failed_episodes"].items())
     print(f"; the failed episodes did: {done}")

@@ -31,8 +31,8 @@ def _episode(actions: list[Actions], goal: int = 0) -> Cycle | None:
     return watch.cycles[0]
 
 
-def test_turning_on_the_spot_is_a_cycle_of_four_steps() -> None:
-    assert _episode([Actions.left] * 9) == Cycle(start=0, length=4)
+def test_turning_on_the_spot_is_a_cycle_of_four_steps_in_the_option_it_happens_in() -> None:
+    assert _episode([Actions.left] * 9, goal=1) == Cycle(start=0, length=4, goal=1)
 
 
 def test_a_step_that_changes_nothing_is_a_cycle_of_one() -> None:
