@@ -147,6 +147,23 @@ def test_a_solved_layout_fires_key_door_and_goal_in_order(seed):
     assert critic.assess(2, info, True).intrinsic == 1.0
 
 
+def test_a_door_is_reached_once_so_shutting_and_reopening_it_is_no_goal_reached():
+    """Opening a door is progress once: else a controller is paid for toggling it twice."""
+    env = GridEnv("MiniGrid-DoorKey-5x5-v0", seed=2)
+    env.reset()
+    for action in route(env):
+        *_, info = env.step(action)
+        if action == TOGGLE:
+            break
+    assert info["reached"] == (DOOR,) and info["events"] == ("door",)
+    for expected_open in (False, True, False, True):  # shut, open, shut, open again
+        *_, info = env.step(TOGGLE)
+        assert env.task.grid.get(*env.goal_cells(DOOR)[0]).is_open == expected_open
+        assert info["reached"] == () and info["events"] == ()
+        assert info["available"] == (False, False, True)  # the door's goal stays achieved
+    env.close()
+
+
 def test_goal_masks_are_their_entities_planes_and_follow_the_key():
     grid = domain()
     env = grid.make_env(0)

@@ -84,15 +84,23 @@ def expected_planes(env: GridEnv) -> np.ndarray:
     return planes
 
 
-def expected_available(env: GridEnv) -> tuple[bool, ...]:
-    """Per goal: an object of its type and colour lies on the grid (a door: one not open);
-    the drop goal: something is carried."""
+def expected_available(env: GridEnv, opened: np.ndarray | None = None) -> tuple[bool, ...]:
+    """Per goal: an object of its type and colour lies on the grid (a door: one not open, nor
+    in `opened`, the (W, H) cells where a door has been open in the episode); the drop goal:
+    something is carried."""
     encoded = env.task.grid.encode()
+    shut = (encoded[..., 2] != 0) & (True if opened is None else ~opened)
     return tuple(env.task.carrying is not None if goal.type == DROP else
                  bool(((encoded[..., 0] == OBJECT_TO_IDX[goal.type])
                        & (encoded[..., 1] == COLOR_TO_IDX[goal.colour])
-                       & ((encoded[..., 2] != 0) | (goal.type != "door"))).any())
+                       & (shut | (goal.type != "door"))).any())
                  for goal in env.family.goals)
+
+
+def open_doors(env: GridEnv) -> np.ndarray:
+    """(W, H): where a door lies open."""
+    encoded = env.task.grid.encode()
+    return (encoded[..., 0] == OBJECT_TO_IDX["door"]) & (encoded[..., 2] == 0)
 
 
 def goal_named(env: GridEnv, name: str) -> int:
@@ -325,15 +333,19 @@ def test_every_task_plays_minigrids_own_game_with_planes_read_exactly(env_id):
     for episode in range(3):
         state, info = ours.reset(seed=episode)
         theirs.reset(seed=episode)
+        opened = open_doors(ours)  # doors do not move: a door's cell names it
         for _ in range(150):
             assert np.array_equal(state[0], expected_planes(ours))
-            assert info["available"] == expected_available(ours)
+            assert info["available"] == expected_available(ours, opened)
             action = int(rng.integers(len(ours.actions)))
             state, reward, terminated, truncated, info = ours.step(action)
             their = theirs.step(ours.actions[action])
             assert (reward, terminated, truncated) == tuple(their[1:4])
             assert ours.task.hash() == theirs.hash()
             assert {ours.family.goals[g].type for g in info["reached"]} == set(info["events"])
+            first_opened = open_doors(ours) & ~opened
+            assert ("door" in info["events"]) == first_opened.any()
+            opened |= first_opened
             seen.update(info["events"])
             if terminated or truncated:
                 break

@@ -3,9 +3,9 @@
 The goals are the family's vocabulary of (object type, colour) (families.py): DoorKey's key,
 door and goal; UnlockPickup's keys, doors and boxes of every colour; and so on. Each is read
 exactly from the grid and reached by its kind: a key, ball or box when picked up, a door when
-opened, the goal square when the agent stands on it; with `minigrid.drop_goal`, also "drop",
-what is carried put down. A goal may be chosen while one of its
-objects can still be reached (lies on the grid, a door of its kind is not open): the others,
+opened for the first time in the episode, the goal square when the agent stands on it; with
+`minigrid.drop_goal`, also "drop", what is carried put down. A goal may be chosen while one of
+its objects can still be reached (lies on the grid, a door of its kind not yet opened): the others,
 absent from the layout or achieved, are masked out. A goal's mask is the planes of its objects
 in the state itself (a door whatever its state), so masks need no table and follow the
 objects. The network is two layers of 256 units over every plane of every cell

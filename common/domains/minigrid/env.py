@@ -18,10 +18,11 @@ the left" the same in every layout.
 minigrid computes a partial egocentric view on every step; nothing here uses it, so it is
 skipped (`gen_obs`), which makes a step some forty times cheaper and plays the same game. The
 actions are those the family's task needs. `info` of every reset and step holds: available (per
-goal, whether one of its objects lies on the grid, a door of its kind is not open, its goal
-square is there; with `available="reachable"`, and the agent can walk up to it; the drop goal:
-something is carried), reached (the goals achieved on this step: an object of the kind picked
-up, a door of the kind opened, the goal square stood on, the carried object put down), carrying
+goal, whether one of its objects lies on the grid, a door of its kind not yet opened in the
+episode, its goal square is there; with `available="reachable"`, and the agent can walk up to
+it; the drop goal: something is carried), reached (the goals achieved on this step: an object of
+the kind picked up, a door of the kind opened for the first time in the episode, the goal square
+stood on, the carried object put down), carrying
 (the carried object's goal name, or ""), at_goal, and events: the types achieved on this step
 ("key", "door", "goal", ..., "drop").
 """
@@ -105,6 +106,9 @@ class GridEnv(gym.Env):
         self._objects: list[Any] = []  # the layout's keys, balls, boxes and doors
         self._goals: list[int] = []  # each object's goal
         self._cells: list[Cell | None] = []  # where each lies; None: carried or gone
+        # Per object: a door that has been open in this episode. Opening it is progress once: a
+        # door shut and opened again (or another door of its colour opened) reaches nothing.
+        self._opened: list[bool] = []
         self._goal_squares: dict[Cell, int] = {}
         self._drop_goal = next((index for index, goal in enumerate(self.family.goals)
                                 if goal.type == DROP), None)
@@ -115,6 +119,7 @@ class GridEnv(gym.Env):
         """The static planes and the objects of a new layout, each with its goal."""
         self._static[:] = 0
         self._objects, self._goals, self._cells, self._goal_squares = [], [], [], {}
+        self._opened = []
         for index, obj in enumerate(self.task.grid.grid):
             if obj is None:
                 continue
@@ -133,6 +138,7 @@ class GridEnv(gym.Env):
                 self._objects.append(obj)
                 self._goals.append(goal)
                 self._cells.append(cell)
+                self._opened.append(obj.type == "door" and obj.is_open)
 
     def _follow_objects(self) -> None:
         """Where each object lies after a step: carried, dropped (minigrid sets cur_pos) or
@@ -153,16 +159,17 @@ class GridEnv(gym.Env):
         return tuple(int(v) for v in self.task.agent_pos)
 
     def goal_cells(self, goal: int) -> list[Cell]:
-        """Where goal `goal`'s objects are, those it may be reached at first (a door not
-        open), nearest the agent first; [] when none is on the grid. The drop goal's: the
+        """Where goal `goal`'s objects are, those it may be reached at first (a door not yet
+        opened), nearest the agent first; [] when none is on the grid. The drop goal's: the
         agent's cell while it carries something."""
         ax, ay = self.agent_cell
         if goal == self._drop_goal:
             return [] if self.task.carrying is None else [(ax, ay)]
         squares = [cell for cell, g in self._goal_squares.items() if g == goal]
-        placed = [(cell, obj) for obj, g, cell in zip(self._objects, self._goals, self._cells,
-                                                      strict=True) if g == goal and cell]
-        shut = [cell for cell, obj in placed if not (obj.type == "door" and obj.is_open)]
+        placed = [(cell, opened) for g, cell, opened in zip(self._goals, self._cells,
+                                                            self._opened, strict=True)
+                  if g == goal and cell]
+        shut = [cell for cell, opened in placed if not opened]
         cells = squares + (shut or [cell for cell, _ in placed])
         return sorted(cells, key=lambda c: (abs(c[0] - ax) + abs(c[1] - ay), c))
 
@@ -212,7 +219,7 @@ class GridEnv(gym.Env):
         return seen
 
     def _available(self) -> tuple[bool, ...]:
-        """Per goal: an object of it is present (a door not open, the goal square); with
+        """Per goal: an object of it is present (a door not yet opened, the goal square); with
         availability "reachable", also next to or on a cell the agent can walk to."""
         reachable = self._reachable() if self.availability == "reachable" else None
 
@@ -224,8 +231,8 @@ class GridEnv(gym.Env):
         available = [False] * len(self.family.goals)
         for cell, goal in self._goal_squares.items():
             available[goal] = available[goal] or reachable is None or cell in reachable
-        for obj, goal, cell in zip(self._objects, self._goals, self._cells, strict=True):
-            if cell is not None and not (obj.type == "door" and obj.is_open) and within_reach(cell):
+        for goal, cell, opened in zip(self._goals, self._cells, self._opened, strict=True):
+            if cell is not None and not opened and within_reach(cell):
                 available[goal] = True
         if self._drop_goal is not None:
             available[self._drop_goal] = self.task.carrying is not None
@@ -258,14 +265,15 @@ class GridEnv(gym.Env):
             raise ValueError(f"action must be an integer in [0, {len(self.actions)}), "
                              f"got {action!r}")
         carried_before = self.task.carrying
-        open_before = [obj.type == "door" and obj.is_open for obj in self._objects]
         _, reward, terminated, truncated, _ = self.task.step(self.actions[action])
         self._follow_objects()
         reached = []
         carried = self.task.carrying
         for index, obj in enumerate(self._objects):
             picked = obj is carried and obj is not carried_before
-            if picked or (obj.type == "door" and obj.is_open and not open_before[index]):
+            first_opened = obj.type == "door" and obj.is_open and not self._opened[index]
+            self._opened[index] = self._opened[index] or first_opened
+            if picked or first_opened:
                 reached.append(self._goals[index])
         square = self._goal_squares.get(self.agent_cell)
         if square is not None:
