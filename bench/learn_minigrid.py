@@ -9,9 +9,9 @@ opened, the box or ball picked up in UnlockPickup, BlockedUnlockPickup and KeyCo
 mean extrinsic return; the learning curves (the share of training episodes that solved it, by
 env steps, with exploration) go to <out>/learn_minigrid.png, every number to
 <out>/learn_minigrid.json. Any task of the supported families runs; one without a budget here
-needs --steps. Every method of ours runs with the task's SETTINGS; flat DQN also with the
-discount that did best for it where one did better than the default (METHOD_SETTINGS), so
-that it is not a weak baseline.
+needs --steps. Every method of ours runs with the task's SETTINGS (or its family's,
+FAMILY_SETTINGS); flat DQN also with the discount that did best for it where one did better
+than the default (METHOD_SETTINGS), so that it is not a weak baseline.
 
 `--methods ... sb3-ppo sb3-dqn` adds Stable-Baselines3's PPO and DQN as rows of the same table
 (bench/sb3_minigrid.py: the RL Zoo's settings, the same budget, seeds and greedy evaluation;
@@ -83,6 +83,15 @@ SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
             "MiniGrid-KeyCorridorS3R2-v0": DROP_FIRST,
             "MiniGrid-UnlockPickup-v0": UNLOCK_PICKUP,
             "MiniGrid-BlockedUnlockPickup-v0": UNLOCK_PICKUP}
+# A task without settings of its own takes its family's: every KeyCorridor keeps its ball behind
+# a locked door, to be taken with the key put down, so its larger sizes start from S3R2's
+# (untried beyond S3R2).
+FAMILY_SETTINGS = {"KeyCorridor": DROP_FIRST}
+
+
+def task_settings(env_id: str) -> list[str]:
+    """The settings `env_id` runs with here (every method alike), before --set."""
+    return SETTINGS.get(env_id, FAMILY_SETTINGS.get(minigrid_family(env_id), []))
 # Per method and task, after the task's settings: flat DQN's discount and n-step returns where
 # others did better. DoorKey-6x6: swept on seed 0 (1-step at 0.99, 0.95, 0.9, 0.8 gave 0.00,
 # 0.14, 0.38, 0.00 greedy; 3-, 5- and 10-step at 0.9 0.01, 0.00, 0.00; 5-step at 0.99 0.37),
@@ -259,7 +268,7 @@ def main() -> None:
     # Learners sharing the cores take one thread each: with a thread per core each, two
     # slowed each other about tenfold; one thread is as fast as two here.
     shared_box = ["learner.torch_threads=1"] if args.jobs > 1 else []
-    settings = [*SETTINGS.get(env_id, []), *shared_box, *args.overrides]  # every method's;
+    settings = [*task_settings(env_id), *shared_box, *args.overrides]  # every method's;
     per_method = {m: METHOD_SETTINGS[m][env_id] for m in args.methods
                   if env_id in METHOD_SETTINGS.get(m, {})}
     out = Path(args.out)
@@ -282,7 +291,7 @@ def main() -> None:
                 "seconds", "greedy_success", "mean_return", "env_steps"))
             learned, use = tuple(done["curve"]), {}
         else:
-            run_settings = [*SETTINGS.get(env_id, []), *per_method.get(method, []),
+            run_settings = [*task_settings(env_id), *per_method.get(method, []),
                             *shared_box, *args.overrides]
             seconds = train(env_id, method, seed, steps, run_dir, run_settings)
             success, ret, trained, use = greedy(run_dir, seed, solved_by)
