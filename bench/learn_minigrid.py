@@ -74,7 +74,8 @@ LONG_SCHEDULE = ["exploration.phase1_steps=50000", "exploration.anneal_steps=500
                  "exploration.dqn_anneal_steps=1000000"]
 # KeyCorridorS3R2 (7 x 5): the drop goal and only the goals within reach (the ball once its door
 # is open); with the MiniGrid schedule and neither, or reachable alone, no probe ever took the
-# ball; with both, seed 100 took it in 64% of training episodes by 300k and 85% by 500k.
+# ball; with both, seed 100 took it in 64% of training episodes by 300k and 85% by 500k (chosen
+# before a door's goal was reached only on its first opening; docs/experiments.md).
 DROP_FIRST = ["minigrid.drop_goal=true", "minigrid.available=reachable"]
 SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
             "MiniGrid-DoorKey-16x16-v0": ["minigrid.view=egocentric", "minigrid.view_side=15",
@@ -87,11 +88,6 @@ SETTINGS = {"MiniGrid-DoorKey-8x8-v0": ["minigrid.view=egocentric"],
 # a locked door, to be taken with the key put down, so its larger sizes start from S3R2's
 # (untried beyond S3R2).
 FAMILY_SETTINGS = {"KeyCorridor": DROP_FIRST}
-
-
-def task_settings(env_id: str) -> list[str]:
-    """The settings `env_id` runs with here (every method alike), before --set."""
-    return SETTINGS.get(env_id, FAMILY_SETTINGS.get(minigrid_family(env_id), []))
 # Per method and task, after the task's settings: flat DQN's discount and n-step returns where
 # others did better. DoorKey-6x6: swept on seed 0 (1-step at 0.99, 0.95, 0.9, 0.8 gave 0.00,
 # 0.14, 0.38, 0.00 greedy; 3-, 5- and 10-step at 0.9 0.01, 0.00, 0.00; 5-step at 0.99 0.37),
@@ -105,6 +101,11 @@ METHOD_SETTINGS = {"dqn": {"MiniGrid-DoorKey-6x6-v0": ["learner.n_step=5"],
                            "MiniGrid-KeyCorridorS3R1-v0": ["learner.meta_gamma=0.9"]}}
 EPISODES = 100
 RUN_LIMIT_S = 3 * 3600
+
+
+def task_settings(env_id: str) -> list[str]:
+    """The settings `env_id` runs with here (every method alike), before --set."""
+    return SETTINGS.get(env_id, FAMILY_SETTINGS.get(minigrid_family(env_id), []))
 
 
 def train(env_id: str, method: str, seed: int, steps: int, run_dir: Path,
