@@ -103,7 +103,7 @@ class Actor:
         self.assembler = ParamsAssembler(self.limits)
         self.epsilon = 1.0
         self.phase = 1
-        self.run_env_steps = 0  # the learner's count, all actors together: the schedules' step
+        self.schedule_env_steps = 0  # the learner's count, all actors together: the schedules' step
         self.params_rejected = 0
         self.first_param_version: int | None = None  # what it started acting with
         # Learners and replay servers seen joining and leaving (status: learners, replays).
@@ -120,7 +120,7 @@ class Actor:
         self.loop = make_loop(config, self.domain, self.networks, self.writer,
                               lambda _step: self.epsilon, seed, config.actor.envs,
                               env_workers=config.actor.env_workers,
-                              schedule_step=lambda: self.run_env_steps)
+                              schedule_step=lambda: self.schedule_env_steps)
         self.learners = AliveWatcher(session, keys, "learner", self._on_learner)
         self.declared = [
             session.declare_subscriber(keys.params, self._on_params),
@@ -250,7 +250,7 @@ class Actor:
         if self.first_param_version is None:
             self.first_param_version = message.version
         self.epsilon, self.phase = message.epsilon, message.phase
-        self.run_env_steps = message.env_steps
+        self.schedule_env_steps = message.env_steps
         if previous == 0 or message.version < previous:
             self.log.info("applied parameters v%d (phase %d, epsilon %.3f)%s", message.version,
                           self.phase, self.epsilon,
@@ -288,7 +288,7 @@ class Actor:
         writer = self.writer
         counters = {"env_steps": self.loop.total_steps, "episodes": writer.episodes,
                     "param_version": self.follower.version, "epsilon": round(self.epsilon, 4),
-                    "schedule_env_steps": self.run_env_steps,
+                    "schedule_env_steps": self.schedule_env_steps,
                     "phase": self.phase, "envs": len(self.loop.envs),
                     "mean_return": writer.mean_return, "goal_success": writer.goal_success,
                     "d1_sent": self.outbox.sent["d1"], "d2_sent": self.outbox.sent["d2"],
