@@ -7,7 +7,9 @@ for h-DQN the goal it pursues), so once the whole state (the agent's cell and wa
 carries, every object of the grid, the goal) comes round again, the episode repeats that
 stretch until the step limit: it can never succeed. A failed greedy episode is either caught
 in such a cycle (how long, from which step) or wandered without one; and what the failed
-episodes did (the key picked up, the door opened).
+episodes did (the key picked up, the door opened). For h-DQN, which level repeats itself: the
+meta-controller choosing a goal again straight after that goal's option ran out of time (its
+step limit, the goal unreached) is caught at its level too, whatever the controller did.
 
 Run: .venv/bin/python -m bench.greedy_cycles RUN_DIR [--episodes 100] [--epsilons 0 0.05 0.1]
 """
@@ -15,6 +17,7 @@ Run: .venv/bin/python -m bench.greedy_cycles RUN_DIR [--episodes 100] [--epsilon
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +26,7 @@ import numpy as np
 
 from hdqn.actors.evaluate import EvalRecorder, load_agent, play
 from hdqn.common.agents import agent_named
-from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary
+from hdqn.common.algo.loop import ControllerTransition, EpisodeSummary, MetaTransition
 from hdqn.common.domains import Domain
 from hdqn.common.model.networks import prepare_torch
 
@@ -45,10 +48,14 @@ class CycleWatch(EvalRecorder):
         self.seen: dict[int, dict[bytes, int]] = {}
         self.found: dict[int, Cycle] = {}
         self.cycles: list[Cycle | None] = []  # per episode, in the order they ended
+        self._reached: dict[int, bool] = {}  # the last step's verdict, per env
+        self._options: dict[int, list[tuple[int, bool]]] = {}  # (goal, ran out of time)
+        self.options: list[list[tuple[int, bool]]] = []  # per episode, as `cycles`
 
     def controller_transition(self, transition: ControllerTransition) -> None:
         super().controller_transition(transition)
         index = transition.env_index
+        self._reached[index] = transition.goal_reached or transition.terminal
         if index in self.found:
             return
         task = self.envs[index].unwrapped.task
@@ -64,10 +71,24 @@ class CycleWatch(EvalRecorder):
         else:
             seen[state] = transition.step
 
+    def meta_transition(self, transition: MetaTransition) -> None:
+        self._options.setdefault(transition.env_index, []).append(
+            (transition.goal, not self._reached.get(transition.env_index, False)))
+
     def episode_end(self, summary: EpisodeSummary) -> None:
         super().episode_end(summary)
         self.cycles.append(self.found.pop(summary.env_index, None))
         self.seen.pop(summary.env_index, None)
+        options = self._options.pop(summary.env_index, [])
+        if options and summary.truncated:  # the episode's limit cut the last one short
+            options[-1] = (options[-1][0], False)
+        self.options.append(options)
+
+
+def chosen_again(options: list[tuple[int, bool]]) -> int:
+    """How often an option ran out of time and the next one pursued the same goal."""
+    return sum(ran_out and goal == next_goal
+               for (goal, ran_out), (next_goal, _) in itertools.pairwise(options))
 
 
 def main() -> None:
@@ -92,14 +113,15 @@ def main() -> None:
             out[f"success_at_{epsilon}"] = float(solved)
             print(f"epsilon {epsilon}: success {solved:.2f} over {len(summaries)} episodes")
     summaries, recorder = played[0.0]
-    failed = [(s, c) for s, c in zip(summaries, recorder.cycles, strict=True)
-              if not s.events.get(solved_by, 0)]
-    caught = [c for _, c in failed if c is not None]
+    failed = [(s, c, o) for s, c, o in zip(summaries, recorder.cycles, recorder.options,
+                                            strict=True) if not s.events.get(solved_by, 0)]
+    caught = [c for _, c, _ in failed if c is not None]
     out |= {"greedy_failed": len(failed), "greedy_failed_in_a_cycle": len(caught),
             "cycle_lengths": [c.length for c in caught],
             "cycle_starts": [c.start for c in caught],
             "cycle_goals": {},
-            "done_by_failed_episodes": {event: sum(s.events.get(event, 0) > 0 for s, _ in failed)
+            "done_by_failed_episodes": {event: sum(s.events.get(event, 0) > 0
+                                                   for s, _, _ in failed)
                                         for event in agent.domain.events}}
     print(f"greedy: {len(failed)} of {len(summaries)} episodes failed, {len(caught)} of them "
           f"caught in a cycle", end="")
@@ -117,6 +139,13 @@ def main() -> None:
     done = ", ".join(f"{event} {count}" for event, count in
                      out["done_by_failed_episodes"].items())
     print(f"; the failed episodes did: {done}")
+    if not flat:
+        ran_out = [sum(r for _, r in options) for _, _, options in failed]
+        again = [chosen_again(options) for _, _, options in failed]
+        out |= {"failed_options_out_of_time": ran_out, "failed_goal_chosen_again": again}
+        print(f"the meta-controller, in failed episodes: {sum(ran_out)} options ran out of "
+              f"time; in {sum(a > 0 for a in again)} episodes it chose a goal again straight "
+              f"after that goal's option ran out of time ({sum(again)} times)")
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
 
