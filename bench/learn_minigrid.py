@@ -49,7 +49,7 @@ METHODS = ("hdqn", "dqn")
 SB3_METHODS = ("sb3-ppo", "sb3-dqn")  # pip install -e '.[bench]'; bench/sb3_minigrid.py
 BUDGETS = {"MiniGrid-DoorKey-5x5-v0": 60_000, "MiniGrid-DoorKey-6x6-v0": 160_000,
            "MiniGrid-DoorKey-8x8-v0": 400_000, "MiniGrid-DoorKey-16x16-v0": 2_000_000,
-           "MiniGrid-KeyCorridorS3R1-v0": 100_000, "MiniGrid-KeyCorridorS3R2-v0": 500_000,
+           "MiniGrid-KeyCorridorS3R1-v0": 100_000, "MiniGrid-KeyCorridorS3R2-v0": 860_000,
            "MiniGrid-UnlockPickup-v0": 300_000,
            "MiniGrid-BlockedUnlockPickup-v0": 300_000}
 # Per task, before --set: the settings a task runs with here (every method alike).
