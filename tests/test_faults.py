@@ -179,8 +179,11 @@ def live_run(tmp_path_factory) -> Iterator[LiveRun]:
 
 
 def test_actor_attached_from_another_shell_gets_latest_parameters_and_feeds_d1(live_run):
-    before = live_run.wait_status("the learner's and the replay server's status", lambda s: (
-        "learner/0" in s and "replay/0" in s))
+    # Attached once the run has counted env steps, so that the run's schedule and the actor's
+    # own count (0) differ.
+    before = live_run.wait_status("the learner's and the replay server's status, env steps "
+                                  "counted", lambda s: (
+        "replay/0" in s and s.get("learner/0", {}).get("env_steps", 0) > 0))
     version_at_attach = before["learner/0"]["param_version"]
     # As a user types it in another shell: no id (the default is unique per host and process).
     attached = live_run.start("actor", "attached", hdqn_command(
