@@ -48,14 +48,15 @@ class CycleWatch(EvalRecorder):
         self.seen: dict[int, dict[bytes, int]] = {}
         self.found: dict[int, Cycle] = {}
         self.cycles: list[Cycle | None] = []  # per episode, in the order they ended
-        self._reached: dict[int, bool] = {}  # the last step's verdict, per env
+        self._ended: dict[int, bool] = {}  # per env: its last step reached the goal or ended
         self._options: dict[int, list[tuple[int, bool]]] = {}  # (goal, ran out of time)
         self.options: list[list[tuple[int, bool]]] = []  # per episode, as `cycles`
 
     def controller_transition(self, transition: ControllerTransition) -> None:
         super().controller_transition(transition)
         index = transition.env_index
-        self._reached[index] = transition.goal_reached or transition.terminal
+        self._ended[index] = (transition.goal_reached or transition.terminal
+                              or transition.truncated)
         if index in self.found:
             return
         task = self.envs[index].unwrapped.task
@@ -73,16 +74,13 @@ class CycleWatch(EvalRecorder):
 
     def meta_transition(self, transition: MetaTransition) -> None:
         self._options.setdefault(transition.env_index, []).append(
-            (transition.goal, not self._reached.get(transition.env_index, False)))
+            (transition.goal, not self._ended.get(transition.env_index, False)))
 
     def episode_end(self, summary: EpisodeSummary) -> None:
         super().episode_end(summary)
         self.cycles.append(self.found.pop(summary.env_index, None))
         self.seen.pop(summary.env_index, None)
-        options = self._options.pop(summary.env_index, [])
-        if options and summary.truncated:  # the episode's limit cut the last one short
-            options[-1] = (options[-1][0], False)
-        self.options.append(options)
+        self.options.append(self._options.pop(summary.env_index, []))
 
 
 def chosen_again(options: list[tuple[int, bool]]) -> int:

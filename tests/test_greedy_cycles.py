@@ -14,13 +14,19 @@ from hdqn.common.config import load_config
 from hdqn.common.domains import make_domain
 
 
-def _episode(actions: list[Actions], goal: int = 0) -> Cycle | None:
+def _watched_env() -> tuple[object, CycleWatch, np.ndarray]:
+    """A DoorKey-5x5 environment, a CycleWatch on it, and its first observation."""
     domain = make_domain(load_config(None, ["run.domain=minigrid",
                                             "minigrid.env_id=MiniGrid-DoorKey-5x5-v0"]))
     env = domain.make_env(seed=3)
     watch = CycleWatch(domain, flat=False)
     watch.watch([env])
     state, _ = env.reset()
+    return env, watch, state
+
+
+def _episode(actions: list[Actions], goal: int = 0) -> Cycle | None:
+    env, watch, state = _watched_env()
     for step, action in enumerate(actions):
         chosen = env.unwrapped.actions.index(action)
         next_state, reward, terminated, truncated, _ = env.step(chosen)
@@ -49,23 +55,20 @@ def test_new_states_only_is_no_cycle() -> None:
 
 def _options(plan: list[tuple[int, bool]], truncated: bool = False) -> list[tuple[int, bool]]:
     """The options CycleWatch records for an episode of options (goal, reached), each of one
-    step."""
-    domain = make_domain(load_config(None, ["run.domain=minigrid",
-                                            "minigrid.env_id=MiniGrid-DoorKey-5x5-v0"]))
-    watch = CycleWatch(domain, flat=False)
-    env = domain.make_env(seed=3)
-    watch.watch([env])
-    state, _ = env.reset()
+    step; `truncated`: the episode's limit ends the last step."""
+    env, watch, state = _watched_env()
+    n_goals = watch.domain.n_goals
     for step, (goal, reached) in enumerate(plan):
         next_state, reward, terminated, _, _ = env.step(env.unwrapped.actions.index(Actions.left))
         watch.controller_transition(ControllerTransition(
             env_index=0, episode=0, step=step, state=state, goal=goal, action=0,
             intrinsic=float(reached), extrinsic=float(reward), next_state=next_state,
-            goal_reached=reached, terminal=terminated, truncated=False))
+            goal_reached=reached, terminal=terminated,
+            truncated=truncated and step == len(plan) - 1))
         watch.meta_transition(MetaTransition(
             env_index=0, episode=0, start_state=state, goal=goal, extrinsic_return=0.0,
             end_state=next_state, terminal=terminated, steps=1,
-            next_goals=np.ones(domain.n_goals, bool)))
+            next_goals=np.ones(n_goals, bool)))
         state = next_state
     watch.episode_end(EpisodeSummary(env_index=0, episode=0, steps=len(plan),
                                      truncated=truncated))
