@@ -88,7 +88,7 @@ class MontezumaConfig:
                                "0: only at the goal or the episode's end (the authors')")
 
 
-AVAILABILITY = ("present", "reachable")
+AVAILABILITY = ("present", "reachable", "attainable")
 
 
 @dataclass
@@ -111,7 +111,10 @@ class MinigridConfig:
                         "may choose: present (an object of the goal lies on the grid, a door of "
                         "it is not open) or reachable (present, and the agent can walk to it "
                         "through empty cells and doors it can open, objects in the way: what "
-                        "a locked door hides is not available until it is open)")
+                        "a locked door hides is not available until it is open) or "
+                        "attainable (reachable, and one action takes it once faced: a locked "
+                        "door while its key is carried; with the drop goal, a key, ball or box "
+                        "while nothing is)")
     drop_goal: bool = _f(False, doc="a goal \"drop\": what is carried put down, to be chosen "
                          "while something is (families whose task needs the drop action: a "
                          "prize taken with empty hands becomes two options, not one)")

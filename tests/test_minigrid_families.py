@@ -125,12 +125,15 @@ class Planner:
         self.events: list[str] = []
         self.reward, self.terminated, self.steps = 0.0, False, 0
         self.info: dict = {}
+        self.masked_within_reach = 0  # steps where "attainable" masked a goal within reach
 
     def act(self, action: Actions) -> dict:
         state, reward, terminated, truncated, info = self.env.step(self.index[action])
         assert np.array_equal(state[0], expected_planes(self.env))
-        if self.env.availability == "reachable":
-            assert info["available"] == self.within_reach() or terminated
+        if self.env.availability != "present":
+            attainable = self.env.availability == "attainable"
+            assert info["available"] == self.within_reach(attainable) or terminated
+            self.masked_within_reach += attainable and info["available"] != self.within_reach()
         else:
             assert info["available"] == expected_available(self.env)
         assert not truncated
@@ -144,9 +147,22 @@ class Planner:
         self.steps += 1
         return info
 
-    def within_reach(self) -> tuple[bool, ...]:
+    def within_reach(self, attainable: bool = False) -> tuple[bool, ...]:
         """Per goal: present, and there is a way to face one of its objects (to stand on its
-        goal square), by this planner's own search."""
+        goal square), by this planner's own search. `attainable`: also one action takes that
+        object once faced (a locked door: its key is carried; a key, ball or box where there
+        is a drop goal: nothing is)."""
+        carried = self.task.carrying
+        can_drop = any(goal.type == DROP for goal in self.env.family.goals)
+
+        def takes(kind, locked: bool) -> bool:
+            if not attainable or kind.type == "goal":
+                return True
+            if kind.type == "door":
+                return not locked or (carried is not None and carried.type == "key"
+                                      and carried.color == kind.colour)
+            return carried is None or not can_drop
+
         def reachable(goal: int) -> bool:
             kind = self.env.family.goals[goal]
             if kind.type == DROP:  # put down where the agent stands
@@ -154,8 +170,9 @@ class Planner:
             encoded = self.task.grid.encode()
             cells = zip(*np.nonzero((encoded[..., 0] == OBJECT_TO_IDX[kind.type])
                                     & (encoded[..., 1] == COLOR_TO_IDX[kind.colour])), strict=True)
-            return any(self.search(self.facing((int(x), int(y)), onto=kind.type == "goal"))
-                       is not None for x, y in cells)
+            return any(takes(kind, encoded[x, y, 2] == 2) and self.search(
+                self.facing((int(x), int(y)), onto=kind.type == "goal")) is not None
+                for x, y in cells)
         return tuple(on and reachable(goal)
                      for goal, on in enumerate(expected_available(self.env)))
 
@@ -323,6 +340,27 @@ def test_reachable_goals_are_those_the_agent_can_walk_up_to_and_a_locked_prize_w
         assert hidden and not any(info["available"][g] for g in hidden)
     aims = solve(planner)
     assert planner.terminated and planner.reward > 0 and aims[-1] in planner.reached
+
+
+@pytest.mark.parametrize("family", sorted(ONE_PER_FAMILY))
+def test_attainable_goals_are_those_one_action_takes_once_faced(family):
+    """With minigrid.available=attainable (and the drop goal where the task can drop), every
+    step's goals are those within reach that one action takes once faced: a locked door only
+    while its key is carried, a key, ball or box only while nothing is."""
+    drop = ["minigrid.drop_goal=true"] if Actions.drop in FAMILIES[family].actions else []
+    grid = make_domain(load_config(None, ["run.domain=minigrid", "minigrid.available=attainable",
+                                          f"minigrid.env_id={ONE_PER_FAMILY[family]}", *drop]))
+    masked = 0
+    for seed in range(3):
+        env, critic = grid.make_env(seed), grid.make_critic()
+        _, info = env.reset()
+        planner = Planner(env, critic)
+        assert info["available"] == planner.within_reach(attainable=True)
+        aims = solve(planner)
+        assert planner.terminated and planner.reward > 0 and aims[-1] in planner.reached
+        masked += planner.masked_within_reach
+    # Where a door is locked, some steps have a goal within reach that is not yet attainable.
+    assert (masked > 0) == (family != "MultiRoom")
 
 
 @pytest.mark.parametrize("env_id", TASKS)

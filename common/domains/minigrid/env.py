@@ -20,7 +20,9 @@ skipped (`gen_obs`), which makes a step some forty times cheaper and plays the s
 actions are those the family's task needs. `info` of every reset and step holds: available (per
 goal, whether one of its objects lies on the grid, a door of its kind not yet opened in the
 episode, its goal square is there; with `available="reachable"`, and the agent can walk up to
-it; the drop goal: something is carried), reached (the goals achieved on this step: an object of
+it; with "attainable", and one action takes it once faced: a locked door's key is carried, hands
+are empty for a key, ball or box where the drop goal can empty them; the drop goal: something
+is carried), reached (the goals achieved on this step: an object of
 the kind picked up, a door of the kind opened for the first time in the episode, the goal square
 stood on, the carried object put down), carrying
 (the carried object's goal name, or ""), at_goal, and events: the types achieved on this step
@@ -220,19 +222,32 @@ class GridEnv(gym.Env):
 
     def _available(self) -> tuple[bool, ...]:
         """Per goal: an object of it is present (a door not yet opened, the goal square); with
-        availability "reachable", also next to or on a cell the agent can walk to."""
-        reachable = self._reachable() if self.availability == "reachable" else None
+        availability "reachable", also next to or on a cell the agent can walk to; with
+        "attainable", also one action away once faced: a locked door while its key is carried,
+        a key, ball or box with empty hands where the drop goal can empty them."""
+        reachable = self._reachable() if self.availability != "present" else None
+        carried = self.task.carrying
+        hands_full = carried is not None and self._drop_goal is not None
 
         def within_reach(cell: Cell) -> bool:
             x, y = cell
             return reachable is None or any(near in reachable for near in (
                 cell, (x + 1, y), (x - 1, y), (x, y + 1), (x, y - 1)))
 
+        def attainable(obj: Any) -> bool:
+            if self.availability != "attainable":
+                return True
+            if obj.type == "door":
+                return not obj.is_locked or (carried is not None and carried.type == "key"
+                                             and carried.color == obj.color)
+            return not hands_full
+
         available = [False] * len(self.family.goals)
         for cell, goal in self._goal_squares.items():
             available[goal] = available[goal] or reachable is None or cell in reachable
-        for goal, cell, opened in zip(self._goals, self._cells, self._opened, strict=True):
-            if cell is not None and not opened and within_reach(cell):
+        for obj, goal, cell, opened in zip(self._objects, self._goals, self._cells,
+                                           self._opened, strict=True):
+            if cell is not None and not opened and within_reach(cell) and attainable(obj):
                 available[goal] = True
         if self._drop_goal is not None:
             available[self._drop_goal] = self.task.carrying is not None
