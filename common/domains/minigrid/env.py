@@ -250,7 +250,7 @@ class GridEnv(gym.Env):
             if cell is not None and not opened and within_reach(cell) and attainable(obj):
                 available[goal] = True
         if self._drop_goal is not None:
-            available[self._drop_goal] = self.task.carrying is not None
+            available[self._drop_goal] = carried is not None
         return tuple(available)
 
     def _info(self, reached: tuple[int, ...]) -> dict[str, Any]:
